@@ -1,0 +1,1 @@
+"""seaservo package."""

@@ -1,0 +1,297 @@
+"""The one typed configuration of seaservo.
+
+Owns: the msgspec Structs of every config section, loading a TOML file merged over the
+packaged defaults (``common/default.toml``, the single source of every default value), and
+the checks that refuse a broken or unsafe config at load time with a message that names
+the key or the violated constraint.
+
+Nothing here does I/O at import time; ``load_config`` is called once per process and the
+resulting :class:`Config` is passed in to whatever needs it.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import msgspec
+
+__all__ = [
+    "Camera",
+    "Config",
+    "ConfigError",
+    "Cost",
+    "Disturbance",
+    "Limits",
+    "Mpc",
+    "Scenario",
+    "Target",
+    "Trigger",
+    "default_config",
+    "load_config",
+]
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used; the message names the key or constraint."""
+
+
+class _Section(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """Base of every section: unknown keys are refused."""
+
+
+class Scenario(_Section):
+    """The mission: initial and desired state in G (m, m, m, rad), sampling period (s)."""
+
+    x_in: list[float]
+    x_d: list[float]
+    dt: float
+    duration_s: float
+    seed: int
+    tolerance_m: float
+
+
+class Limits(_Section):
+    """Input box (9): |u| <= u_bar (m/s), |w| <= w_bar (m/s), |r| <= r_bar (rad/s)."""
+
+    u_bar: float
+    w_bar: float
+    r_bar: float
+
+
+class Cost(_Section):
+    """Diagonals of Q (4), R (3) and P (4) of the costs F and E (eq. 10a)."""
+
+    Q: list[float]
+    R: list[float]
+    P: list[float]
+
+
+class Camera(_Section):
+    """Pinhole camera: angles of view a (horizontal), b (vertical) in degrees, image size."""
+
+    a_deg: float
+    b_deg: float
+    width: int
+    height: int
+
+
+class Target(_Section):
+    """Target half-sizes y_T, z_T (m) and the largest recognisable range R_max (m)."""
+
+    y_T: float
+    z_T: float
+    R_max: float
+
+
+class Disturbance(_Section):
+    """Sway (eq. 2, 4) and current (eq. 5) parameters; speeds in m/s, angles in degrees."""
+
+    sway_bar: float
+    sway_coupling_s: float
+    sway_noise: float
+    sway_scale_m: float
+    current_bar: float
+    current_mean: float
+    current_variation: float
+    current_tau_s: float
+    current_beta_deg: float
+    current_alpha_deg: float
+
+
+class Mpc(_Section):
+    """The OCP (10a)-(10d): horizon, constant set, terminal set and solver settings."""
+
+    N: int
+    constants: Literal["tight", "paper"]
+    eps_0: float
+    terminal_radius_m: float
+    solver: Literal["ipopt", "fatrop"]
+    max_iter: int
+    time_budget_ms: float
+
+
+class Trigger(_Section):
+    """The trigger policy and its parameters (eq. 19-20 and docs/math.md)."""
+
+    policy: Literal["periodic", "paper", "selftriggered"]
+    sigma: float
+    max_open_loop_steps: int
+    ultimate_level: float
+
+
+class Config(_Section):
+    """The whole configuration, one Struct per TOML section."""
+
+    scenario: Scenario
+    limits: Limits
+    cost: Cost
+    camera: Camera
+    target: Target
+    disturbance: Disturbance
+    mpc: Mpc
+    trigger: Trigger
+
+    @property
+    def a(self) -> float:
+        """Horizontal angle of view a, rad."""
+        return math.radians(self.camera.a_deg)
+
+    @property
+    def b(self) -> float:
+        """Vertical angle of view b, rad."""
+        return math.radians(self.camera.b_deg)
+
+
+def _default_table() -> dict[str, Any]:
+    """Return the packaged defaults as a plain TOML table."""
+    text = resources.files("common").joinpath("default.toml").read_text(encoding="utf-8")
+    return tomllib.loads(text)
+
+
+def _merge(base: dict[str, Any], override: dict[str, Any], path: str = "") -> dict[str, Any]:
+    """Return ``base`` with ``override`` merged in; unknown keys raise ConfigError."""
+    out = dict(base)
+    for key, value in override.items():
+        where = f"{path}.{key}" if path else key
+        if key not in base:
+            raise ConfigError(f"unknown config key '{where}'")
+        if isinstance(base[key], dict):
+            if not isinstance(value, dict):
+                raise ConfigError(f"config key '{where}' must be a table")
+            out[key] = _merge(base[key], value, where)
+        else:
+            out[key] = value
+    return out
+
+
+def _set_path(table: dict[str, Any], dotted: str, value: Any) -> None:
+    """Set ``table[a][b] = value`` for ``dotted = "a.b"`` (for command-line overrides)."""
+    *parents, leaf = dotted.split(".")
+    node = table
+    for part in parents:
+        node = node.setdefault(part, {})
+    node[leaf] = value
+
+
+def build_config(
+    table: dict[str, Any] | None = None, overrides: dict[str, Any] | None = None
+) -> Config:
+    """Return a validated Config from defaults merged with ``table`` and dotted ``overrides``.
+
+    ``overrides`` maps dotted keys (``"trigger.policy"``) to values. Raises ConfigError
+    naming the offending key or the violated constraint.
+    """
+    user: dict[str, Any] = dict(table or {})
+    for dotted, value in (overrides or {}).items():
+        _set_path(user, dotted, value)
+    merged = _merge(_default_table(), user)
+    try:
+        cfg = msgspec.convert(merged, Config)
+    except msgspec.ValidationError as exc:
+        raise ConfigError(f"invalid config: {exc}") from exc
+    validate(cfg)
+    return cfg
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:
+    """Load the TOML file at ``path`` (or only the defaults) and return a validated Config.
+
+    Raises ConfigError with the file name and the key or constraint at fault.
+    """
+    table: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            table = tomllib.loads(p.read_text(encoding="utf-8"))
+        except FileNotFoundError as exc:
+            raise ConfigError(f"config file not found: {p}") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{p}: malformed TOML: {exc}") from exc
+    try:
+        return build_config(table, overrides)
+    except ConfigError as exc:
+        where = f"{path}: " if path is not None else ""
+        raise ConfigError(f"{where}{exc}") from exc
+
+
+def default_config(**overrides: Any) -> Config:
+    """Return the default Config, with keyword overrides as ``section__key=value``."""
+    return build_config(None, {k.replace("__", "."): v for k, v in overrides.items()})
+
+
+def _require(cond: bool, message: str) -> None:
+    if not cond:
+        raise ConfigError(message)
+
+
+def validate(cfg: Config) -> None:
+    """Check ranges, shapes and the feasibility of the initial and desired states.
+
+    Raises ConfigError naming the key, or the constraint of (8a)-(8c) / (9) that fails.
+    """
+    from common.constraints import state_constraint_values  # local: avoid an import cycle
+
+    sc, lim, cost = cfg.scenario, cfg.limits, cfg.cost
+    for key, vec, n in (("scenario.x_in", sc.x_in, 4), ("scenario.x_d", sc.x_d, 4)):
+        _require(len(vec) == n, f"'{key}' must have {n} entries [chi, y, z, psi], got {len(vec)}")
+        _require(all(math.isfinite(v) for v in vec), f"'{key}' must be finite")
+    for key, vec, n in (("cost.Q", cost.Q, 4), ("cost.R", cost.R, 3), ("cost.P", cost.P, 4)):
+        _require(len(vec) == n, f"'{key}' must have {n} entries, got {len(vec)}")
+        _require(all(v > 0 and math.isfinite(v) for v in vec), f"'{key}' must be positive")
+    positives = {
+        "scenario.dt": sc.dt,
+        "scenario.duration_s": sc.duration_s,
+        "scenario.tolerance_m": sc.tolerance_m,
+        "limits.u_bar": lim.u_bar,
+        "limits.w_bar": lim.w_bar,
+        "limits.r_bar": lim.r_bar,
+        "target.y_T": cfg.target.y_T,
+        "target.z_T": cfg.target.z_T,
+        "target.R_max": cfg.target.R_max,
+        "mpc.eps_0": cfg.mpc.eps_0,
+        "mpc.terminal_radius_m": cfg.mpc.terminal_radius_m,
+        "mpc.time_budget_ms": cfg.mpc.time_budget_ms,
+        "disturbance.current_tau_s": cfg.disturbance.current_tau_s,
+        "disturbance.sway_scale_m": cfg.disturbance.sway_scale_m,
+    }
+    for key, value in positives.items():
+        _require(math.isfinite(value) and value > 0, f"'{key}' must be > 0, got {value}")
+    non_negatives = {
+        "disturbance.sway_bar": cfg.disturbance.sway_bar,
+        "disturbance.sway_coupling_s": cfg.disturbance.sway_coupling_s,
+        "disturbance.sway_noise": cfg.disturbance.sway_noise,
+        "disturbance.current_bar": cfg.disturbance.current_bar,
+        "disturbance.current_mean": cfg.disturbance.current_mean,
+        "disturbance.current_variation": cfg.disturbance.current_variation,
+        "trigger.ultimate_level": cfg.trigger.ultimate_level,
+    }
+    for key, value in non_negatives.items():
+        _require(math.isfinite(value) and value >= 0, f"'{key}' must be >= 0, got {value}")
+    _require(
+        cfg.disturbance.current_mean <= cfg.disturbance.current_bar,
+        "'disturbance.current_mean' exceeds its bound 'disturbance.current_bar'",
+    )
+    _require(
+        0.0 < cfg.trigger.sigma < 1.0, f"'trigger.sigma' must be in (0, 1), got {cfg.trigger.sigma}"
+    )
+    _require(2 <= cfg.mpc.N <= 200, f"'mpc.N' must be in [2, 200], got {cfg.mpc.N}")
+    _require(cfg.mpc.max_iter >= 1, "'mpc.max_iter' must be >= 1")
+    _require(cfg.trigger.max_open_loop_steps >= 1, "'trigger.max_open_loop_steps' must be >= 1")
+    _require(0.0 < cfg.camera.a_deg < 170.0, "'camera.a_deg' must be in (0, 170)")
+    _require(0.0 < cfg.camera.b_deg < 170.0, "'camera.b_deg' must be in (0, 170)")
+    _require(cfg.camera.width >= 16 and cfg.camera.height >= 16, "'camera.width/height' too small")
+
+    names = ("chi", "y", "z", "psi")
+    for key, vec in (("scenario.x_in", sc.x_in), ("scenario.x_d", sc.x_d)):
+        values = state_constraint_values(vec, cfg)
+        for cname, value in values.items():
+            if value < 0:
+                state = ", ".join(f"{n}={v:g}" for n, v in zip(names, vec, strict=True))
+                raise ConfigError(
+                    f"'{key}' = [{state}] is infeasible: it violates constraint {cname} "
+                    f"by {-value:.4g}"
+                )

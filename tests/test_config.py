@@ -1,0 +1,69 @@
+"""The config loads the paper's defaults and refuses broken or infeasible configs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from common.config import ConfigError, default_config, load_config
+
+
+def test_defaults_are_the_papers_experiment() -> None:
+    cfg = default_config()
+    assert cfg.scenario.x_in == [-1.2, 0.45, 0.1, 0.401]
+    assert cfg.scenario.x_d == [-0.6, 0.0, 0.0, 0.0]
+    assert cfg.scenario.dt == 0.15
+    assert (cfg.limits.u_bar, cfg.limits.w_bar, cfg.limits.r_bar) == (0.2, 0.3, 0.3)
+    assert cfg.cost.Q == [0.5, 4.5, 4.5, 0.1]
+    assert cfg.cost.R == [0.17, 0.1, 1.0]
+    assert cfg.cost.P == [1.0, 1.0, 1.0, 1.0]
+
+
+def test_unknown_key_is_refused_with_its_name(tmp_path: Path) -> None:
+    f = tmp_path / "c.toml"
+    f.write_text("[mpc]\nhorizon = 10\n")
+    with pytest.raises(ConfigError, match=r"mpc\.horizon"):
+        load_config(f)
+
+
+def test_unknown_section_is_refused(tmp_path: Path) -> None:
+    f = tmp_path / "c.toml"
+    f.write_text("[mcp]\nN = 10\n")
+    with pytest.raises(ConfigError, match="'mcp'"):
+        load_config(f)
+
+
+def test_wrong_type_is_refused_with_its_path(tmp_path: Path) -> None:
+    f = tmp_path / "c.toml"
+    f.write_text('[mpc]\nN = "ten"\n')
+    with pytest.raises(ConfigError, match=r"\$\.mpc\.N"):
+        load_config(f)
+
+
+def test_malformed_toml_is_refused(tmp_path: Path) -> None:
+    f = tmp_path / "c.toml"
+    f.write_text("[mpc\nN = 10\n")
+    with pytest.raises(ConfigError, match="malformed TOML"):
+        load_config(f)
+
+
+def test_infeasible_initial_state_names_the_constraint(tmp_path: Path) -> None:
+    # Looking away from the target: turned to starboard, the target leaves the port edge of the view (8a_2).
+    f = tmp_path / "c.toml"
+    f.write_text("[scenario]\nx_in = [-1.2, 0.45, 0.1, -0.401]\n")
+    with pytest.raises(ConfigError, match=r"x_in.*infeasible.*8a_2"):
+        load_config(f)
+
+
+def test_out_of_range_value_is_refused() -> None:
+    with pytest.raises(ConfigError, match=r"trigger\.sigma"):
+        default_config(trigger__sigma=1.5)
+
+
+def test_override_merges_over_defaults(tmp_path: Path) -> None:
+    f = tmp_path / "c.toml"
+    f.write_text("[mpc]\nN = 10\n")
+    cfg = load_config(f)
+    assert cfg.mpc.N == 10
+    assert cfg.scenario.dt == 0.15
