@@ -49,7 +49,7 @@ def test_malformed_toml_is_refused(tmp_path: Path) -> None:
 
 
 def test_infeasible_initial_state_names_the_constraint(tmp_path: Path) -> None:
-    # Looking away from the target: turned to starboard, the target leaves the port edge of the view (8a_2).
+    # Turned to starboard, the target leaves the port edge of the view (8a_2).
     f = tmp_path / "c.toml"
     f.write_text("[scenario]\nx_in = [-1.2, 0.45, 0.1, -0.401]\n")
     with pytest.raises(ConfigError, match=r"x_in.*infeasible.*8a_2"):
