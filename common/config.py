@@ -12,6 +12,7 @@ resulting :class:`Config` is passed in to whatever needs it.
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -20,6 +21,9 @@ from typing import Any, Literal
 import msgspec
 
 __all__ = [
+    "Bus",
+    "BusPorts",
+    "BusRouter",
     "Camera",
     "Config",
     "ConfigError",
@@ -123,6 +127,43 @@ class Trigger(_Section):
     ultimate_level: float
 
 
+class BusPorts(_Section):
+    """Loopback TCP ports of the embedded peer mesh, one per service (``[bus.ports]``)."""
+
+    simplant: int
+    vision: int
+    planner: int
+    actuator: int
+
+
+class BusRouter(_Section):
+    """A Zenoh router opened from Python (``[bus.router]``): its listen / connect endpoints."""
+
+    listen: list[str]
+    connect: list[str]
+
+
+class Bus(_Section):
+    """The Zenoh session of every process (``[bus]``, see docs/messages.md).
+
+    ``mode`` "peer" with empty ``listen`` / ``connect`` is the embedded one-machine mesh:
+    each service listens on ``tcp/127.0.0.1:<ports.service>`` and connects to the others.
+    ``lease_ms`` is the Zenoh link lease (a frozen peer is declared gone after it).
+    """
+
+    vehicle_id: str
+    mode: Literal["peer", "client"]
+    listen: list[str]
+    connect: list[str]
+    multicast_scouting: bool
+    shared_memory: bool
+    zenoh_config: str
+    lease_ms: int
+    keep_alive: int
+    ports: BusPorts
+    router: BusRouter
+
+
 class Config(_Section):
     """The whole configuration, one Struct per TOML section."""
 
@@ -134,6 +175,7 @@ class Config(_Section):
     disturbance: Disturbance
     mpc: Mpc
     trigger: Trigger
+    bus: Bus
 
     @property
     def a(self) -> float:
@@ -284,6 +326,7 @@ def validate(cfg: Config) -> None:
     _require(0.0 < cfg.camera.a_deg < 170.0, "'camera.a_deg' must be in (0, 170)")
     _require(0.0 < cfg.camera.b_deg < 170.0, "'camera.b_deg' must be in (0, 170)")
     _require(cfg.camera.width >= 16 and cfg.camera.height >= 16, "'camera.width/height' too small")
+    _validate_bus(cfg.bus)
 
     names = ("chi", "y", "z", "psi")
     for key, vec in (("scenario.x_in", sc.x_in), ("scenario.x_d", sc.x_d)):
@@ -295,3 +338,48 @@ def validate(cfg: Config) -> None:
                     f"'{key}' = [{state}] is infeasible: it violates constraint {cname} "
                     f"by {-value:.4g}"
                 )
+
+
+_ZENOH_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
+_ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/\S+")
+
+
+def _validate_bus(bus: Bus) -> None:
+    """Check the ``[bus]`` section: names usable in key expressions, ports, endpoints, lease."""
+    _require(
+        _ZENOH_NAME.fullmatch(bus.vehicle_id) is not None,
+        f"'bus.vehicle_id' must be 1-64 of [A-Za-z0-9_-], got {bus.vehicle_id!r}",
+    )
+    ports = {
+        name: getattr(bus.ports, name) for name in ("simplant", "vision", "planner", "actuator")
+    }
+    for name, port in ports.items():
+        _require(1024 <= port <= 65535, f"'bus.ports.{name}' must be in [1024, 65535], got {port}")
+    _require(len(set(ports.values())) == len(ports), "'bus.ports' must be four different ports")
+    endpoints = {
+        "bus.listen": bus.listen,
+        "bus.connect": bus.connect,
+        "bus.router.listen": bus.router.listen,
+        "bus.router.connect": bus.router.connect,
+    }
+    for key, values in endpoints.items():
+        for value in values:
+            _require(
+                _ENDPOINT.fullmatch(value) is not None,
+                f"'{key}' entry {value!r} is not a Zenoh endpoint like 'tcp/127.0.0.1:7447'",
+            )
+    _require(
+        bus.mode != "client" or bool(bus.connect) or bool(bus.router.listen),
+        "'bus.mode' = 'client' needs 'bus.connect' or 'bus.router.listen' to reach a router",
+    )
+    _require(
+        not bus.zenoh_config or Path(bus.zenoh_config).is_file(),
+        f"'bus.zenoh_config' file not found: {bus.zenoh_config!r}",
+    )
+    _require(
+        100 <= bus.lease_ms <= 600_000,
+        f"'bus.lease_ms' must be in [100, 600000], got {bus.lease_ms}",
+    )
+    _require(
+        1 <= bus.keep_alive <= 100, f"'bus.keep_alive' must be in [1, 100], got {bus.keep_alive}"
+    )
