@@ -69,7 +69,7 @@ class FovGeometry:
         return cls(cfg.a, cfg.b, cfg.target.y_T, cfg.target.z_T, cfg.target.R_max)
 
 
-def state_constraints(x: Sequence[Any], geo: FovGeometry, rho: Any = 0.0, m: Any = np) -> list[Any]:
+def state_constraints(x: Any, geo: FovGeometry, rho: Any = 0.0, m: Any = np) -> list[Any]:
     """Return the values of the state constraints g_i(x) >= 0, tightened by ``rho``.
 
     ``x`` = [chi, y, z, psi] in G (m, m, m, rad); ``rho`` is the radius (m) of a ball of

@@ -15,7 +15,6 @@ starboard axis: (sin psi, cos psi).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -39,7 +38,7 @@ __all__ = [
 FloatArray = npt.NDArray[np.float64]
 
 
-def nominal_step(x: Sequence[Any], V: Sequence[Any], dt: float, m: Any = np) -> list[Any]:
+def nominal_step(x: Any, V: Any, dt: float, m: Any = np) -> list[Any]:
     """Return x_{k+1} = f(x_k, V_k) of the nominal model (3), in G (m, rad).
 
     ``x`` = [chi, y, z, psi], ``V`` = [u, w, r]; ``m`` is numpy or casadi.
@@ -54,12 +53,12 @@ def nominal_step(x: Sequence[Any], V: Sequence[Any], dt: float, m: Any = np) -> 
     ]
 
 
-def sway_step(x: Sequence[float], v: float, dt: float) -> FloatArray:
+def sway_step(x: npt.ArrayLike, v: float, dt: float) -> FloatArray:
     """Return g(x_k, v_k) of (2): the displacement (m) in G caused by sway ``v`` (m/s).
 
     Sway is along the body's starboard axis (sin psi, cos psi); no z or psi component.
     """
-    psi = float(x[3])
+    psi = float(np.asarray(x, dtype=np.float64)[3])
     return np.array([v * math.sin(psi) * dt, v * math.cos(psi) * dt, 0.0, 0.0])
 
 

@@ -1,0 +1,26 @@
+"""Arguments and config loading shared by the mission sub-commands."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from common.config import Config, load_config
+
+
+def add_mission_arguments(parser: argparse.ArgumentParser, out_default: str) -> None:
+    """Add --config, --out, --seed and --duration to ``parser``."""
+    parser.add_argument("--config", help="TOML file merged over the defaults")
+    parser.add_argument("--out", default=out_default, help="output directory")
+    parser.add_argument("--seed", type=int, help="seed of the plant and disturbances")
+    parser.add_argument("--duration", type=float, help="mission length in seconds")
+
+
+def config_from_args(args: argparse.Namespace, **extra: Any) -> Config:
+    """Return the Config of --config with --seed/--duration and ``extra`` dotted overrides."""
+    overrides: dict[str, Any] = dict(extra)
+    if getattr(args, "seed", None) is not None:
+        overrides["scenario.seed"] = args.seed
+    if getattr(args, "duration", None) is not None:
+        overrides["scenario.duration_s"] = args.duration
+    return load_config(args.config, overrides)

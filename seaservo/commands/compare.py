@@ -1,0 +1,33 @@
+"""``seaservo compare``: periodic, paper (19) and self-triggered on one scenario and seed."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from seaservo.commands._common import add_mission_arguments, config_from_args
+
+HELP = "Run the three trigger policies on the same scenario and seed, side by side."
+POLICIES = ("periodic", "paper", "selftriggered")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the options of ``seaservo compare``."""
+    add_mission_arguments(parser, "runs/compare")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the three missions; return 0 when all kept the constraints."""
+    from seaservo.report import print_table, write_comparison, write_run
+    from seaservo.sim import run_mission
+
+    cfg = config_from_args(args)
+    out = Path(args.out)
+    results = [run_mission(cfg, policy) for policy in POLICIES]
+    for res in results:
+        write_run(res, out / res.policy)
+    summaries = write_comparison(results, out)
+    print_table(summaries)
+    print(f"wrote {out}/comparison.json, comparison.png and one folder per policy")
+    bad = [s for s in summaries if s["max_state_violation"] > 0 or s["max_input_violation"] > 0]
+    return 1 if bad else 0
