@@ -19,6 +19,7 @@ from common.config import Config
 from common.constraints import FovGeometry, input_violation, state_violation
 from common.model import constants_from_config
 from seaservo.sim import MissionResult
+from services.planner.feasibility import station_keeping
 
 __all__ = ["build_summary", "print_table", "write_comparison", "write_run"]
 
@@ -109,6 +110,7 @@ def build_summary(result: MissionResult) -> dict[str, Any]:
         "failed_measurements": len(result.failed_measurements),
         "vision_frames": result.frames,
         "wall_s": result.wall_s,
+        "station_keeping": station_keeping(cfg).as_dict(),
         "params": params_of(cfg),
     }
     if result.measured and result.frames:

@@ -28,6 +28,9 @@ def run(args: argparse.Namespace) -> int:
     result = run_mission(cfg)
     summary = write_run(result, Path(args.out))
     print_table([summary])
+    sk = summary["station_keeping"]
+    if not sk["feasible"]:
+        print(f"warning: x_d cannot be held against the current: {sk['reason']}")
     print(f"wrote {args.out}/summary.json, trajectory.csv, states.png, triggers.png, inputs.png")
     ok = summary["converged"] and summary["max_state_violation"] == 0.0
     return 0 if ok and summary["max_input_violation"] == 0.0 else 1

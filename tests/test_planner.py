@@ -1,0 +1,172 @@
+"""The OCP, the (15) fallback and the three trigger policies."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from common.config import default_config
+from common.constraints import state_constraints
+from common.model import Constants, constants_from_config, rollout
+from services.planner.core import Planner
+from services.planner.ocp import OcpSolution
+from services.planner.trigger import (
+    PaperPolicy,
+    SelfTriggeredPolicy,
+    TriggerContext,
+    make_policy,
+    paper_condition_19,
+    selftriggered_bound,
+)
+from services.simplant.plant import Plant
+
+CFG = default_config()
+
+
+def test_plan_stays_inside_the_tightened_sets_and_the_input_box() -> None:
+    planner = Planner(CFG, policy="periodic")
+    res = planner.plan(np.array(CFG.scenario.x_in), 0)
+    assert res.status == "optimal"
+    rho = planner.ocp.rho
+    for j in range(1, planner.N + 1):
+        g = state_constraints(res.states[j], planner.ocp.geo, rho[j])
+        assert min(g) >= -1e-6, (j, g)
+    assert np.all(np.abs(res.controls) <= planner.ocp.bounds + 1e-12)
+    # the predictions are the nominal rollout of the controls
+    assert np.allclose(
+        res.states, rollout(CFG.scenario.x_in, res.controls, CFG.scenario.dt), atol=1e-6
+    )
+
+
+def _failed(*_: object, **__: object) -> OcpSolution:
+    return OcpSolution(np.zeros((20, 3)), np.zeros((21, 4)), math.inf, False, "forced", 0.1, 0)
+
+
+def test_forced_solver_failure_yields_the_shifted_plan_of_15(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    planner = Planner(CFG, policy="selftriggered")
+    first = planner.plan(np.array(CFG.scenario.x_in), 0)
+    assert first.status == "optimal"
+    monkeypatch.setattr(planner.ocp, "solve", _failed)
+    x3 = rollout(CFG.scenario.x_in, first.controls[:3], CFG.scenario.dt)[-1]
+    res = planner.plan(x3, 3)
+    assert res.status == "fallback"
+    assert res.d == 1  # re-solve at the next step from a fresh measurement
+    assert np.allclose(res.controls[:-3], first.controls[3:])  # V*(k+j | k-m), shifted
+    assert np.allclose(res.controls[-3:], 0.0)  # completed by h(x) = 0
+    assert np.allclose(res.states, rollout(x3, res.controls, CFG.scenario.dt))
+
+
+def test_solver_exception_never_reaches_the_loop(monkeypatch: pytest.MonkeyPatch) -> None:
+    planner = Planner(CFG, policy="periodic")
+
+    def boom(**_: object) -> None:
+        raise RuntimeError("solver crashed")
+
+    monkeypatch.setattr(planner.ocp, "_solver", boom)
+    res = planner.plan(np.array(CFG.scenario.x_in), 0)
+    assert res.status == "hold"  # no previous plan: zero velocity
+    assert np.allclose(res.controls, 0.0)
+    assert "solver crashed" in res.solver_status
+
+
+def test_repeated_failures_raise_an_alarm(monkeypatch: pytest.MonkeyPatch) -> None:
+    planner = Planner(CFG, policy="periodic")
+    planner.plan(np.array(CFG.scenario.x_in), 0)
+    monkeypatch.setattr(planner.ocp, "solve", _failed)
+    results = [planner.plan(np.array(CFG.scenario.x_in), k) for k in range(1, 7)]
+    assert results[3].alarms == ()
+    assert results[4].alarms and "consecutive solver failures" in results[4].alarms[0]
+
+
+def _ctx(
+    errors: np.ndarray,
+    controls: np.ndarray,
+    consts: Constants,
+    cost: float = 1.0,
+    d_max: int = 4,
+    level: float = 0.0,
+) -> TriggerContext:
+    return TriggerContext(
+        errors=errors,
+        controls=controls,
+        cost=cost,
+        Q=np.array(CFG.cost.Q),
+        R=np.array(CFG.cost.R),
+        P=np.array(CFG.cost.P),
+        consts=consts,
+        sigma=0.5,
+        d_max=d_max,
+        ultimate_level=level,
+    )
+
+
+def test_condition_19_at_hand_computed_values() -> None:
+    consts = Constants(
+        "paper", L_f=2.0, L_F=3.0, L_E=5.0, L_f_tight=1.0, w_bar_total=0.01, q_min=0.1
+    )
+    N = 5
+    errors = np.zeros((N + 1, 4))
+    errors[:, 0] = [1.0, 0.8, 0.6, 0.4, 0.2, 0.0]  # ||e_i|| = these
+    ctx = _ctx(errors, np.zeros((N, 3)), consts)
+    # d = 2: left = (5 * 2^3 + 3 * (1 + 2 + 4)) * 0.01 = 0.61; right = 0.5*0.1*(0.8+0.6)
+    left, right = paper_condition_19(ctx, 2)
+    assert math.isclose(left, 0.61)
+    assert math.isclose(right, 0.07)
+    # d = 4: left = (5 * 2 + 3 * 1) * 0.01 = 0.13; right = 0.05 * (0.8+0.6+0.4+0.2) = 0.1
+    left, right = paper_condition_19(ctx, 4)
+    assert math.isclose(left, 0.13)
+    assert math.isclose(right, 0.1)
+
+
+def test_paper_policy_triggers_at_the_first_violation_of_19() -> None:
+    big = Constants("paper", 1.0, 0.0, 0.0, 1.0, 0.0, 0.1)  # left = 0: (19) always holds
+    N = 6
+    errors = np.ones((N + 1, 4))
+    assert PaperPolicy().decide(_ctx(errors, np.zeros((N, 3)), big, d_max=5)).d == 5
+    tiny = Constants("paper", 3.0, 30.0, 1.0, 1.0, 0.009, 0.1)  # the paper's: huge left side
+    dec = PaperPolicy().decide(_ctx(errors * 0.01, np.zeros((N, 3)), tiny, d_max=5))
+    assert dec.d == 1 and "violated at d=1" in dec.reason
+
+
+def test_selftriggered_bound_really_bounds_the_next_optimal_cost() -> None:
+    """J*(k_i + d) <= J*(k_i) - L_Q(d) + increase(d) for the d the policy picks, on the
+    perturbed plant (the derivation of docs/math.md section 5)."""
+    cfg = default_config(trigger__ultimate_level=0.0)
+    planner = Planner(cfg, policy="selftriggered")
+    checker = Planner(cfg, policy="periodic")
+    plant = Plant(cfg, seed=5)
+    consts = constants_from_config(cfg)
+    xd = np.array(cfg.scenario.x_d)
+    k, checked = 0, 0
+    while k < 120:
+        res = planner.plan(plant.state, k)
+        assert res.status == "optimal"
+        ctx = _ctx(res.states - xd, res.controls, consts, cost=res.cost, d_max=planner.d_max)
+        increase, decrease = selftriggered_bound(ctx, res.d)
+        for V in res.open_loop_controls:
+            plant.step(V)
+        k += res.d
+        checker.last = res  # warm start from the same plan, as the planner would
+        nxt = checker.plan(plant.state, k)
+        assert nxt.cost <= res.cost - decrease + increase + 1e-6
+        if res.decision.reason == "decrease certified":
+            assert nxt.cost <= res.cost - (1 - 0.5) * decrease + 1e-6  # the form of (20)
+            checked += 1
+    assert checked >= 2
+
+
+def test_selftriggered_is_periodic_when_nothing_can_be_certified() -> None:
+    consts = constants_from_config(CFG, "paper")  # L_f = 3: hopeless bounds
+    N = CFG.mpc.N
+    errors = np.full((N + 1, 4), 0.05)
+    dec = SelfTriggeredPolicy().decide(_ctx(errors, np.zeros((N, 3)), consts, d_max=19))
+    assert dec.d == 1
+
+
+def test_unknown_policy_is_refused() -> None:
+    with pytest.raises(ValueError, match="unknown trigger policy"):
+        make_policy("sometimes")
