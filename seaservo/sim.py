@@ -107,7 +107,8 @@ def run_mission(
     controls = np.zeros((steps, 3))
     triggered = np.zeros(steps, dtype=int)
     states[0] = plant.state
-    result = MissionResult(cfg, policy, np.arange(steps + 1) * dt, states, controls, triggered)
+    t = np.arange(steps + 1, dtype=np.float64) * dt
+    result = MissionResult(cfg, policy, t, states, controls, triggered)
     plan: PlanResult | None = None
     next_trigger = 0
     t0 = time.perf_counter()
