@@ -30,10 +30,12 @@ __all__ = [
     "Cost",
     "Disturbance",
     "Limits",
+    "Mavlink",
     "Mpc",
     "Scenario",
     "Target",
     "Trigger",
+    "Vehicle",
     "default_config",
     "load_config",
 ]
@@ -164,6 +166,85 @@ class Bus(_Section):
     router: BusRouter
 
 
+class Mavlink(_Section):
+    """The companion / GCS end of the MAVLink link (services/actuator/mavlink_link.py).
+
+    ``url``: ``udpin:HOST:PORT`` (listen, the usual topside 14550), ``udpout:HOST:PORT`` or
+    ``tcp:HOST:PORT``. ``command_mode``: ``guided_velocity`` (GUIDED + body-frame velocity
+    set-points; needs a position estimate on the vehicle) or ``manual_control`` (MANUAL +
+    MANUAL_CONTROL sticks). Times in s, rates in Hz; gains in MANUAL_CONTROL units per m/s
+    (``manual_gain_u``, ``manual_gain_w``) and per rad/s (``manual_gain_r``). An empty
+    ``signing_key_file`` sends unsigned. docs/vehicle.md explains every key.
+    """
+
+    url: str
+    command_mode: Literal["guided_velocity", "manual_control"]
+    sysid: int
+    compid: int
+    heartbeat_type: Literal["gcs", "onboard_controller"]
+    vehicle_sysid: int
+    heartbeat_hz: float
+    setpoint_refresh_s: float
+    command_timeout_s: float
+    pilot_keepalive_hz: float
+    vehicle_timeout_s: float
+    heartbeat_wait_s: float
+    ack_timeout_s: float
+    command_retries: int
+    arm_wait_s: float
+    attitude_hz: float
+    depth_hz: float
+    sys_status_hz: float
+    fluid_density: float
+    surface_pressure_pa: float
+    manual_gain_u: float
+    manual_gain_w: float
+    manual_gain_r: float
+    signing_key_file: str
+    signing_link_id: int
+    disarm_on_close: bool
+
+
+class Vehicle(_Section):
+    """simplant's ArduSub-like vehicle (services/simplant/vehicle.py): its MAVLink identity,
+    the ArduSub parameters it models (SYSID_MYGCS, SYSID_ENFORCE, FS_GCS_ENABLE,
+    FS_GCS_TIMEOUT, FS_PILOT_INPUT, FS_PILOT_TIMEOUT), the guided set-point timeout, and
+    its thrust response: a first-order lag ``thrust_tau_s`` (s) towards the command
+    saturated at ``max_u`` / ``max_w`` (m/s) and ``max_r`` (rad/s). MANUAL_CONTROL at full
+    stick asks for ``manual_full_u`` / ``manual_full_w`` (m/s) / ``manual_full_r`` (rad/s).
+    ``heading_of_chi_deg`` is the NED yaw of G's chi axis, ``target_depth_m`` the depth of
+    the target centre (z = 0 of G).
+    """
+
+    url: str
+    sysid: int
+    compid: int
+    sysid_my_gcs: int
+    sysid_enforce: bool
+    fs_gcs_enable: int
+    fs_gcs_timeout_s: float
+    fs_pilot_input: int
+    fs_pilot_timeout_s: float
+    guided_timeout_s: float
+    has_position_estimate: bool
+    prearm_ok: bool
+    thrust_tau_s: float
+    max_u: float
+    max_w: float
+    max_r: float
+    manual_full_u: float
+    manual_full_w: float
+    manual_full_r: float
+    surface_speed: float
+    heading_of_chi_deg: float
+    target_depth_m: float
+    fluid_density: float
+    surface_pressure_pa: float
+    water_temperature_c: float
+    battery_v: float
+    signing_key_file: str
+
+
 class Config(_Section):
     """The whole configuration, one Struct per TOML section."""
 
@@ -175,6 +256,8 @@ class Config(_Section):
     disturbance: Disturbance
     mpc: Mpc
     trigger: Trigger
+    mavlink: Mavlink
+    vehicle: Vehicle
     bus: Bus
 
     @property
@@ -270,6 +353,89 @@ def _require(cond: bool, message: str) -> None:
         raise ConfigError(message)
 
 
+def _validate_mavlink(cfg: Config) -> None:
+    """Check the [mavlink] and [vehicle] sections; raise ConfigError naming the key."""
+    mv, vh = cfg.mavlink, cfg.vehicle
+    for key, value in (
+        ("mavlink.heartbeat_hz", mv.heartbeat_hz),
+        ("mavlink.setpoint_refresh_s", mv.setpoint_refresh_s),
+        ("mavlink.command_timeout_s", mv.command_timeout_s),
+        ("mavlink.vehicle_timeout_s", mv.vehicle_timeout_s),
+        ("mavlink.heartbeat_wait_s", mv.heartbeat_wait_s),
+        ("mavlink.ack_timeout_s", mv.ack_timeout_s),
+        ("mavlink.arm_wait_s", mv.arm_wait_s),
+        ("mavlink.fluid_density", mv.fluid_density),
+        ("mavlink.surface_pressure_pa", mv.surface_pressure_pa),
+        ("mavlink.manual_gain_u", mv.manual_gain_u),
+        ("mavlink.manual_gain_w", mv.manual_gain_w),
+        ("mavlink.manual_gain_r", mv.manual_gain_r),
+        ("vehicle.fs_gcs_timeout_s", vh.fs_gcs_timeout_s),
+        ("vehicle.fs_pilot_timeout_s", vh.fs_pilot_timeout_s),
+        ("vehicle.guided_timeout_s", vh.guided_timeout_s),
+        ("vehicle.max_u", vh.max_u),
+        ("vehicle.max_w", vh.max_w),
+        ("vehicle.max_r", vh.max_r),
+        ("vehicle.manual_full_u", vh.manual_full_u),
+        ("vehicle.manual_full_w", vh.manual_full_w),
+        ("vehicle.manual_full_r", vh.manual_full_r),
+        ("vehicle.surface_speed", vh.surface_speed),
+        ("vehicle.fluid_density", vh.fluid_density),
+        ("vehicle.surface_pressure_pa", vh.surface_pressure_pa),
+    ):
+        _require(math.isfinite(value) and value > 0, f"'{key}' must be > 0, got {value}")
+    for key, value in (
+        ("mavlink.pilot_keepalive_hz", mv.pilot_keepalive_hz),
+        ("mavlink.attitude_hz", mv.attitude_hz),
+        ("mavlink.depth_hz", mv.depth_hz),
+        ("mavlink.sys_status_hz", mv.sys_status_hz),
+        ("vehicle.thrust_tau_s", vh.thrust_tau_s),
+        ("vehicle.target_depth_m", vh.target_depth_m),
+        ("vehicle.battery_v", vh.battery_v),
+    ):
+        _require(math.isfinite(value) and value >= 0, f"'{key}' must be >= 0, got {value}")
+    for key, ident in (
+        ("mavlink.sysid", mv.sysid),
+        ("vehicle.sysid", vh.sysid),
+        ("vehicle.sysid_my_gcs", vh.sysid_my_gcs),
+    ):
+        _require(1 <= ident <= 255, f"'{key}' must be a system id in [1, 255], got {ident}")
+    _require(0 <= mv.vehicle_sysid <= 255, "'mavlink.vehicle_sysid' must be in [0, 255]")
+    _require(1 <= mv.compid <= 255, "'mavlink.compid' must be in [1, 255]")
+    _require(1 <= vh.compid <= 255, "'vehicle.compid' must be in [1, 255]")
+    _require(mv.command_retries >= 0, "'mavlink.command_retries' must be >= 0")
+    _require(0 <= mv.signing_link_id <= 255, "'mavlink.signing_link_id' must be in [0, 255]")
+    _require(0 <= vh.fs_gcs_enable <= 4, "'vehicle.fs_gcs_enable' must be in 0..4 (FS_GCS_ENABLE)")
+    _require(
+        0 <= vh.fs_pilot_input <= 2, "'vehicle.fs_pilot_input' must be in 0..2 (FS_PILOT_INPUT)"
+    )
+    _require(
+        mv.setpoint_refresh_s < vh.guided_timeout_s,
+        "'mavlink.setpoint_refresh_s' must be below 'vehicle.guided_timeout_s' (3 s on ArduSub)",
+    )
+    _require(
+        mv.setpoint_refresh_s <= mv.command_timeout_s,
+        "'mavlink.setpoint_refresh_s' must not exceed 'mavlink.command_timeout_s'",
+    )
+    _require(mv.heartbeat_hz >= 1.0, f"'mavlink.heartbeat_hz' must be >= 1 (got {mv.heartbeat_hz})")
+    lim = cfg.limits
+    for key, gain, bar, span in (
+        ("mavlink.manual_gain_u", mv.manual_gain_u, lim.u_bar, 1000),
+        ("mavlink.manual_gain_w", mv.manual_gain_w, lim.w_bar, 500),
+        ("mavlink.manual_gain_r", mv.manual_gain_r, lim.r_bar, 1000),
+    ):
+        _require(
+            gain * bar <= span,
+            f"'{key}' = {gain} saturates MANUAL_CONTROL within the input box: "
+            f"gain * bound = {gain * bar:g} > {span}",
+        )
+    for key, mx, bar in (
+        ("vehicle.max_u", vh.max_u, lim.u_bar),
+        ("vehicle.max_w", vh.max_w, lim.w_bar),
+        ("vehicle.max_r", vh.max_r, lim.r_bar),
+    ):
+        _require(mx >= bar, f"'{key}' = {mx} is below the input bound {bar} of 'limits'")
+
+
 def validate(cfg: Config) -> None:
     """Check ranges, shapes and the feasibility of the initial and desired states.
 
@@ -278,6 +444,7 @@ def validate(cfg: Config) -> None:
     from common.constraints import state_constraint_values  # local: avoid an import cycle
 
     sc, lim, cost = cfg.scenario, cfg.limits, cfg.cost
+    _validate_mavlink(cfg)
     for key, vec, n in (("scenario.x_in", sc.x_in, 4), ("scenario.x_d", sc.x_d, 4)):
         _require(len(vec) == n, f"'{key}' must have {n} entries [chi, y, z, psi], got {len(vec)}")
         _require(all(math.isfinite(v) for v in vec), f"'{key}' must be finite")
