@@ -1,0 +1,234 @@
+"""Zenoh sessions from the config: loopback exchange, bad payloads dropped and counted,
+callbacks that raise, liveliness of a killed process, client mode through a router."""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from common import keys
+from common.bus import Bus, BusError, Inbox, PeerChange, open_router, open_session, zenoh_config
+from common.config import Config, build_config
+from common.messages import Plan, Truth
+from common.procs import ProcessGroup, ServiceSpec, free_tcp_ports, nested, write_toml
+
+PEER = Path(__file__).with_name("bus_peer.py")
+
+
+def plan(k: int) -> Plan:
+    return Plan(
+        stamp=time.monotonic(), k=k, plan_id=k, k_start=k + 1, dt=0.15,
+        controls=[[0.1, 0.0, 0.0]], d_i=1, solve_ms=1.0, status="optimal", J=0.5,
+    )  # fmt: skip
+
+
+def wait_for(predicate: Callable[[], bool], timeout: float) -> bool:
+    """Poll ``predicate`` every 10 ms until it holds or ``timeout`` s pass; return it."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def pair_configs() -> tuple[Config, Config]:
+    """Two configs with explicit endpoints: the first listens, the second connects."""
+    (port,) = free_tcp_ports(1)
+    endpoint = [f"tcp/127.0.0.1:{port}"]
+    listener = build_config(None, {"bus.listen": endpoint, "bus.connect": []})
+    dialer = build_config(None, {"bus.listen": [], "bus.connect": endpoint})
+    return listener, dialer
+
+
+@pytest.fixture
+def pair() -> Iterator[tuple[Bus, Bus]]:
+    listener, dialer = pair_configs()
+    a = open_session(listener, "actuator")
+    try:
+        b = open_session(dialer, "planner")
+    except BaseException:
+        a.close()
+        raise
+    try:
+        assert a.wait_alive(["planner"], 5.0) and b.wait_alive(["actuator"], 5.0)
+        yield a, b
+    finally:
+        b.close()
+        a.close()
+
+
+def test_session_config_is_loopback_peer_without_multicast_or_shm() -> None:
+    cfg = build_config(None, {"bus.ports.vision": 17452})
+    zc = zenoh_config(cfg, "vision")
+    assert json.loads(zc.get_json("mode")) == "peer"
+    assert json.loads(zc.get_json("listen/endpoints")) == ["tcp/127.0.0.1:17452"]
+    connect = json.loads(zc.get_json("connect/endpoints"))
+    assert sorted(connect) == sorted(
+        f"tcp/127.0.0.1:{p}" for p in (cfg.bus.ports.simplant, cfg.bus.ports.planner, 7454)
+    )
+    assert json.loads(zc.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(zc.get_json("transport/shared_memory/enabled")) is False
+    assert json.loads(zc.get_json("transport/link/tx/lease")) == cfg.bus.lease_ms
+    # A process that is not one of the four services listens nowhere.
+    assert json.loads(zenoh_config(cfg, "launcher").get_json("listen/endpoints")) == []
+
+
+def test_zenoh_json5_file_is_merged_under_the_bus_keys(tmp_path: Path) -> None:
+    f = tmp_path / "z.json5"
+    f.write_text('{ mode: "client", transport: { unicast: { max_links: 3 } } } // json5\n')
+    cfg = build_config(None, {"bus.zenoh_config": str(f)})
+    zc = zenoh_config(cfg, "planner")
+    assert json.loads(zc.get_json("transport/unicast/max_links")) == 3
+    assert json.loads(zc.get_json("mode")) == "peer"  # [bus] wins
+
+
+def test_two_sessions_on_loopback_exchange_messages(pair: tuple[Bus, Bus]) -> None:
+    actuator, planner = pair
+    inbox: Inbox[Plan] = Inbox()
+    actuator.subscribe(keys.plan_key("rov1"), Plan, inbox.put)
+    assert wait_for(lambda: planner.has_subscribers(keys.plan_key("rov1"), Plan), 2.0)
+    for k in range(5):
+        planner.publish(keys.plan_key("rov1"), plan(k))
+    got = [inbox.get(timeout=2.0) for _ in range(5)]
+    assert [p.k for p in got if p is not None] == [0, 1, 2, 3, 4]
+    assert actuator.counters()["rx"] == 5 and planner.counters()["tx"] == 5
+
+
+def test_bad_payloads_are_dropped_counted_per_kind_and_logged_once(
+    pair: tuple[Bus, Bus], caplog: pytest.LogCaptureFixture
+) -> None:
+    actuator, planner = pair
+    key = keys.plan_key("rov1")
+    inbox: Inbox[Plan] = Inbox()
+    actuator.subscribe(key, Plan, inbox.put)
+    assert wait_for(lambda: planner.has_subscribers(key, Plan), 2.0)
+    good = planner
+    caplog.set_level(logging.WARNING, logger="seaservo.bus")
+    raw = planner.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+    from common.messages import encode
+
+    data = encode(plan(1))
+    for _ in range(3):
+        raw.put(data[:10])  # truncated
+    raw.put(b"\x00" * (70 * 1024))  # size
+    raw.put(encode(Truth(stamp=0.0, k=0, state=[0, 0, 0, 0])))  # message of another type
+    good.publish(key, plan(2))
+    assert (msg := inbox.get(timeout=2.0)) is not None and msg.k == 2
+    # The raw puts travel at another priority than plans: they may arrive after plan 2.
+    assert wait_for(lambda: actuator.counters()["rejected"] >= 5, 2.0)
+    raw.undeclare()
+    assert actuator.rejected_on(key) == {"truncated": 3, "size": 1, "message": 1}
+    assert actuator.counters()["rejected"] == 5
+    logged = [r.getMessage() for r in caplog.records if "dropped payload" in r.getMessage()]
+    assert len(logged) == 3 and all(key in line for line in logged)
+
+
+def test_a_raising_callback_does_not_stop_later_deliveries(pair: tuple[Bus, Bus]) -> None:
+    actuator, planner = pair
+    seen: list[int] = []
+    done = threading.Event()
+
+    def fragile(p: Plan) -> None:
+        seen.append(p.k)
+        if len(seen) == 5:
+            done.set()
+        if p.k % 2 == 0:
+            raise RuntimeError("consumer bug")
+
+    actuator.subscribe(keys.plan_key("rov1"), Plan, fragile)
+    assert wait_for(lambda: planner.has_subscribers(keys.plan_key("rov1"), Plan), 2.0)
+    for k in range(5):
+        planner.publish(keys.plan_key("rov1"), plan(k))
+    assert done.wait(2.0)
+    assert seen == [0, 1, 2, 3, 4]
+    assert actuator.counters()["callback_errors"] == 3
+
+
+def test_closing_a_peer_is_seen_by_watch_liveliness(pair: tuple[Bus, Bus]) -> None:
+    actuator, planner = pair
+    changes: Inbox[PeerChange] = Inbox()
+    actuator.watch_liveliness("planner", changes.put)
+    first = changes.get(timeout=2.0)
+    assert first is not None and (first.service, first.alive) == ("planner", True)
+    planner.close()
+    gone = changes.get(timeout=2.0)
+    assert gone is not None and (gone.service, gone.alive) == ("planner", False)
+    assert actuator.wait_gone("planner", 1.0)
+
+
+def test_closed_bus_refuses_to_publish_and_close_is_idempotent(pair: tuple[Bus, Bus]) -> None:
+    _, planner = pair
+    planner.subscribe(keys.estimate_key("rov1"), Plan, lambda _: None)
+    planner.close()
+    planner.close()
+    with pytest.raises(BusError):
+        planner.publish(keys.plan_key("rov1"), plan(0))
+
+
+def test_killed_process_liveliness_loss_is_seen_within_100_ms(tmp_path: Path) -> None:
+    (port,) = free_tcp_ports(1)
+    endpoint = [f"tcp/127.0.0.1:{port}"]
+    cfg_file = write_toml(
+        tmp_path / "peer.toml", nested({"bus.listen": [], "bus.connect": endpoint})
+    )
+    watcher = open_session(build_config(None, {"bus.listen": endpoint}), "launcher")
+    try:
+        lost: list[float] = []
+        got_lost = threading.Event()
+
+        def on_change(change: PeerChange) -> None:
+            if not change.alive:
+                lost.append(time.monotonic())
+                got_lost.set()
+
+        watcher.watch_liveliness("vision", on_change)
+        argv = [sys.executable, str(PEER), "--config", str(cfg_file), "--service", "vision"]
+        with ProcessGroup([ServiceSpec("vision", argv)], log_dir=tmp_path) as group:
+            group.wait_alive(watcher, timeout=10.0)
+            t_kill = time.monotonic()
+            group.send("vision", signal.SIGKILL)
+            assert got_lost.wait(2.0), "liveliness loss not seen"
+            results = group.stop()
+        assert lost[0] - t_kill < 0.100
+        assert results["vision"].returncode == -signal.SIGKILL
+    finally:
+        watcher.close()
+
+
+def test_clients_exchange_through_a_router_opened_from_python() -> None:
+    (port,) = free_tcp_ports(1)
+    overrides: dict[str, Any] = {
+        "bus.mode": "client",
+        "bus.router.listen": [f"tcp/127.0.0.1:{port}"],
+    }
+    cfg = build_config(None, overrides)
+    with (
+        open_router(cfg),
+        open_session(cfg, "vision") as vision,
+        open_session(cfg, "planner") as planner,
+    ):
+        assert planner.wait_alive(["vision"], 5.0)
+        inbox: Inbox[Truth] = Inbox()
+        planner.subscribe(keys.truth_key("rov1"), Truth, inbox.put)
+        assert wait_for(lambda: vision.has_subscribers(keys.truth_key("rov1"), Truth), 2.0)
+        vision.publish(keys.truth_key("rov1"), Truth(stamp=0.0, k=7, state=[-1, 0, 0, 0]))
+        got = inbox.get(timeout=2.0)
+        assert got is not None and got.k == 7
+
+
+def test_client_without_a_router_fails_with_bus_error() -> None:
+    (port,) = free_tcp_ports(1)
+    cfg = build_config(None, {"bus.mode": "client", "bus.connect": [f"tcp/127.0.0.1:{port}"]})
+    with pytest.raises(BusError, match="planner"):
+        open_session(cfg, "planner")
