@@ -115,7 +115,8 @@ class Mpc(_Section):
     constants: Literal["tight", "paper"]
     eps_0: float
     terminal_radius_m: float
-    solver: Literal["ipopt", "fatrop"]
+    solver: Literal["ipopt", "fatrop", "sqp"]
+    jit: bool
     max_iter: int
     time_budget_ms: float
 

@@ -1,0 +1,105 @@
+"""Run every ``bench/bench_*.py`` module and merge their results into bench/results.json.
+
+Usage: ``python -m bench [NAME ...] [--out FILE]`` where NAME is a module name with or
+without its ``bench_`` prefix (default: all modules). Exit status 1 if a module failed;
+its error is recorded under its name and the other modules still run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import fcntl
+import importlib
+import json
+import os
+import pkgutil
+import sys
+import time
+import traceback
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+BENCH_DIR = Path(__file__).resolve().parent
+RESULTS = BENCH_DIR / "results.json"
+
+
+def discover() -> list[str]:
+    """Return the names of the ``bench_*`` modules of this package, sorted."""
+    return sorted(
+        m.name for m in pkgutil.iter_modules([str(BENCH_DIR)]) if m.name.startswith("bench_")
+    )
+
+
+@contextlib.contextmanager
+def _locked(path: Path) -> Iterator[None]:
+    """Hold an exclusive lock on ``path`` + ".lock" (other bench runs wait for it)."""
+    lock = path.with_suffix(path.suffix + ".lock")
+    with open(lock, "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def merge_results(path: Path, new: dict[str, Any]) -> dict[str, Any]:
+    """Merge ``new`` (module name -> result) into the JSON file ``path`` and return all.
+
+    The file is rewritten atomically under a lock, so concurrent runs of different
+    modules keep each other's entries.
+    """
+    with _locked(path):
+        merged: dict[str, Any] = {}
+        if path.exists():
+            try:
+                merged = json.loads(path.read_text())
+            except (OSError, ValueError):
+                merged = {}
+        merged.update(new)
+        tmp = path.with_suffix(path.suffix + f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(merged, indent=1, sort_keys=True) + "\n")
+        tmp.replace(path)
+    return merged
+
+
+def run_module(name: str) -> tuple[dict[str, Any], str]:
+    """Import ``bench.<name>``, call its ``run()`` and return (result, report text)."""
+    mod = importlib.import_module(f"bench.{name}")
+    t0 = time.perf_counter()
+    result = dict(mod.run())
+    result.setdefault("bench_wall_s", round(time.perf_counter() - t0, 2))
+    report = getattr(mod, "report", None)
+    text = report(result) if callable(report) else json.dumps(result, indent=1)[:4000]
+    return result, text
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the selected benchmark modules; return the exit status (1 if any failed)."""
+    ap = argparse.ArgumentParser(prog="python -m bench", description=__doc__)
+    ap.add_argument("names", nargs="*", help="modules to run (default: all bench_* modules)")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="results file to merge into")
+    args = ap.parse_args(argv)
+    available = discover()
+    wanted = [n if n.startswith("bench_") else f"bench_{n}" for n in args.names] or available
+    unknown = [n for n in wanted if n not in available]
+    if unknown:
+        print(f"unknown benchmark(s): {', '.join(unknown)}; have: {', '.join(available)}")
+        return 2
+    failed = False
+    for name in wanted:
+        print(f"== {name}", flush=True)
+        try:
+            result, text = run_module(name)
+        except Exception as exc:  # one broken module must not hide the others' figures
+            failed = True
+            result, text = {"error": f"{type(exc).__name__}: {exc}"}, traceback.format_exc()
+        print(text, flush=True)
+        merge_results(args.out, {name: result})
+    print(f"wrote {args.out}")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,261 @@
+"""OCP solve time along the closed loop of the reference scenario (issues 2 and 9).
+
+For every solver variant (IPOPT, FATROP, SQP with qrqp; each with and without the gcc JIT
+build of the NLP functions) and N = 10, 20, 30:
+
+- warm: the reference mission run with the ``periodic`` policy (every step solves), the
+  Planner warm starting each solve at the shifted previous plan, as in operation;
+- cold: the same measured states and terminal levels re-solved from the zero-input guess
+  (states held at x0), as the Planner does when it has no previous plan.
+
+Per case: median / p95 / max of the solver call (ms), of the whole ``Planner.plan`` call
+(warm only), iteration counts, how many solves converged and how many were replaced by the
+(15) fallback, and the final error of the warm mission (to see that quality held).
+
+``python -m bench.bench_nmpc [--solvers ipopt,fatrop-jit] [--N 20] [--repeats R]``;
+``run()`` is what ``python -m bench`` calls.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import msgspec
+import numpy as np
+
+from common.config import Config, default_config
+from common.model import rollout
+from services.planner.core import Planner
+from services.simplant.plant import Plant
+
+#: variant name -> (mpc.solver, mpc.jit)
+VARIANTS: dict[str, tuple[str, bool]] = {
+    "ipopt": ("ipopt", False),
+    "ipopt-jit": ("ipopt", True),
+    "fatrop": ("fatrop", False),
+    "fatrop-jit": ("fatrop", True),
+    "sqp": ("sqp", False),
+    "sqp-jit": ("sqp", True),
+}
+HORIZONS = (10, 20, 30)
+
+
+def machine_info() -> dict[str, Any]:
+    """Return the machine and software the figures come from (CPU, cores, load, versions)."""
+    model = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": model,
+        "nproc": os.cpu_count(),
+        "loadavg": [round(v, 2) for v in os.getloadavg()],
+        "python": platform.python_version(),
+        "casadi": ca.CasadiMeta.version(),
+        "numpy": np.__version__,
+        "platform": platform.platform(),
+        "date": datetime.now(UTC).isoformat(timespec="seconds"),
+    }
+
+
+def stats_ms(values: list[float]) -> dict[str, float]:
+    """Return median / p95 / max / mean (ms, 3 decimals) of ``values``; NaN when empty."""
+    if not values:
+        return {"median": float("nan"), "p95": float("nan"), "max": float("nan"), "n": 0}
+    a = np.asarray(values, dtype=float)
+    return {
+        "median": round(float(np.median(a)), 3),
+        "p95": round(float(np.percentile(a, 95)), 3),
+        "max": round(float(np.max(a)), 3),
+        "mean": round(float(np.mean(a)), 3),
+        "n": len(values),
+    }
+
+
+def variant_config(cfg: Config, solver: str, jit: bool, N: int) -> Config:
+    """Return ``cfg`` with ``mpc.solver``, ``mpc.jit`` and ``mpc.N`` replaced."""
+    mpc = msgspec.structs.replace(cfg.mpc, solver=solver, jit=jit, N=N)
+    return msgspec.structs.replace(cfg, mpc=mpc)
+
+
+def bench_case(cfg: Config, solver: str, jit: bool, N: int, repeats: int = 1) -> dict[str, Any]:
+    """Return the figures of one (solver, jit, N) case over ``repeats`` closed loops.
+
+    Times in ms; ``build_s``: solver construction including any compilation (s).
+    """
+    vcfg = variant_config(cfg, solver, jit, N)
+    t0 = time.perf_counter()
+    planner = Planner(vcfg, policy="periodic")
+    build_s = time.perf_counter() - t0
+    ocp = planner.ocp
+    dt = vcfg.scenario.dt
+    steps = round(vcfg.scenario.duration_s / dt)
+    warm_ms: list[float] = []
+    plan_ms: list[float] = []
+    warm_iter: list[int] = []
+    cold_ms: list[float] = []
+    cold_iter: list[int] = []
+    counts = {"optimal": 0, "fallback": 0, "hold": 0}
+    cold_ok = 0
+    bad_status: dict[str, int] = {}
+    final_errors: list[float] = []
+    x_d = np.asarray(vcfg.scenario.x_d, dtype=float)
+    for _rep in range(repeats):
+        planner.reset()
+        plant = Plant(vcfg)
+        points: list[tuple[np.ndarray, float]] = []
+        for k in range(steps):
+            x = plant.state
+            tp = time.perf_counter()
+            plan = planner.plan(x, k)
+            plan_ms.append((time.perf_counter() - tp) * 1000.0)
+            if ocp.last is not None:
+                warm_iter.append(ocp.last.iterations)
+            warm_ms.append(plan.solve_ms)
+            counts[plan.status] = counts.get(plan.status, 0) + 1
+            if plan.status != "optimal":
+                bad_status[plan.solver_status] = bad_status.get(plan.solver_status, 0) + 1
+            points.append((x, plan.alpha_f))
+            plant.step(plan.controls[0])
+        final_errors.append(float(np.linalg.norm(plant.state - x_d)))
+        zeros = np.zeros((N, 3))
+        for x, alpha_f in points:
+            sol = ocp.solve(x, alpha_f, rollout(x, zeros, dt), zeros)
+            cold_ms.append(sol.solve_ms)
+            cold_iter.append(sol.iterations)
+            cold_ok += int(sol.ok)
+    return {
+        "solver": solver,
+        "jit": bool(ocp.jit),
+        "jit_requested": jit,
+        "N": N,
+        "build_s": round(build_s, 3),
+        "solves": len(warm_ms),
+        "warm": {
+            "solve_ms": stats_ms(warm_ms),
+            "plan_ms": stats_ms(plan_ms),
+            "optimal": counts["optimal"],
+            "fallback": counts["fallback"],
+            "hold": counts["hold"],
+            "failed_status": bad_status,
+            "final_error_m": round(float(np.mean(final_errors)), 4),
+            "iterations_median": float(np.median(warm_iter)) if warm_iter else float("nan"),
+        },
+        "cold": {
+            "solve_ms": stats_ms(cold_ms),
+            "converged": cold_ok,
+            "failed": len(cold_ms) - cold_ok,
+            "iterations_median": float(np.median(cold_iter)) if cold_iter else float("nan"),
+        },
+    }
+
+
+def run(
+    variants: list[str] | None = None,
+    horizons: tuple[int, ...] = HORIZONS,
+    repeats: int = 1,
+) -> dict[str, Any]:
+    """Return the NMPC solve-time figures of every variant and horizon (see module doc).
+
+    Keys: ``machine`` (CPU, cores, load before and after, versions, date), ``cases``: a
+    list of :func:`bench_case` results, ``command``.
+    """
+    cfg = default_config()
+    names = variants or list(VARIANTS)
+    info = machine_info()
+    cases = []
+    for name in names:
+        solver, jit = VARIANTS[name]
+        for N in horizons:
+            case = bench_case(cfg, solver, jit, N, repeats)
+            case["variant"] = name
+            cases.append(case)
+            print(_row(case), file=sys.stderr, flush=True)
+    info["loadavg_after"] = [round(v, 2) for v in os.getloadavg()]
+    return {
+        "machine": info,
+        "scenario": {
+            "steps": round(cfg.scenario.duration_s / cfg.scenario.dt),
+            "policy": "periodic",
+            "repeats": repeats,
+            "default_solver": cfg.mpc.solver,
+            "default_jit": cfg.mpc.jit,
+        },
+        "cases": cases,
+    }
+
+
+_HEADER = (
+    f"{'variant':11s} {'N':>3s} {'build s':>7s} | {'warm med':>8s} {'p95':>6s} {'max':>6s} "
+    f"{'opt':>4s} {'fb':>3s} | {'cold med':>8s} {'p95':>6s} {'max':>6s} {'fail':>4s} | "
+    f"{'final m':>7s}"
+)
+
+
+def _row(c: dict[str, Any]) -> str:
+    w, co = c["warm"], c["cold"]
+    ws, cs = w["solve_ms"], co["solve_ms"]
+    name = c.get("variant", c["solver"]) + ("" if c["jit"] == c["jit_requested"] else "(!)")
+    return (
+        f"{name:11s} {c['N']:3d} {c['build_s']:7.2f} | {ws['median']:8.2f} {ws['p95']:6.2f} "
+        f"{ws['max']:6.2f} {w['optimal']:4d} {w['fallback']:3d} | {cs['median']:8.2f} "
+        f"{cs['p95']:6.2f} {cs['max']:6.2f} {co['failed']:4d} | {w['final_error_m']:7.4f}"
+    )
+
+
+def report(result: dict[str, Any]) -> str:
+    """Return the figures of :func:`run` as a plain-text table (ms)."""
+    m = result["machine"]
+    lines = [
+        f"machine: {m['cpu']}, {m['nproc']} cores, load {m['loadavg']} -> "
+        f"{m.get('loadavg_after')}, casadi {m['casadi']}, python {m['python']}, {m['date']}",
+        "solve ms along the periodic mission; opt/fb = optimal / (15) fallback plans;"
+        " cold fail = cold solves not converged",
+        _HEADER,
+    ]
+    lines += [_row(c) for c in result["cases"]]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the NMPC benchmark from the command line, print it and merge it into results."""
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_nmpc", description=__doc__)
+    ap.add_argument("--solvers", default=",".join(VARIANTS), help="comma-separated variants")
+    ap.add_argument("--N", default="10,20,30", help="comma-separated horizons")
+    ap.add_argument("--repeats", type=int, default=1, help="closed loops per case")
+    ap.add_argument("--no-save", action="store_true", help="do not write bench/results.json")
+    args = ap.parse_args(argv)
+    variants = [v for v in args.solvers.split(",") if v]
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        print(f"unknown variant(s) {unknown}; have {list(VARIANTS)}")
+        return 2
+    horizons = tuple(int(n) for n in args.N.split(","))
+    result = run(variants, horizons, args.repeats)
+    result["command"] = "python -m bench.bench_nmpc " + " ".join(argv or sys.argv[1:])
+    print(report(result))
+    if not args.no_save:
+        from bench.__main__ import RESULTS, merge_results
+
+        merge_results(RESULTS, {"bench_nmpc": result})
+        print(f"wrote {RESULTS}")
+    else:
+        print(json.dumps(result["machine"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
