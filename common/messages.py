@@ -252,12 +252,25 @@ class Plan(Message, tag="plan", kw_only=True):
             _fail("range", f"dt = {self.dt} outside (0, 10] s")
         if not 1 <= len(self.controls) <= MAX_STEPS:
             _fail("shape", f"{len(self.controls)} controls, expected 1..{MAX_STEPS}")
-        for j, v in enumerate(self.controls):
-            _speeds(f"controls[{j}]", v)
         if self.states and len(self.states) != len(self.controls) + 1:
             _fail("shape", f"{len(self.states)} states for {len(self.controls)} controls")
-        for j, x in enumerate(self.states):
-            _state(f"states[{j}]", x)
+        # Checked as flat lists first (fast path); the per-row checks name the culprit.
+        flat_v = [c for v in self.controls if len(v) == 3 for c in v]
+        flat_x = [c for x in self.states if len(x) == 4 for c in x]
+        fast_ok = (
+            len(flat_v) == 3 * len(self.controls)
+            and len(flat_x) == 4 * len(self.states)
+            and all(map(math.isfinite, flat_v))
+            and all(map(math.isfinite, flat_x))
+            and max(map(abs, flat_v)) <= MAX_ABS_SPEED
+            and (not flat_x or max(map(abs, flat_x[3::4])) <= math.pi)
+            and all(abs(c) <= MAX_ABS_POSITION_M for c in flat_x)
+        )
+        if not fast_ok:
+            for j, v in enumerate(self.controls):
+                _speeds(f"controls[{j}]", v)
+            for j, x in enumerate(self.states):
+                _state(f"states[{j}]", x)
         if not 1 <= self.d_i <= len(self.controls):
             _fail("range", f"d_i = {self.d_i} outside 1..{len(self.controls)}")
         if self.k_start < 0 or self.plan_id < 0:

@@ -19,8 +19,15 @@ import zenoh
 from common import keys
 from common.bus import Bus, BusError, Inbox, PeerChange, open_router, open_session, zenoh_config
 from common.config import Config, build_config
-from common.messages import Plan, Truth
-from common.procs import ProcessGroup, ServiceSpec, free_tcp_ports, nested, write_toml
+from common.messages import Estimate, Plan, Truth
+from common.procs import (
+    ProcessGroup,
+    ServiceSpec,
+    free_tcp_ports,
+    nested,
+    peer_port_overrides,
+    write_toml,
+)
 
 PEER = Path(__file__).with_name("bus_peer.py")
 
@@ -232,3 +239,30 @@ def test_client_without_a_router_fails_with_bus_error() -> None:
     cfg = build_config(None, {"bus.mode": "client", "bus.connect": [f"tcp/127.0.0.1:{port}"]})
     with pytest.raises(BusError, match="planner"):
         open_session(cfg, "planner")
+
+
+def test_embedded_mesh_connects_services_and_survives_a_restart() -> None:
+    cfg = build_config(None, peer_port_overrides())  # the default mesh on free ports
+    launcher = open_session(cfg, "launcher", alive=False)
+    vision = open_session(cfg, "vision")
+    try:
+        planner = open_session(cfg, "planner")
+        assert launcher.wait_alive(["vision", "planner"], 5.0)
+        key = keys.estimate_key("rov1")
+        for _round in range(2):  # the second round after the planner restarted
+            inbox: Inbox[Estimate] = Inbox()
+            planner.subscribe(key, Estimate, inbox.put)
+            assert wait_for(lambda: vision.has_subscribers(key, Estimate), 5.0)
+            vision.publish(
+                key, Estimate(stamp=0.0, k=1, ok=False, frame_stamp=0.0, reason="no target")
+            )
+            got = inbox.get(timeout=2.0)
+            assert got is not None and got.reason == "no target"
+            planner.close()
+            assert launcher.wait_gone("planner", 2.0)
+            planner = open_session(cfg, "planner")
+            assert launcher.wait_alive(["planner"], 5.0)
+        planner.close()
+    finally:
+        vision.close()
+        launcher.close()
