@@ -14,11 +14,14 @@ whose SHA-256 is the key (the MAVProxy ``signing setup <passphrase>`` convention
 from __future__ import annotations
 
 import hashlib
+import hmac
 import logging
 import math
 import select
 import socket
+import struct
 import time
+import types
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from types import ModuleType
@@ -281,6 +284,34 @@ def open_transport(url: str) -> Transport:
     return Transport(url)
 
 
+def _check_signature(mav: Any, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+    """Return True when ``msgbuf`` carries a valid signature with a fresh timestamp.
+
+    Replaces pymavlink's check, which records the stream timestamp before it verifies the
+    signature: a wrongly signed packet with a high timestamp would then block the genuine
+    stream. Like the C library (``mavlink_signature_check``), the signature is verified
+    first and the timestamp of a stream only advances on a valid packet.
+    """
+    key = mav.signing.secret_key
+    if key is None or len(msgbuf) < 13:
+        return False
+    digest = hashlib.sha256(key + bytes(msgbuf[:-6])).digest()[:6]
+    if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+        return False
+    tlow, thigh = struct.unpack("<IH", bytes(msgbuf[-12:-6]))
+    timestamp = tlow + (thigh << 32)
+    stream = (msgbuf[-13], src_system, src_component)
+    last = mav.signing.stream_timestamps.get(stream)
+    if last is not None:
+        if timestamp <= last:
+            return False  # replayed or reordered
+    elif timestamp + 6000 * 1000 < mav.signing.timestamp:
+        return False  # a new stream more than a minute in the past
+    mav.signing.stream_timestamps[stream] = timestamp
+    mav.signing.timestamp = max(mav.signing.timestamp, timestamp)
+    return True
+
+
 class _Writer:
     """The file-like object pymavlink writes packed messages to."""
 
@@ -333,6 +364,7 @@ class MavlinkEndpoint:
             self.mav.signing.timestamp = signing_timestamp()
             accept: Callable[[Any, int], bool] = lambda _mav, msgid: msgid in allowed  # noqa: E731
             self.mav.signing.allow_unsigned_callback = accept
+            self.mav.check_signature = types.MethodType(_check_signature, self.mav)
 
     @property
     def local_address(self) -> tuple[str, int]:
