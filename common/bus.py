@@ -30,6 +30,7 @@ import json
 import logging
 import threading
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
 import zenoh
@@ -171,17 +172,12 @@ class Inbox(Generic[T]):
             return len(self._items)
 
 
+@dataclass(frozen=True, slots=True)
 class PeerChange:
     """A liveliness change: ``service`` became ``alive`` (True) or vanished (False)."""
 
-    __slots__ = ("alive", "service")
-
-    def __init__(self, service: str, alive: bool) -> None:
-        self.service = service
-        self.alive = alive
-
-    def __repr__(self) -> str:
-        return f"PeerChange({self.service!r}, alive={self.alive})"
+    service: str
+    alive: bool
 
 
 class Subscription:
