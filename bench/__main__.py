@@ -10,11 +10,13 @@ from __future__ import annotations
 import argparse
 import contextlib
 import fcntl
+import hashlib
 import importlib
 import json
 import os
 import pkgutil
 import sys
+import tempfile
 import time
 import traceback
 from collections.abc import Iterator
@@ -34,8 +36,12 @@ def discover() -> list[str]:
 
 @contextlib.contextmanager
 def _locked(path: Path) -> Iterator[None]:
-    """Hold an exclusive lock on ``path`` + ".lock" (other bench runs wait for it)."""
-    lock = path.with_suffix(path.suffix + ".lock")
+    """Hold an exclusive lock tied to ``path`` (other bench runs wait for it).
+
+    The lock file lives in the system temp directory, not next to the results.
+    """
+    digest = hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:16]
+    lock = Path(tempfile.gettempdir()) / f"seaservo-bench-{digest}.lock"
     with open(lock, "w") as fh:
         fcntl.flock(fh, fcntl.LOCK_EX)
         try:

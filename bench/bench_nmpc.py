@@ -19,11 +19,14 @@ Per case: median / p95 / max of the solver call (ms), of the whole ``Planner.pla
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
 import sys
+import tempfile
 import time
+from collections.abc import Iterator
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -35,16 +38,29 @@ import numpy as np
 from common.config import Config, default_config
 from common.model import rollout
 from services.planner.core import Planner
+from services.planner.ocp import OcpSolver
 from services.simplant.plant import Plant
 
-#: variant name -> (mpc.solver, mpc.jit)
-VARIANTS: dict[str, tuple[str, bool]] = {
-    "ipopt": ("ipopt", False),
-    "ipopt-jit": ("ipopt", True),
-    "fatrop": ("fatrop", False),
-    "fatrop-jit": ("fatrop", True),
-    "sqp": ("sqp", False),
-    "sqp-jit": ("sqp", True),
+#: variant name -> (mpc.solver, mpc.jit, nlpsol options over the built-in ones)
+VARIANTS: dict[str, tuple[str, bool, dict[str, Any]]] = {
+    "ipopt": ("ipopt", False, {}),
+    "ipopt-jit": ("ipopt", True, {}),
+    # monotone mu from 1e-3 with IPOPT's warm-start init point (primal guess only)
+    "ipopt-ws-jit": (
+        "ipopt",
+        True,
+        {
+            "ipopt.mu_strategy": "monotone",
+            "ipopt.mu_init": 1e-3,
+            "ipopt.warm_start_init_point": "yes",
+        },
+    ),
+    "fatrop": ("fatrop", False, {}),
+    "fatrop-jit": ("fatrop", True, {}),
+    # FATROP's own default barrier start instead of 1e-5
+    "fatrop-mu0.1": ("fatrop", False, {"fatrop.mu_init": 1e-1}),
+    "sqp": ("sqp", False, {}),
+    "sqp-jit": ("sqp", True, {}),
 }
 HORIZONS = (10, 20, 30)
 
@@ -85,22 +101,49 @@ def stats_ms(values: list[float]) -> dict[str, float]:
     }
 
 
+@contextlib.contextmanager
+def _env(name: str, value: str) -> Iterator[None]:
+    """Set the environment variable ``name`` to ``value`` for the duration of the block."""
+    old = os.environ.get(name)
+    os.environ[name] = value
+    try:
+        yield
+    finally:
+        if old is None:
+            del os.environ[name]
+        else:
+            os.environ[name] = old
+
+
 def variant_config(cfg: Config, solver: str, jit: bool, N: int) -> Config:
     """Return ``cfg`` with ``mpc.solver``, ``mpc.jit`` and ``mpc.N`` replaced."""
     mpc = msgspec.structs.replace(cfg.mpc, solver=solver, jit=jit, N=N)
     return msgspec.structs.replace(cfg, mpc=mpc)
 
 
-def bench_case(cfg: Config, solver: str, jit: bool, N: int, repeats: int = 1) -> dict[str, Any]:
-    """Return the figures of one (solver, jit, N) case over ``repeats`` closed loops.
+def bench_case(
+    cfg: Config,
+    solver: str,
+    jit: bool,
+    N: int,
+    repeats: int = 1,
+    options: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Return the figures of one (solver, jit, N, options) case over ``repeats`` loops.
 
-    Times in ms; ``build_s``: solver construction including any compilation (s).
+    Times in ms; ``build_s``: OCP solver construction including any compilation or the
+    load of a cached compiled library (s).
     """
     vcfg = variant_config(cfg, solver, jit, N)
-    t0 = time.perf_counter()
     planner = Planner(vcfg, policy="periodic")
-    build_s = time.perf_counter() - t0
+    if options:
+        planner.ocp = OcpSolver(vcfg, options=options)
     ocp = planner.ocp
+    build_s = ocp.build_s
+    compile_s = None
+    if jit:  # the first construction: compile into an empty cache
+        with tempfile.TemporaryDirectory() as tmp, _env("SEASERVO_CACHE_DIR", tmp):
+            compile_s = round(OcpSolver(vcfg, options=options).build_s, 3)
     dt = vcfg.scenario.dt
     steps = round(vcfg.scenario.duration_s / dt)
     warm_ms: list[float] = []
@@ -143,6 +186,7 @@ def bench_case(cfg: Config, solver: str, jit: bool, N: int, repeats: int = 1) ->
         "jit_requested": jit,
         "N": N,
         "build_s": round(build_s, 3),
+        "jit_compile_s": compile_s,
         "solves": len(warm_ms),
         "warm": {
             "solve_ms": stats_ms(warm_ms),
@@ -178,10 +222,11 @@ def run(
     info = machine_info()
     cases = []
     for name in names:
-        solver, jit = VARIANTS[name]
+        solver, jit, options = VARIANTS[name]
         for N in horizons:
-            case = bench_case(cfg, solver, jit, N, repeats)
+            case = bench_case(cfg, solver, jit, N, repeats, options)
             case["variant"] = name
+            case["options"] = options
             cases.append(case)
             print(_row(case), file=sys.stderr, flush=True)
     info["loadavg_after"] = [round(v, 2) for v in os.getloadavg()]
@@ -198,21 +243,28 @@ def run(
     }
 
 
-_HEADER = (
-    f"{'variant':11s} {'N':>3s} {'build s':>7s} | {'warm med':>8s} {'p95':>6s} {'max':>6s} "
-    f"{'opt':>4s} {'fb':>3s} | {'cold med':>8s} {'p95':>6s} {'max':>6s} {'fail':>4s} | "
-    f"{'final m':>7s}"
+_HEADER = " ".join(
+    [
+        f"{'variant':13s} {'N':>3s} {'build s':>7s} {'cc s':>5s} |",
+        f"{'warm med':>8s} {'p95':>6s} {'max':>6s} {'opt':>4s} {'fb':>3s} |",
+        f"{'cold med':>8s} {'p95':>6s} {'max':>6s} {'fail':>4s} | {'final m':>7s}",
+    ]
 )
 
 
 def _row(c: dict[str, Any]) -> str:
     w, co = c["warm"], c["cold"]
     ws, cs = w["solve_ms"], co["solve_ms"]
+    cc = "-" if c.get("jit_compile_s") is None else f"{c['jit_compile_s']:.1f}"
     name = c.get("variant", c["solver"]) + ("" if c["jit"] == c["jit_requested"] else "(!)")
-    return (
-        f"{name:11s} {c['N']:3d} {c['build_s']:7.2f} | {ws['median']:8.2f} {ws['p95']:6.2f} "
-        f"{ws['max']:6.2f} {w['optimal']:4d} {w['fallback']:3d} | {cs['median']:8.2f} "
-        f"{cs['p95']:6.2f} {cs['max']:6.2f} {co['failed']:4d} | {w['final_error_m']:7.4f}"
+    return " ".join(
+        [
+            f"{name:13s} {c['N']:3d} {c['build_s']:7.2f} {cc:>5s} |",
+            f"{ws['median']:8.2f} {ws['p95']:6.2f} {ws['max']:6.2f}",
+            f"{w['optimal']:4d} {w['fallback']:3d} |",
+            f"{cs['median']:8.2f} {cs['p95']:6.2f} {cs['max']:6.2f} {co['failed']:4d} |",
+            f"{w['final_error_m']:7.4f}",
+        ]
     )
 
 

@@ -7,6 +7,7 @@ import logging
 import shutil
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -41,7 +42,9 @@ def assert_feasible(ocp: OcpSolver, cfg: Config, sol: OcpSolution) -> None:
 
 @pytest.fixture(scope="module")
 def cfg() -> Config:
-    return default_config()
+    """The default config with no solve-time budget: no outcome here depends on timing."""
+    base = default_config()
+    return msgspec.structs.replace(base, mpc=msgspec.structs.replace(base.mpc, time_budget_ms=1e9))
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +84,8 @@ def test_fatrop_warm_start_at_the_optimum_converges_to_it(cfg: Config) -> None:
     assert again.iterations <= sol.iterations
 
 
-def test_default_solver_is_fatrop_without_jit(cfg: Config) -> None:
+def test_default_solver_is_fatrop_without_jit() -> None:
+    cfg = default_config()
     assert cfg.mpc.solver == "fatrop"
     assert cfg.mpc.jit is False
 
@@ -138,3 +142,14 @@ def test_jit_build_is_cached_outside_the_working_dir_and_agrees(
     assert sorted(cache.glob("*.so")) == libs
     assert list(work.iterdir()) == []
     assert [p.name for p in cache.iterdir()] == [libs[0].name]
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_infeasible_start_is_reported_not_raised(cfg: Config, solver: str) -> None:
+    ocp = OcpSolver(cfg, solver=solver, jit=False)
+    x_out = np.array([-1.0, 1.5, 0.0, 0.0])  # the target far outside the field of view
+    controls = np.zeros((ocp.N, 3))
+    sol = ocp.solve(x_out, 1e6, rollout(x_out, controls, ocp.dt), controls)
+    assert not sol.ok
+    assert np.all(np.abs(sol.controls) <= ocp.bounds + 1e-12)
+    assert first_step(ocp, cfg).ok  # the solver is still usable afterwards

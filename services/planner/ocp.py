@@ -372,6 +372,10 @@ class OcpSolver:
             stats = self._solver.stats()
             status = str(stats.get("return_status", "unknown"))
             success = bool(stats.get("success", False)) or status in _IPOPT_OK
+            if self.solver_name == "fatrop":  # FATROP reports bare integers: name them
+                flag = stats.get("fatrop", {}).get("return_flag", status)
+                unified = stats.get("unified_return_status", "SOLVER_RET_UNKNOWN")
+                status = "Solve_Succeeded" if success else f"{unified} (fatrop flag {flag})"
             iters = int(stats.get("iter_count", -1))
             wv = np.asarray(res["x"]).ravel()
         except Exception as exc:  # a CasADi/solver error must never reach the loop
