@@ -383,7 +383,8 @@ class ArduSubVehicle:
         if msg.y != 0:
             self._log_once("sway", "vehicle: MANUAL_CONTROL y (sway) is not actuated; ignored")
         self._pilot = manual_control_to_paper(msg.x, msg.z, msg.r, self._gains)
-        if self.mode not in _PILOT_MODES:
+        neutral = msg.x == 0 and msg.y == 0 and msg.z == 500 and msg.r == 0
+        if self.mode not in _PILOT_MODES and not neutral:  # a neutral one is a keep-alive
             self.counters["ignored_mode"] += 1
             self._log_once(
                 f"mc_mode{self.mode}",
