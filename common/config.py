@@ -21,6 +21,7 @@ from typing import Any, Literal
 import msgspec
 
 __all__ = [
+    "Actuator",
     "Bus",
     "BusPorts",
     "BusRouter",
@@ -36,6 +37,8 @@ __all__ = [
     "Target",
     "Trigger",
     "Vehicle",
+    "Vision",
+    "Water",
     "default_config",
     "load_config",
 ]
@@ -83,14 +86,61 @@ class Camera(_Section):
     b_deg: float
     width: int
     height: int
+    mount_xyz_m: list[float]
 
 
 class Target(_Section):
-    """Target half-sizes y_T, z_T (m) and the largest recognisable range R_max (m)."""
+    """Target half-sizes y_T, z_T (m), the largest recognisable range R_max (m) and the
+    fiducial layout: one square marker of ``dictionary`` / ``marker_id`` whose black outer
+    border spans [-y_T, y_T] x [-z_T, z_T] in the plane chi = 0, on a white plate that
+    extends ``margin_modules`` marker modules beyond it; printed at ``print_dpi``."""
 
     y_T: float
     z_T: float
     R_max: float
+    dictionary: Literal[
+        "DICT_4X4_50", "DICT_4X4_100", "DICT_5X5_50", "DICT_6X6_50", "DICT_APRILTAG_36h11"
+    ]
+    marker_id: int
+    margin_modules: float
+    print_dpi: int
+
+
+class Water(_Section):
+    """The underwater look of the simulated camera (services/simplant/camera.py).
+
+    Radiance of a target point at range d, channel c (fractions of full scale):
+    ``(black + (white - black) * refl) * exp(-att_c d) + back_c (1 - exp(-att_c d))``,
+    times an uneven light map, then blurred by ``blur_sigma_px + blur_sigma_per_m * d``
+    (px), with marine snow and Gaussian sensor noise (8-bit levels) added.
+    """
+
+    attenuation_rgb_per_m: list[float]
+    backscatter_rgb: list[float]
+    white: float
+    black: float
+    blur_sigma_px: float
+    blur_sigma_per_m: float
+    noise_sigma: float
+    light_falloff: float
+    light_centre: list[float]
+    snow_per_frame: int
+    snow_radius_px: float
+    snow_brightness: float
+
+
+class Vision(_Section):
+    """Pose estimator settings (services/vision/estimator.py, docs/vision.md)."""
+
+    refine: Literal["edges", "subpix", "contour", "none"]
+    pose: Literal["4dof", "6dof"]
+    max_reproj_px: float
+    max_range_m: float
+    ambiguity_ratio: float
+    edge_margin_px: float
+    corner_sigma_px: float
+    roi_margin: float
+    roi_min_px: int
 
 
 class Disturbance(_Section):
@@ -206,6 +256,25 @@ class Mavlink(_Section):
     disarm_on_close: bool
 
 
+class Actuator(_Section):
+    """The actuator service (services/actuator/): which vehicle link it drives (``link``:
+    "mavlink" = :class:`services.actuator.mavlink_link.MavlinkLink`, "log" = record only,
+    for tests and dry runs), the mission's step-0 time ``t0`` (monotonic s, shared by every
+    process on the host; < 0 = taken from the first plan, docs/messages.md "Actuator
+    timing"), and ``box_tolerance`` (m/s, rad/s), the amount by which a planned control may
+    exceed the input box (9) and still be accepted (it is then clamped to the box)."""
+
+    link: Literal["mavlink", "log"]
+    t0: float
+    box_tolerance: float
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.t0):
+            raise ValueError("actuator.t0 must be finite")
+        if not (math.isfinite(self.box_tolerance) and 0.0 <= self.box_tolerance <= 1e-3):
+            raise ValueError(f"actuator.box_tolerance = {self.box_tolerance} outside [0, 1e-3]")
+
+
 class Vehicle(_Section):
     """simplant's ArduSub-like vehicle (services/simplant/vehicle.py): its MAVLink identity,
     the ArduSub parameters it models (SYSID_MYGCS, SYSID_ENFORCE, FS_GCS_ENABLE,
@@ -254,12 +323,15 @@ class Config(_Section):
     cost: Cost
     camera: Camera
     target: Target
+    water: Water
+    vision: Vision
     disturbance: Disturbance
     mpc: Mpc
     trigger: Trigger
     mavlink: Mavlink
     vehicle: Vehicle
     bus: Bus
+    actuator: Actuator
 
     @property
     def a(self) -> float:
@@ -495,6 +567,7 @@ def validate(cfg: Config) -> None:
     _require(0.0 < cfg.camera.b_deg < 170.0, "'camera.b_deg' must be in (0, 170)")
     _require(cfg.camera.width >= 16 and cfg.camera.height >= 16, "'camera.width/height' too small")
     _validate_bus(cfg.bus)
+    _validate_vision(cfg)
 
     names = ("chi", "y", "z", "psi")
     for key, vec in (("scenario.x_in", sc.x_in), ("scenario.x_d", sc.x_d)):
@@ -551,3 +624,80 @@ def _validate_bus(bus: Bus) -> None:
     _require(
         1 <= bus.keep_alive <= 100, f"'bus.keep_alive' must be in [1, 100], got {bus.keep_alive}"
     )
+
+
+#: Markers in each supported dictionary (ids are 0 .. n-1) and bits per side.
+MARKER_DICTIONARIES: dict[str, tuple[int, int]] = {
+    "DICT_4X4_50": (50, 4),
+    "DICT_4X4_100": (100, 4),
+    "DICT_5X5_50": (50, 5),
+    "DICT_6X6_50": (50, 6),
+    "DICT_APRILTAG_36h11": (587, 6),
+}
+
+
+def _validate_vision(cfg: Config) -> None:
+    """Check ``[camera]`` mounting, ``[target]`` layout, ``[water]`` and ``[vision]``."""
+    cam, tgt, wat, vis = cfg.camera, cfg.target, cfg.water, cfg.vision
+    _require(
+        len(cam.mount_xyz_m) == 3 and all(math.isfinite(v) for v in cam.mount_xyz_m),
+        "'camera.mount_xyz_m' must be 3 finite numbers [x, y, z] in the body frame, m",
+    )
+    _require(
+        math.isclose(tgt.y_T, tgt.z_T, rel_tol=1e-9),
+        f"'target.y_T' ({tgt.y_T}) and 'target.z_T' ({tgt.z_T}) must be equal (square marker)",
+    )
+    n_ids, _ = MARKER_DICTIONARIES[tgt.dictionary]
+    _require(
+        0 <= tgt.marker_id < n_ids,
+        f"'target.marker_id' must be in [0, {n_ids - 1}] for {tgt.dictionary}, got {tgt.marker_id}",
+    )
+    _require(
+        1.0 <= tgt.margin_modules <= 20.0,
+        f"'target.margin_modules' must be in [1, 20] (the quiet zone), got {tgt.margin_modules}",
+    )
+    _require(72 <= tgt.print_dpi <= 2400, "'target.print_dpi' must be in [72, 2400]")
+    for key, vec in (
+        ("water.attenuation_rgb_per_m", wat.attenuation_rgb_per_m),
+        ("water.backscatter_rgb", wat.backscatter_rgb),
+    ):
+        _require(
+            len(vec) == 3 and all(math.isfinite(v) and v >= 0 for v in vec),
+            f"'{key}' must be 3 numbers >= 0 [r, g, b]",
+        )
+    _require(all(v <= 1.0 for v in wat.backscatter_rgb), "'water.backscatter_rgb' must be <= 1")
+    _require(
+        0.0 <= wat.black < wat.white <= 1.0,
+        f"'water.black' < 'water.white' must hold in [0, 1], got {wat.black}, {wat.white}",
+    )
+    non_negatives = {
+        "water.blur_sigma_px": wat.blur_sigma_px,
+        "water.blur_sigma_per_m": wat.blur_sigma_per_m,
+        "water.noise_sigma": wat.noise_sigma,
+        "water.snow_radius_px": wat.snow_radius_px,
+        "water.snow_brightness": wat.snow_brightness,
+    }
+    for key, value in non_negatives.items():
+        _require(math.isfinite(value) and value >= 0, f"'{key}' must be >= 0, got {value}")
+    _require(wat.noise_sigma <= 40.0, "'water.noise_sigma' must be <= 40 (8-bit levels)")
+    _require(0.0 <= wat.light_falloff < 1.0, "'water.light_falloff' must be in [0, 1)")
+    _require(
+        len(wat.light_centre) == 2 and all(0.0 <= v <= 1.0 for v in wat.light_centre),
+        "'water.light_centre' must be 2 fractions [x, y] of the image in [0, 1]",
+    )
+    _require(0 <= wat.snow_per_frame <= 2000, "'water.snow_per_frame' must be in [0, 2000]")
+    _require(wat.snow_brightness <= 1.0, "'water.snow_brightness' must be <= 1")
+    positives = {
+        "vision.max_reproj_px": vis.max_reproj_px,
+        "vision.max_range_m": vis.max_range_m,
+        "vision.corner_sigma_px": vis.corner_sigma_px,
+    }
+    for key, value in positives.items():
+        _require(math.isfinite(value) and value > 0, f"'{key}' must be > 0, got {value}")
+    _require(
+        0.0 < vis.ambiguity_ratio < 1.0,
+        f"'vision.ambiguity_ratio' must be in (0, 1), got {vis.ambiguity_ratio}",
+    )
+    _require(vis.edge_margin_px >= 0.0, "'vision.edge_margin_px' must be >= 0")
+    _require(vis.roi_margin >= 0.0, "'vision.roi_margin' must be >= 0")
+    _require(vis.roi_min_px >= 16, "'vision.roi_min_px' must be >= 16")
