@@ -17,11 +17,15 @@ from common.config import ConfigError
 COMMANDS: dict[str, str] = {
     "sim": "sim",
     "compare": "compare",
+    "target": "target",
+    "record": "record",
 }
 
 _HELP: dict[str, str] = {
     "sim": "run the closed loop in one process and write summary.json, trajectory.csv, plots",
     "compare": "run periodic, paper and selftriggered on the same scenario and seed",
+    "target": "write the printable fiducial target (PNG at true scale with DPI, SVG)",
+    "record": "record a rendered mission to a video file (FFV1 lossless) with its true states",
 }
 
 

@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from common.optics import Intrinsics, project_points, target_plane_homography
+from common.optics import Intrinsics, Vector, project_points, target_plane_homography
 from common.target import TargetLayout
 
 if TYPE_CHECKING:
@@ -135,11 +135,11 @@ class UnderwaterCamera:
 
     # -- geometry ----------------------------------------------------------------------------
 
-    def marker_corners_px(self, x: Sequence[float]) -> tuple[FloatArray, FloatArray]:
+    def marker_corners_px(self, x: Vector) -> tuple[FloatArray, FloatArray]:
         """Return the marker's outer corners (4, 2) in pixels and their depths (4,), m."""
         return project_points(x, self.layout.corners_G(), self.intrinsics, self.mount)
 
-    def sees_whole_target(self, x: Sequence[float], margin_px: float = 0.0) -> bool:
+    def sees_whole_target(self, x: Vector, margin_px: float = 0.0) -> bool:
         """Return True if all four marker corners are in front and inside the image."""
         uv, depth = self.marker_corners_px(x)
         return bool(np.all(depth > 0.0)) and self.intrinsics.contains(uv, margin_px)
@@ -150,7 +150,7 @@ class UnderwaterCamera:
 
     # -- rendering ---------------------------------------------------------------------------
 
-    def render(self, x: Sequence[float], frame_index: int = 0) -> U8Array:
+    def render(self, x: Vector, frame_index: int = 0) -> U8Array:
         """Return the BGR uint8 frame (height, width, 3) seen from state ``x``.
 
         ``x`` = [chi, y, z, psi] in G (m, rad); ``frame_index`` selects the noise and snow
@@ -171,7 +171,7 @@ class UnderwaterCamera:
             cv2.subtract(frame, self._noise_neg[oy : oy + H, ox : ox + W], dst=frame)
         return frame
 
-    def _draw_target(self, frame: U8Array, x: Sequence[float]) -> None:
+    def _draw_target(self, frame: U8Array, x: Vector) -> None:
         """Warp, colour, light and blur the plate into ``frame`` (in place), if in view."""
         intr = self.intrinsics
         if float(x[0]) >= 0.0:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import TYPE_CHECKING, Any
@@ -35,6 +34,7 @@ import numpy.typing as npt
 from common.optics import (
     R_GM,
     Intrinsics,
+    Vector,
     camera_pose,
     project_points,
     project_points_with_jacobian,
@@ -165,9 +165,7 @@ class PoseEstimator:
 
     # -- public ------------------------------------------------------------------------------
 
-    def estimate(
-        self, frame: Any, predicted: Sequence[float] | None = None
-    ) -> PoseEstimate | NoEstimate:
+    def estimate(self, frame: Any, predicted: Vector | None = None) -> PoseEstimate | NoEstimate:
         """Return the pose estimate of ``frame``, or a :class:`NoEstimate` with its reason.
 
         ``frame``: uint8 image (height, width) grey or (height, width, 3) BGR (4: BGRA) of
@@ -217,7 +215,7 @@ class PoseEstimator:
         code = cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
         return np.asarray(cv2.cvtColor(np.ascontiguousarray(image), code), dtype=np.uint8)
 
-    def _estimate(self, frame: Any, predicted: Sequence[float] | None) -> PoseEstimate | NoEstimate:
+    def _estimate(self, frame: Any, predicted: Vector | None) -> PoseEstimate | NoEstimate:
         refused = self._check_frame(frame)
         if refused is not None:
             return refused

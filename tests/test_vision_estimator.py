@@ -1,0 +1,196 @@
+"""The pose estimator recovers rendered poses, refuses bad frames with a reason, resolves
+the planar yaw-flip ambiguity with the predicted state, and its covariance is the one of
+cv2.projectPoints' Jacobian."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from common.config import default_config
+from common.optics import wrap_angle
+from services.simplant.camera import UnderwaterCamera
+from services.vision.estimator import NoEstimate, PoseEstimate, PoseEstimator, Reason
+
+CFG = default_config()
+
+
+@pytest.fixture(scope="module")
+def camera() -> UnderwaterCamera:
+    return UnderwaterCamera(CFG, seed=7)
+
+
+@pytest.fixture(scope="module")
+def estimator() -> PoseEstimator:
+    return PoseEstimator(CFG)
+
+
+def random_poses_in_view(
+    cam: UnderwaterCamera, n: int, lo: float, hi: float, seed: int
+) -> list[list[float]]:
+    """Poses at range lo..hi m around the target that see the whole marker (4 px margin)."""
+    rng = np.random.default_rng(seed)
+    out: list[list[float]] = []
+    while len(out) < n:
+        d, az, el = rng.uniform(lo, hi), rng.uniform(-0.7, 0.7), rng.uniform(-0.4, 0.4)
+        p = [-d * math.cos(el) * math.cos(az), d * math.cos(el) * math.sin(az), d * math.sin(el)]
+        psi = math.atan2(p[1], -p[0]) + rng.uniform(-0.4, 0.4)
+        x = [*p, psi]
+        if abs(psi) < math.radians(45) and cam.sees_whole_target(x, 4.0):
+            out.append(x)
+    return out
+
+
+def test_rendered_pose_is_recovered_within_tolerance(
+    camera: UnderwaterCamera, estimator: PoseEstimator
+) -> None:
+    poses = random_poses_in_view(camera, 25, 0.4, 1.5, seed=11)
+    pos_err, yaw_err = [], []
+    for k, x in enumerate(poses):
+        est = estimator.estimate(camera.render(x, k))
+        assert isinstance(est, PoseEstimate), (x, est)
+        pos_err.append(float(np.linalg.norm(est.x[:3] - np.asarray(x[:3]))))
+        yaw_err.append(abs(wrap_angle(est.state[3] - x[3])))
+        assert -math.pi / 2 < est.state[3] < math.pi / 2
+        assert est.n_corners == 4 and est.reproj_px < CFG.vision.max_reproj_px
+        assert est.range_m == pytest.approx(float(np.linalg.norm(x[:3])), abs=0.03)
+    assert max(pos_err) < 0.02 and np.median(pos_err) < 0.005
+    assert math.degrees(max(yaw_err)) < 1.0
+
+
+def test_reference_initial_state_is_seen_and_estimated(
+    camera: UnderwaterCamera, estimator: PoseEstimator
+) -> None:
+    x_in = CFG.scenario.x_in
+    est = estimator.estimate(camera.render(x_in, 0))
+    assert isinstance(est, PoseEstimate)
+    assert np.allclose(est.x, x_in, atol=0.01)
+
+
+def test_empty_corrupt_and_wrong_frames_are_refused_with_their_reason(
+    camera: UnderwaterCamera, estimator: PoseEstimator
+) -> None:
+    good = camera.render([-0.8, 0.0, 0.0, 0.0], 0)
+    rng = np.random.default_rng(0)
+    cases: list[tuple[object, Reason]] = [
+        (None, Reason.NO_FRAME),
+        ([[1, 2], [3, 4]], Reason.WRONG_TYPE),
+        (good.astype(np.float32), Reason.WRONG_DTYPE),
+        (good[:240], Reason.WRONG_SIZE),
+        (cv2.resize(good, (320, 240)), Reason.WRONG_SIZE),
+        (np.zeros((480, 640, 2), np.uint8), Reason.WRONG_SIZE),
+        (np.zeros((480, 640, 3), np.uint8), Reason.BLANK_FRAME),
+        (np.full((480, 640), 128, np.uint8), Reason.BLANK_FRAME),
+        (rng.integers(0, 256, (480, 640, 3), dtype=np.uint8), Reason.NO_TARGET),
+        (camera.render([-0.8, 0.0, 0.0, 0.9], 1), Reason.NO_TARGET),  # looking away
+    ]
+    for frame, reason in cases:
+        result = estimator.estimate(frame)
+        assert isinstance(result, NoEstimate), reason
+        assert result.reason is reason, (reason, result)
+        assert result.detail
+
+
+def test_occluded_target_is_refused_as_partial(
+    camera: UnderwaterCamera, estimator: PoseEstimator
+) -> None:
+    x = [-0.8, 0.0, 0.0, 0.0]
+    frame = camera.render(x, 0)
+    uv, _ = camera.marker_corners_px(x)
+    (u0, v0), (u1, v1) = uv.min(axis=0), uv.max(axis=0)
+    cu, cv_ = 0.5 * (u0 + u1), 0.5 * (v0 + v1)
+    # A grey object over the middle of the marker, the border left intact.
+    occluded = frame.copy()
+    s = 0.3 * (u1 - u0)
+    occluded[int(cv_ - s) : int(cv_ + s), int(cu - s) : int(cu + s)] = (90, 110, 100)
+    result = estimator.estimate(occluded)
+    assert isinstance(result, NoEstimate) and result.reason is Reason.PARTIAL_TARGET
+
+
+def test_target_cut_by_the_image_border_is_refused_as_partial(
+    camera: UnderwaterCamera, estimator: PoseEstimator
+) -> None:
+    # Turned so that the marker straddles the left image border.
+    x = [-0.6, 0.0, 0.0, -0.52]
+    assert not camera.sees_whole_target(x)
+    result = estimator.estimate(camera.render(x, 0), predicted=x)
+    assert isinstance(result, NoEstimate) and result.reason is Reason.PARTIAL_TARGET
+
+
+def _flip_case(
+    est: PoseEstimator, x: list[float], noise_px: float = 0.0
+) -> tuple[np.ndarray, list]:
+    """Corners of x (with Gaussian noise, px) and the two 4-DOF refined IPPE candidates."""
+    from common.optics import project_points
+
+    corners, _ = project_points(x, est.layout.corners_G(), est.intrinsics)
+    corners = corners + np.random.default_rng(5).normal(0.0, noise_px, corners.shape)
+    return corners, est._candidates(corners)
+
+
+def test_yaw_flip_is_resolved_with_the_predicted_state() -> None:
+    # A small, far, oblique target: the two planar solutions differ in yaw. Forcing the
+    # ratio test to call every pair ambiguous exercises the prediction path.
+    cfg = default_config(vision__ambiguity_ratio=1e-9)
+    est = PoseEstimator(cfg)
+    x = [-2.2, 0.6, 0.1, 0.2]
+    corners, cands = _flip_case(est, x, noise_px=0.1)
+    assert len(cands) == 2
+    good, flipped = cands[0].state, cands[1].state
+    assert abs(wrap_angle(flipped[3] - x[3])) > math.radians(3.0)
+    assert np.allclose(good, x, atol=0.05)
+    without = est._pose(corners, None, False)
+    assert isinstance(without, NoEstimate) and without.reason is Reason.AMBIGUOUS
+    near_truth = np.asarray(x) + np.array([0.05, -0.05, 0.02, 0.03])
+    chosen = est._pose(corners, near_truth, False)
+    assert isinstance(chosen, PoseEstimate) and chosen.used_prediction
+    assert np.allclose(chosen.x, good, atol=1e-9)
+    near_flip = flipped + np.array([0.02, 0.02, 0.0, -0.02])
+    other = est._pose(corners, near_flip, False)
+    assert isinstance(other, PoseEstimate) and other.used_prediction
+    assert np.allclose(other.x, flipped, atol=1e-9)
+
+
+def test_clear_solution_needs_no_prediction(estimator: PoseEstimator) -> None:
+    x = [-1.2, 0.45, 0.1, 0.401]
+    corners, _cands = _flip_case(estimator, x)
+    result = estimator._pose(corners, None, False)
+    assert isinstance(result, PoseEstimate) and not result.used_prediction
+    assert result.ambiguity_ratio < CFG.vision.ambiguity_ratio
+    assert np.allclose(result.x, x, atol=1e-6)
+
+
+def test_covariance_is_that_of_the_projectpoints_jacobian_and_grows_with_range(
+    estimator: PoseEstimator,
+) -> None:
+    traces = []
+    for d in (0.5, 1.0, 2.0):
+        x = [-d, 0.1, 0.05, 0.1]
+        corners, cands = _flip_case(estimator, x)
+        fast = estimator._covariance_fast(cands[0], corners)
+        ref = estimator._covariance(cands[0], corners)  # cv2.projectPoints' Jacobian
+        assert np.allclose(fast, ref, rtol=1e-4, atol=1e-14)
+        assert np.all(np.linalg.eigvalsh(fast) > 0)
+        traces.append(np.trace(fast[:3, :3]))
+    assert traces[0] < traces[1] < traces[2]
+
+
+def test_roi_search_uses_the_prediction_and_falls_back_to_the_full_frame(
+    camera: UnderwaterCamera, estimator: PoseEstimator
+) -> None:
+    x = [-1.0, 0.2, 0.05, 0.15]
+    frame = camera.render(x, 3)
+    hit = estimator.estimate(frame, predicted=np.asarray(x) + np.array([0.03, -0.03, 0.01, 0.02]))
+    assert isinstance(hit, PoseEstimate) and hit.roi_used
+    miss = estimator.estimate(frame, predicted=[-1.0, -0.4, 0.3, -0.3])
+    assert isinstance(miss, PoseEstimate) and not miss.roi_used
+    assert np.allclose(hit.x, miss.x, atol=0.01)
+
+
+def test_estimates_beyond_the_configured_range_are_rejected(camera: UnderwaterCamera) -> None:
+    est = PoseEstimator(default_config(vision__max_range_m=0.9))
+    result = est.estimate(camera.render([-1.2, 0.0, 0.0, 0.0], 0))
+    assert isinstance(result, NoEstimate) and result.reason is Reason.OUT_OF_RANGE
