@@ -33,6 +33,7 @@ __all__ = [
     "Limits",
     "Mavlink",
     "Mpc",
+    "PlannerService",
     "Scenario",
     "Target",
     "Trigger",
@@ -275,6 +276,34 @@ class Actuator(_Section):
             raise ValueError(f"actuator.box_tolerance = {self.box_tolerance} outside [0, 1e-3]")
 
 
+class PlannerService(_Section):
+    """The planner service (services/planner/service.py, docs/messages.md "Mission clock").
+
+    ``t0``: the mission's step-0 time on the host's monotonic clock (s), the same for every
+    process (the launcher writes it); < 0 = the moment the planner is ready. At a trigger
+    the planner wakes vision ``wake_lead_s`` (s) before the trigger step starts, waits up to
+    ``estimate_timeout_s`` (s) for the first good estimate of that wake, and after a failed
+    wake tries again no sooner than ``retry_period_s`` (s) later. ``health_period_s``: the
+    period of its Health message (s).
+    """
+
+    t0: float
+    wake_lead_s: float
+    estimate_timeout_s: float
+    retry_period_s: float
+    health_period_s: float
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.t0):
+            raise ValueError("planner.t0 must be finite")
+        for name in ("wake_lead_s", "estimate_timeout_s", "retry_period_s", "health_period_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.0 <= value <= 60.0):
+                raise ValueError(f"planner.{name} = {value} outside [0, 60] s")
+        if self.estimate_timeout_s <= 0.0 or self.health_period_s <= 0.0:
+            raise ValueError("planner.estimate_timeout_s and health_period_s must be > 0")
+
+
 class Vehicle(_Section):
     """simplant's ArduSub-like vehicle (services/simplant/vehicle.py): its MAVLink identity,
     the ArduSub parameters it models (SYSID_MYGCS, SYSID_ENFORCE, FS_GCS_ENABLE,
@@ -332,6 +361,7 @@ class Config(_Section):
     vehicle: Vehicle
     bus: Bus
     actuator: Actuator
+    planner: PlannerService
 
     @property
     def a(self) -> float:

@@ -1,0 +1,355 @@
+"""The planner process: a thin Zenoh shell around :class:`services.planner.core.Planner`.
+
+Owns the trigger loop of the distributed system (the sequence of ``seaservo.sim``):
+
+1. sleep (on an Event, no polling) until the trigger step ``k_i`` starts (minus
+   ``planner.wake_lead_s``);
+2. wake vision: ``PowerCommand(awake)`` with a new ``wake_id`` on ``planner/power``;
+3. wait up to ``planner.estimate_timeout_s`` for the first ``ok`` Estimate carrying that
+   ``wake_id`` (estimates of other wakes are ignored and counted);
+4. ``Planner.plan(x, k_i)`` and publish the Plan: the open-loop controls
+   ``V*(k_i .. k_i + d_i - 1)``, ``k_start = k_i``, ``dt``, the predicted states, ``d_i``;
+5. send vision to sleep (``PowerCommand(asleep, until_k = k_i + d_i)``) and sleep until
+   ``k_{i+1} = k_i + d_i``.
+
+Without a good estimate in time no plan is published (never one from stale data): the
+actuator runs out of controls and goes neutral; the wake is retried at the next step, no
+sooner than ``planner.retry_period_s`` after the failed one. A plan that is ready only
+after its first step has passed is trimmed to the steps still ahead. A Health message with
+the counters goes out every ``planner.health_period_s``. SIGINT / SIGTERM: vision is sent to
+sleep, the liveliness token undeclared and the session closed; exit code 0.
+
+The mission clock (docs/messages.md "Mission clock"): step 0 starts at ``planner.t0``
+(monotonic s, written by the launcher), or when the planner is ready if ``t0 < 0``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import math
+import signal
+import threading
+import time
+from collections import Counter
+from types import FrameType
+
+import numpy as np
+
+from common import keys
+from common.bus import Bus, BusError, Inbox, open_session
+from common.clock import StepClock, now, sleep_until
+from common.config import Config, ConfigError, load_config
+from common.messages import Estimate, Health, Plan, PowerCommand
+from services.planner.core import Planner, PlanResult
+
+__all__ = ["PlannerService", "main", "mission_clock"]
+
+log = logging.getLogger("seaservo.planner.service")
+
+SERVICE = "planner"
+VISION = "vision"
+#: Longest single wait on the estimate inbox (s), so that a stop request is seen soon.
+_WAIT_SLICE_S = 0.1
+#: Consecutive failed wakes after which Health reports an alarm.
+_ALARM_FAILED_WAKES = 5
+
+
+def mission_clock(cfg: Config, ready_at: float) -> StepClock:
+    """Return the mission's step clock: step 0 at ``cfg.planner.t0`` (monotonic s), or at
+    ``ready_at`` (monotonic s) when ``t0 < 0``; period ``cfg.scenario.dt`` (s)."""
+    t0 = cfg.planner.t0 if cfg.planner.t0 >= 0.0 else ready_at
+    return StepClock(t0, cfg.scenario.dt)
+
+
+class PlannerService:
+    """The planner's loop over one :class:`Bus`; :meth:`run` returns when ``stop`` is set."""
+
+    def __init__(
+        self, cfg: Config, bus: Bus, planner: Planner, clock: StepClock, stop: threading.Event
+    ) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.planner = planner
+        self.clock = clock
+        self.stop = stop
+        self.dt = planner.ocp.dt
+        self.box = np.array([cfg.limits.u_bar, cfg.limits.w_bar, cfg.limits.r_bar])
+        self.vid = cfg.bus.vehicle_id
+        self.wake_id = 0
+        self.plan_id = 0
+        self.failed_wakes = 0  # consecutive
+        self.last: PlanResult | None = None
+        self._lock = threading.Lock()
+        self._counts: Counter[str] = Counter()
+        self.estimates: Inbox[Estimate] = Inbox(maxsize=16)
+        bus.subscribe(keys.estimate_key(self.vid), Estimate, self.estimates.put)
+
+    # -- counters and health ---------------------------------------------------------
+
+    def count(self, name: str, n: int = 1) -> None:
+        """Add ``n`` to the counter ``name`` (thread-safe)."""
+        with self._lock:
+            self._counts[name] += n
+
+    def counters(self) -> dict[str, int]:
+        """Return the service's counters merged with the bus counters ("bus.<name>")."""
+        with self._lock:
+            out = {
+                name: self._counts.get(name, 0)
+                for name in (
+                    "wakes",
+                    "solves",
+                    "optimal",
+                    "fallbacks",
+                    "holds",
+                    "plans",
+                    "estimate_timeouts",
+                    "estimates_not_ok",
+                    "estimates_ignored",
+                    "late_triggers",
+                    "errors",
+                )
+            }
+            out.update(self._counts)
+        out["estimates_dropped"] = self.estimates.dropped
+        out.update({f"bus.{name}": n for name, n in self.bus.counters().items()})
+        return out
+
+    def health(self, state: str | None = None) -> Health:
+        """Return the Health message of now: state "starting", "ok", "degraded" (last wake
+        failed or last plan not optimal) or the given ``state``; counters; alarms."""
+        last = self.last
+        alarms = list(last.alarms) if last is not None else []
+        if self.failed_wakes >= _ALARM_FAILED_WAKES:
+            alarms.append(f"no estimate for {self.failed_wakes} wakes")
+        if state is None:
+            if last is None:
+                state = "starting"
+            elif self.failed_wakes or last.status != "optimal":
+                state = "degraded"
+            else:
+                state = "ok"
+        return Health(
+            stamp=now(),
+            k=max(-1, self.clock.step_now()),
+            service=SERVICE,
+            state=state,
+            counters=self.counters(),
+            alarms=alarms,
+        )
+
+    def _health_loop(self) -> None:
+        """Publish Health every ``planner.health_period_s`` until ``stop`` (own thread)."""
+        period = self.cfg.planner.health_period_s
+        while not self.stop.wait(period):
+            try:
+                self.bus.publish(keys.health_key(self.vid, SERVICE), self.health())
+            except Exception as exc:  # keep reporting
+                log.warning("health: %s", exc)
+
+    # -- the trigger loop -------------------------------------------------------------
+
+    def run(self) -> int:
+        """Run triggers until ``stop`` is set; return the exit code (0)."""
+        health = threading.Thread(target=self._health_loop, name="planner-health", daemon=True)
+        health.start()
+        lead = self.cfg.planner.wake_lead_s
+        k = 0  # a step already past is caught up below (counted as a late trigger)
+        log.info("planner: t0 = %.3f s (monotonic), first trigger at step %d", self.clock.t0, k)
+        try:
+            while not self.stop.is_set():
+                if not sleep_until(self.clock.time_of(k) - lead, self.stop):
+                    break
+                behind = self.clock.step_at(now() + lead) - k
+                if behind > 0:  # woke more than a step late: trigger the step of now
+                    self.count("late_triggers")
+                    log.warning("trigger of step %d is %d step(s) late", k, behind)
+                    k += behind
+                try:
+                    k = self.trigger(k)
+                except Exception:
+                    self.count("errors")
+                    log.exception("trigger at step %d failed; retrying next step", k)
+                    k += 1
+        finally:
+            self.shutdown()
+            health.join(timeout=2.0)
+        return 0
+
+    def trigger(self, k: int) -> int:
+        """Run the trigger of step ``k``: wake, estimate, plan, sleep; return the next
+        trigger step (``k_i + d_i`` after a plan, a retry step after a failed wake)."""
+        self.estimates.drain()  # answers to earlier wakes are of no use now
+        self.wake_id += 1
+        wake_id = self.wake_id
+        t_wake = now()
+        self.publish_power("awake", k, wake_id)
+        self.count("wakes")
+        est = self.await_estimate(wake_id, t_wake + self.cfg.planner.estimate_timeout_s)
+        if est is None:
+            self.failed_wakes += 1
+            next_k = self.retry_step(k, t_wake)
+            if not self.stop.is_set():
+                self.publish_power("asleep", k, wake_id, until_k=next_k)
+            return next_k
+        # The plan starts at the step of the measured frame (normally k itself).
+        k_plan = max(k, min(est.k, self.clock.step_now()))
+        result = self.planner.plan(np.asarray(est.state, dtype=float), k_plan)
+        self.count("solves")
+        self.count({"optimal": "optimal", "fallback": "fallbacks"}.get(result.status, "holds"))
+        self.last = result
+        # A plan published after its first step began late is trimmed to the steps still
+        # ahead (the actuator refuses a k_start in the past); none left: retry now.
+        skip = max(0, self.clock.step_now() - k_plan)
+        if skip:
+            self.count("late_plans")
+            log.warning("plan of step %d is %d step(s) late; trimmed", k_plan, skip)
+        if skip >= result.d:
+            self.failed_wakes += 1
+            next_k = max(k_plan + 1, self.clock.step_now() + 1)
+            self.publish_power("asleep", k_plan, wake_id, until_k=next_k)
+            return next_k
+        try:
+            plan = self.plan_message(result, est.k, skip)
+        except ValueError as exc:  # a plan the peers would reject is not sent
+            self.count("plans_invalid")
+            self.failed_wakes += 1
+            log.error("step %d: plan not publishable (%s)", k_plan, exc)
+            next_k = self.retry_step(k_plan, t_wake)
+            self.publish_power("asleep", k_plan, wake_id, until_k=next_k)
+            return next_k
+        self.bus.publish(keys.plan_key(self.vid), plan)
+        self.plan_id += 1
+        self.count("plans")
+        self.failed_wakes = 0
+        next_k = k_plan + result.d
+        self.publish_power("asleep", k_plan, wake_id, until_k=next_k)
+        log.debug(
+            "plan %d: k_start %d, d_i %d, %s, %.1f ms",
+            plan.plan_id,
+            plan.k_start,
+            plan.d_i,
+            plan.status,
+            plan.solve_ms,
+        )
+        return next_k
+
+    def await_estimate(self, wake_id: int, deadline: float) -> Estimate | None:
+        """Return the first ok Estimate of ``wake_id`` arriving before ``deadline``
+        (monotonic s), or None (counted as a timeout, or as "not ok" if only not-ok
+        answers to this wake came). Estimates of other wakes are ignored and counted."""
+        not_ok = 0
+        while not self.stop.is_set():
+            remaining = deadline - now()
+            if remaining <= 0.0:
+                break
+            est = self.estimates.get(timeout=min(remaining, _WAIT_SLICE_S))
+            if est is None:
+                continue
+            if est.wake_id != wake_id:
+                self.count("estimates_ignored")
+            elif not est.ok:
+                not_ok += 1
+                log.info("wake %d: no estimate (%s)", wake_id, est.reason)
+            else:
+                return est
+        if not self.stop.is_set():
+            self.count("estimates_not_ok" if not_ok else "estimate_timeouts")
+        return None
+
+    def retry_step(self, k: int, t_wake: float) -> int:
+        """Return the step of the next wake after the failed wake of step ``k`` sent at
+        ``t_wake`` (monotonic s): after ``k`` and after now, no sooner than
+        ``planner.retry_period_s`` after ``t_wake``."""
+        p = self.cfg.planner
+        t_min = max(t_wake + p.retry_period_s, now())
+        k_min = math.ceil((t_min + p.wake_lead_s - self.clock.t0) / self.clock.dt - 1e-9)
+        return max(k + 1, k_min)
+
+    def plan_message(self, result: PlanResult, k_measured: int, skip: int = 0) -> Plan:
+        """Return the Plan message of ``result``: its d_i open-loop controls (clamped to the
+        input box (9), m/s and rad/s), their d_i + 1 predicted states, ``k_start``, ``dt`` (s);
+        with ``skip`` > 0 (0 <= skip < d_i) the first ``skip`` steps are left out.
+
+        Raises ValueError when the plan fails the message checks (e.g. a non-finite value).
+        """
+        d = result.d
+        controls = np.clip(result.open_loop_controls[skip:], -self.box, self.box)
+        return Plan(
+            stamp=now(),
+            k=max(-1, k_measured),
+            plan_id=self.plan_id,
+            k_start=result.k_start + skip,
+            dt=self.dt,
+            controls=controls.tolist(),
+            states=result.states[skip : d + 1].tolist(),
+            d_i=d - skip,
+            solve_ms=max(0.0, result.solve_ms),
+            status=result.status,  # type: ignore[arg-type]  # "optimal"/"fallback"/"hold"
+            J=max(0.0, result.cost),
+        )
+
+    def publish_power(self, state: str, k: int, wake_id: int, until_k: int = -1) -> None:
+        """Publish a PowerCommand for vision: ``state`` "awake" / "asleep" at step ``k``."""
+        msg = PowerCommand(
+            stamp=now(),
+            k=max(-1, k),
+            target=VISION,
+            state="awake" if state == "awake" else "asleep",
+            wake_id=wake_id,
+            until_k=until_k,
+        )
+        self.bus.publish(keys.power_key(self.vid), msg)
+
+    def shutdown(self) -> None:
+        """Send vision to sleep (until told otherwise) and a last Health; never raises."""
+        with contextlib.suppress(Exception):
+            self.publish_power("asleep", self.clock.step_now(), self.wake_id)
+        with contextlib.suppress(Exception):
+            self.bus.publish(keys.health_key(self.vid, SERVICE), self.health("stopped"))
+
+
+def _parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m services.planner", description=__doc__)
+    parser.add_argument("--config", default=None, help="TOML config file (default: defaults)")
+    parser.add_argument("--policy", default=None, help="override trigger.policy")
+    parser.add_argument("--log-level", default="INFO")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the planner service; return the exit code (0 clean stop, 1 bus, 2 config)."""
+    args = _parse_args(argv)
+    logging.basicConfig(
+        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        log.info("planner: %s, stopping", signal.Signals(signum).name)
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        log.error("%s", exc)
+        return 2
+    t_start = time.monotonic()
+    planner = Planner(cfg, policy=args.policy)
+    log.info("planner: %s policy, N = %d, ready in %.2f s", planner.policy.name, planner.N,
+             time.monotonic() - t_start)  # fmt: skip
+    try:
+        bus = open_session(cfg, SERVICE)
+    except BusError as exc:
+        log.error("%s", exc)
+        return 1
+    try:
+        service = PlannerService(cfg, bus, planner, mission_clock(cfg, time.monotonic()), stop)
+        return service.run()
+    finally:
+        bus.close()
