@@ -1,0 +1,143 @@
+"""The actuator's vehicle link: the protocol the service drives, and its implementations.
+
+Owns :class:`VehicleLink` (what the service needs of a vehicle: start / arm, one velocity
+or neutral command per step, housekeeping, stop / disarm), :class:`LoggingLink` (records
+what it would send: tests and dry runs) and :func:`open_link`, which picks the link named
+by ``[actuator] link``. The MAVLink implementation is
+:class:`services.actuator.mavlink_link.MavlinkLink`, wrapped by :class:`MavlinkVehicleLink`.
+
+Nothing here does I/O at import time.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Protocol
+
+from common.config import Config, Limits
+
+__all__ = ["LoggingLink", "MavlinkVehicleLink", "SentCommand", "VehicleLink", "open_link"]
+
+log = logging.getLogger("seaservo.actuator.link")
+
+
+class VehicleLink(Protocol):
+    """What the actuator service needs of the vehicle.
+
+    ``start`` brings the vehicle up for control (handshake, arm); ``send_velocity`` commands
+    (u m/s surge, w m/s heave down, r rad/s yaw rate) and returns what actually left (after
+    the link's own clamping); ``send_neutral`` commands zero; ``poll`` does the link's
+    housekeeping (heartbeat, telemetry) without blocking; ``close`` disarms (best effort)
+    and releases the link.
+    """
+
+    mode: str  # "guided" or "manual": how commands go out (Command.mode)
+
+    def start(self) -> None: ...
+
+    def send_velocity(self, u: float, w: float, r: float) -> tuple[float, float, float]: ...
+
+    def send_neutral(self) -> None: ...
+
+    def poll(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass(frozen=True, slots=True)
+class SentCommand:
+    """One command a :class:`LoggingLink` would have sent: monotonic time ``t`` (s),
+    ``u``, ``w``, ``r`` (m/s, m/s, rad/s), ``neutral``."""
+
+    t: float
+    u: float
+    w: float
+    r: float
+    neutral: bool
+
+
+def _clamp(value: float, bound: float) -> float:
+    return -bound if value < -bound else bound if value > bound else value
+
+
+class LoggingLink:
+    """A link that sends nothing: it records each command (the last ``maxlen``) and logs it
+    at DEBUG. It clamps to the input box like the MAVLink link, and sends neutral for a
+    non-finite control, so it reports exactly what a vehicle would have been told."""
+
+    mode = "guided"
+
+    def __init__(self, limits: Limits, maxlen: int = 10_000) -> None:
+        self.limits = limits
+        self.sent: deque[SentCommand] = deque(maxlen=maxlen)
+        self.armed = False
+        self.closed = False
+
+    def start(self) -> None:
+        """Pretend to arm."""
+        self.armed = True
+        log.info("logging link: armed (nothing is sent)")
+
+    def send_velocity(self, u: float, w: float, r: float) -> tuple[float, float, float]:
+        """Record (u, w, r) clamped to the box; return what was recorded (m/s, m/s, rad/s)."""
+        lim = self.limits
+        if not all(math.isfinite(v) for v in (u, w, r)):
+            u = w = r = 0.0
+        sent = (_clamp(u, lim.u_bar), _clamp(w, lim.w_bar), _clamp(r, lim.r_bar))
+        neutral = sent == (0.0, 0.0, 0.0)
+        self.sent.append(SentCommand(time.monotonic(), *sent, neutral))
+        log.debug("logging link: u=%.4f w=%.4f r=%.4f", *sent)
+        return sent
+
+    def send_neutral(self) -> None:
+        """Record a neutral (zero) command."""
+        self.send_velocity(0.0, 0.0, 0.0)
+
+    def poll(self) -> None:
+        """Nothing to do."""
+
+    def close(self) -> None:
+        """Pretend to disarm; idempotent."""
+        self.armed = False
+        self.closed = True
+
+
+class MavlinkVehicleLink:
+    """:class:`VehicleLink` over :class:`services.actuator.mavlink_link.MavlinkLink`."""
+
+    def __init__(self, cfg: Config) -> None:
+        from services.actuator.mavlink_link import MavlinkLink  # pymavlink only when used
+
+        self.link = MavlinkLink(cfg.mavlink, cfg.limits)
+        self.mode = "guided" if cfg.mavlink.command_mode == "guided_velocity" else "manual"
+
+    def start(self) -> None:
+        """Handshake: wait for the vehicle, set the mode, arm (raises HandshakeError)."""
+        self.link.handshake()
+
+    def send_velocity(self, u: float, w: float, r: float) -> tuple[float, float, float]:
+        """Send one velocity set-point; return what left after clamping."""
+        return self.link.send_velocity(u, w, r)
+
+    def send_neutral(self) -> None:
+        """Send zero velocity."""
+        self.link.send_neutral()
+
+    def poll(self) -> None:
+        """Read telemetry, send the heartbeat when due; never blocks."""
+        self.link.poll(timeout_s=0.0)
+
+    def close(self) -> None:
+        """Disarm (if configured) and close the socket."""
+        self.link.close()
+
+
+def open_link(cfg: Config) -> VehicleLink:
+    """Return the link named by ``cfg.actuator.link`` ("mavlink" or "log"), not started."""
+    if cfg.actuator.link == "log":
+        return LoggingLink(cfg.limits)
+    return MavlinkVehicleLink(cfg)
