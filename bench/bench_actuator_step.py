@@ -25,7 +25,7 @@ from services.actuator.service import ActuatorService
 
 def run(n: int = 3000) -> dict[str, Any]:
     """Return the median / p95 / max (µs) of ``n`` actuator steps, and the target."""
-    cfg = build_config(None, peer_port_overrides() | {"actuator.link": "log", "actuator.t0": 0.0})
+    cfg = build_config(None, peer_port_overrides() | {"actuator.link": "log", "scenario.t0": 0.0})
     bus = open_session(cfg, "actuator")
     got = [0]
     bus.subscribe(

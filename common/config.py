@@ -54,7 +54,10 @@ class _Section(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 
 
 class Scenario(_Section):
-    """The mission: initial and desired state in G (m, m, m, rad), sampling period (s)."""
+    """The mission: initial and desired state in G (m, m, m, rad), sampling period (s),
+    and ``t0``, the monotonic time (s) at which step 0 starts, the one mission clock of
+    every process on a host (docs/messages.md "Mission clock"; < 0: not agreed, each
+    service takes its own, see there)."""
 
     x_in: list[float]
     x_d: list[float]
@@ -62,6 +65,7 @@ class Scenario(_Section):
     duration_s: float
     seed: int
     tolerance_m: float
+    t0: float
 
 
 class Limits(_Section):
@@ -260,18 +264,13 @@ class Mavlink(_Section):
 class Actuator(_Section):
     """The actuator service (services/actuator/): which vehicle link it drives (``link``:
     "mavlink" = :class:`services.actuator.mavlink_link.MavlinkLink`, "log" = record only,
-    for tests and dry runs), the mission's step-0 time ``t0`` (monotonic s, shared by every
-    process on the host; < 0 = taken from the first plan, docs/messages.md "Actuator
-    timing"), and ``box_tolerance`` (m/s, rad/s), the amount by which a planned control may
-    exceed the input box (9) and still be accepted (it is then clamped to the box)."""
+    for tests and dry runs) and ``box_tolerance`` (m/s, rad/s), the amount by which a
+    planned control may exceed the input box (9) and still be accepted (then clamped)."""
 
     link: Literal["mavlink", "log"]
-    t0: float
     box_tolerance: float
 
     def __post_init__(self) -> None:
-        if not math.isfinite(self.t0):
-            raise ValueError("actuator.t0 must be finite")
         if not (math.isfinite(self.box_tolerance) and 0.0 <= self.box_tolerance <= 1e-3):
             raise ValueError(f"actuator.box_tolerance = {self.box_tolerance} outside [0, 1e-3]")
 
@@ -279,23 +278,19 @@ class Actuator(_Section):
 class PlannerService(_Section):
     """The planner service (services/planner/service.py, docs/messages.md "Mission clock").
 
-    ``t0``: the mission's step-0 time on the host's monotonic clock (s), the same for every
-    process (the launcher writes it); < 0 = the moment the planner is ready. At a trigger
+    Step 0 is ``scenario.t0``, or the moment the planner is ready when that is < 0. At a trigger
     the planner wakes vision ``wake_lead_s`` (s) before the trigger step starts, waits up to
     ``estimate_timeout_s`` (s) for the first good estimate of that wake, and after a failed
     wake tries again no sooner than ``retry_period_s`` (s) later. ``health_period_s``: the
     period of its Health message (s).
     """
 
-    t0: float
     wake_lead_s: float
     estimate_timeout_s: float
     retry_period_s: float
     health_period_s: float
 
     def __post_init__(self) -> None:
-        if not math.isfinite(self.t0):
-            raise ValueError("planner.t0 must be finite")
         for name in ("wake_lead_s", "estimate_timeout_s", "retry_period_s", "health_period_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and 0.0 <= value <= 60.0):

@@ -45,7 +45,7 @@ class Rig:
 def rig(tmp_path: Path) -> Iterator[Rig]:
     overrides = peer_port_overrides()
     t0 = time.monotonic()
-    overrides |= {"actuator.link": "log", "actuator.t0": t0, "scenario.dt": DT}
+    overrides |= {"actuator.link": "log", "scenario.t0": t0, "scenario.dt": DT}
     cfg = build_config(None, overrides)
     cfg_file = write_toml(tmp_path / "actuator.toml", nested(overrides))
     observer = open_session(cfg, "launcher", alive=False)

@@ -135,7 +135,8 @@ def test_paper_policy_triggers_at_the_first_violation_of_19() -> None:
 def test_selftriggered_bound_really_bounds_the_next_optimal_cost() -> None:
     """J*(k_i + d) <= J*(k_i) - L_Q(d) + increase(d) for the d the policy picks, on the
     perturbed plant (the derivation of docs/math.md section 5)."""
-    cfg = default_config(trigger__ultimate_level=0.0)
+    # A generous time budget: this checks the bound, not the speed (a loaded CI machine).
+    cfg = default_config(trigger__ultimate_level=0.0, mpc__time_budget_ms=10_000.0)
     planner = Planner(cfg, policy="selftriggered")
     checker = Planner(cfg, policy="periodic")
     plant = Plant(cfg, seed=5)

@@ -11,7 +11,7 @@ is neutral until a new plan comes from a planner that is alive again. On stop
 (SIGINT / SIGTERM): neutral, then the link disarms and closes.
 
 Timing (docs/messages.md "Actuator timing"): step k starts at ``t0 + k dt`` on the host's
-monotonic clock, ``t0`` from ``[actuator] t0``, or, when that is < 0, from the first
+monotonic clock, ``t0`` from ``[scenario] t0``, or, when that is < 0, from the first
 accepted plan (its ``k_start`` starts when it arrives).
 """
 
@@ -65,7 +65,7 @@ class ActuatorService:
         self.inbox: Inbox[Plan | PeerChange | _Stop] = Inbox(maxsize=64)
         self.stop_event = threading.Event()
         self.clock: StepClock | None = (
-            StepClock(cfg.actuator.t0, cfg.scenario.dt) if cfg.actuator.t0 >= 0 else None
+            StepClock(cfg.scenario.t0, cfg.scenario.dt) if cfg.scenario.t0 >= 0 else None
         )
         self.counters: Counter[str] = Counter()
         self._command_key = keys.command_key(cfg.bus.vehicle_id)

@@ -19,7 +19,7 @@ after its first step has passed is trimmed to the steps still ahead. A Health me
 the counters goes out every ``planner.health_period_s``. SIGINT / SIGTERM: vision is sent to
 sleep, the liveliness token undeclared and the session closed; exit code 0.
 
-The mission clock (docs/messages.md "Mission clock"): step 0 starts at ``planner.t0``
+The mission clock (docs/messages.md "Mission clock"): step 0 starts at ``scenario.t0``
 (monotonic s, written by the launcher), or when the planner is ready if ``t0 < 0``.
 """
 
@@ -57,9 +57,9 @@ _ALARM_FAILED_WAKES = 5
 
 
 def mission_clock(cfg: Config, ready_at: float) -> StepClock:
-    """Return the mission's step clock: step 0 at ``cfg.planner.t0`` (monotonic s), or at
+    """Return the mission's step clock: step 0 at ``cfg.scenario.t0`` (monotonic s), or at
     ``ready_at`` (monotonic s) when ``t0 < 0``; period ``cfg.scenario.dt`` (s)."""
-    t0 = cfg.planner.t0 if cfg.planner.t0 >= 0.0 else ready_at
+    t0 = cfg.scenario.t0 if cfg.scenario.t0 >= 0.0 else ready_at
     return StepClock(t0, cfg.scenario.dt)
 
 
