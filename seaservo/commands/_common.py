@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from common.config import Config, load_config
+
+if TYPE_CHECKING:
+    from seaservo.sim import Measurer
 
 
 def add_mission_arguments(parser: argparse.ArgumentParser, out_default: str) -> None:
@@ -14,6 +17,20 @@ def add_mission_arguments(parser: argparse.ArgumentParser, out_default: str) -> 
     parser.add_argument("--out", default=out_default, help="output directory")
     parser.add_argument("--seed", type=int, help="seed of the plant and disturbances")
     parser.add_argument("--duration", type=float, help="mission length in seconds")
+    parser.add_argument(
+        "--vision",
+        action="store_true",
+        help="measure through the camera: render frames and estimate the pose (no ground truth)",
+    )
+
+
+def measurer_for(args: argparse.Namespace, cfg: Config) -> Measurer | None:
+    """Return the vision measurer when --vision is given, else None (true state)."""
+    if not getattr(args, "vision", False):
+        return None
+    from services.vision.pipeline import VisionMeasurer
+
+    return VisionMeasurer(cfg, seed=cfg.scenario.seed)
 
 
 def config_from_args(args: argparse.Namespace, **extra: Any) -> Config:

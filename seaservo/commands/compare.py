@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from seaservo.commands._common import add_mission_arguments, config_from_args
+from seaservo.commands._common import add_mission_arguments, config_from_args, measurer_for
 
 HELP = "Run the three trigger policies on the same scenario and seed, side by side."
 POLICIES = ("periodic", "paper", "selftriggered")
@@ -23,7 +23,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     out = Path(args.out)
-    results = [run_mission(cfg, policy) for policy in POLICIES]
+    results = [run_mission(cfg, policy, measurer=measurer_for(args, cfg)) for policy in POLICIES]
     for res in results:
         write_run(res, out / res.policy)
     summaries = write_comparison(results, out)

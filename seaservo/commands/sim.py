@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from seaservo.commands._common import add_mission_arguments, config_from_args
+from seaservo.commands._common import add_mission_arguments, config_from_args, measurer_for
 
 HELP = "Run the closed loop in one process; write summary.json, trajectory.csv and plots."
 
@@ -25,7 +25,7 @@ def run(args: argparse.Namespace) -> int:
 
     overrides = {"trigger.policy": args.policy} if args.policy else {}
     cfg = config_from_args(args, **overrides)
-    result = run_mission(cfg)
+    result = run_mission(cfg, measurer=measurer_for(args, cfg))
     summary = write_run(result, Path(args.out))
     print_table([summary])
     sk = summary["station_keeping"]
