@@ -135,8 +135,10 @@ class Water(_Section):
 
 
 class Vision(_Section):
-    """Pose estimator settings (services/vision/estimator.py, docs/vision.md)."""
+    """Frame source of the vision service (``source``: "sim", "device:N" or "file:PATH")
+    and the pose estimator settings (services/vision/estimator.py, docs/vision.md)."""
 
+    source: str
     refine: Literal["edges", "subpix", "contour", "none"]
     pose: Literal["4dof", "6dof"]
     max_reproj_px: float
@@ -146,6 +148,31 @@ class Vision(_Section):
     corner_sigma_px: float
     roi_margin: float
     roi_min_px: int
+
+    def __post_init__(self) -> None:
+        if not (
+            self.source == "sim"
+            or (self.source.startswith("device:") and len(self.source) > 7)
+            or (self.source.startswith("file:") and len(self.source) > 5)
+        ):
+            raise ValueError(
+                f"vision.source = {self.source!r}: use 'sim', 'device:N' or 'file:PATH'"
+            )
+
+
+class Simplant(_Section):
+    """The simulated world's process (services/simplant/service.py): ``substeps`` samples
+    of the vehicle's applied velocity per control step, and ``camera_fps`` (Hz), the frame
+    rate of the simulated camera while vision asks for frames."""
+
+    substeps: int
+    camera_fps: float
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.substeps <= 100:
+            raise ValueError(f"simplant.substeps = {self.substeps} outside [1, 100]")
+        if not (math.isfinite(self.camera_fps) and 0.5 <= self.camera_fps <= 120.0):
+            raise ValueError(f"simplant.camera_fps = {self.camera_fps} outside [0.5, 120]")
 
 
 class Disturbance(_Section):
@@ -357,6 +384,7 @@ class Config(_Section):
     bus: Bus
     actuator: Actuator
     planner: PlannerService
+    simplant: Simplant
 
     @property
     def a(self) -> float:

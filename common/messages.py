@@ -297,10 +297,15 @@ class PowerCommand(Message, tag="power", kw_only=True):
     state: Literal["awake", "asleep"]
     wake_id: int
     until_k: int = -1
+    #: the waker's prediction of the state at the wake [chi, y, z, psi] (G, m, rad), or
+    #: empty: guides vision's region of interest and its choice of the planar solution
+    predicted: list[float] = []
 
     def __post_init__(self) -> None:
         self._check_header()
         _text("target", self.target, empty=False)
+        if self.predicted:
+            _state("predicted", self.predicted)
         if self.wake_id < 0 or (self.state == "awake" and self.wake_id == 0):
             _fail("range", f"wake_id = {self.wake_id} (must be > 0 to wake)")
         if self.until_k < -1:

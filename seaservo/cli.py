@@ -17,6 +17,7 @@ from common.config import ConfigError
 COMMANDS: dict[str, str] = {
     "sim": "sim",
     "compare": "compare",
+    "demo": "demo",
     "target": "target",
     "record": "record",
 }
@@ -24,6 +25,7 @@ COMMANDS: dict[str, str] = {
 _HELP: dict[str, str] = {
     "sim": "run the closed loop in one process and write summary.json, trajectory.csv, plots",
     "compare": "run periodic, paper and selftriggered on the same scenario and seed",
+    "demo": "run the paper's experiment as the distributed system (four processes)",
     "target": "write the printable fiducial target (PNG at true scale with DPI, SVG)",
     "record": "record a rendered mission to a video file (FFV1 lossless) with its true states",
 }

@@ -39,12 +39,26 @@ class Measurement:
     reason: str = ""
 
 
+class MeasurementLike(Protocol):
+    """What a measurer returns: ``state`` in G (m, rad) or None, with ``reason``."""
+
+    @property
+    def state(self) -> FloatArray | None:
+        """The measured state, or None when there is no measurement."""
+        ...
+
+    @property
+    def reason(self) -> str:
+        """Why there is no measurement ("" when there is one)."""
+        ...
+
+
 class Measurer(Protocol):
     """Turns the true state (and the planner's prediction) into a measurement."""
 
     frames: int
 
-    def measure(self, x_true: FloatArray, x_pred: FloatArray | None, k: int) -> Measurement:
+    def measure(self, x_true: FloatArray, x_pred: FloatArray | None, k: int) -> MeasurementLike:
         """Return the measurement of step ``k``; ``x_pred`` is the planner's prediction."""
         ...
 

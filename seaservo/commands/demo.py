@@ -1,0 +1,74 @@
+"""``seaservo demo``: the paper's experiment as the distributed system (four processes)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from common.config import ConfigError
+
+HELP = "Run the paper's experiment with the four services over Zenoh and MAVLink."
+POLICIES = ("selftriggered", "periodic")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the options of ``seaservo demo``."""
+    parser.add_argument(
+        "--policy",
+        choices=["periodic", "paper", "selftriggered"],
+        help="one policy (default: selftriggered and periodic, side by side)",
+    )
+    parser.add_argument("--config", help="TOML file merged over the defaults")
+    parser.add_argument("--out", default="runs/demo", help="output directory")
+    parser.add_argument("--duration", type=float, help="mission length in seconds")
+    parser.add_argument("--startup", type=float, default=8.0, help="seconds before step 0")
+
+
+def _table(path: str | None) -> dict[str, Any]:
+    if path is None:
+        return {}
+    try:
+        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise ConfigError(f"config file not found: {path}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: malformed TOML: {exc}") from exc
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the mission(s); return 0 only when every run converged without a violation."""
+    from common.config import build_config
+    from seaservo.demo import run_distributed
+    from seaservo.report import _jsonable, print_table
+
+    table = _table(args.config)
+    build_config(table)  # refuse a broken or unsafe config before anything starts
+    out = Path(args.out)
+    policies = [args.policy] if args.policy else list(POLICIES)
+    summaries = []
+    for policy in policies:
+        print(f"seaservo demo: {policy} (four processes, startup {args.startup:.0f} s) ...")
+        summary = run_distributed(
+            table, out / policy, policy, duration_s=args.duration, startup_s=args.startup
+        )
+        (out / policy / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
+        summaries.append(summary)
+    (out / "summary.json").write_text(json.dumps(_jsonable(summaries[0]), indent=2))
+    if len(summaries) > 1:
+        (out / "comparison.json").write_text(json.dumps(_jsonable(summaries), indent=2))
+    print_table(summaries)
+    for s in summaries:
+        cpu = ", ".join(f"{k} {v:.2f}" for k, v in s["cpu_s"].items())
+        print(
+            f"{s['policy']}: vision frames {s['vision_frames']}, rendered {s['frames_rendered']},"
+            f" MAVLink commands {s['mavlink_commands']}, CPU s: {cpu}"
+        )
+    ok = all(
+        s["converged"] and s["max_state_violation"] == 0 and s["max_input_violation"] == 0
+        for s in summaries
+    )
+    print(f"wrote {out}/summary.json" + (" and comparison.json" if len(summaries) > 1 else ""))
+    return 0 if ok else 1

@@ -1,0 +1,223 @@
+"""The distributed mission: four service processes over Zenoh, observed from outside.
+
+Owns: writing the run's config (one mission clock ``scenario.t0`` for every process,
+free loopback ports for the Zenoh mesh and the MAVLink link), starting simplant, vision,
+planner and actuator under one :class:`common.procs.ProcessGroup`, recording what they
+publish (truth, plans, commands, estimates, power commands, health) from an observer
+session, stopping them all cleanly (also on Ctrl-C or when one of them dies), and turning
+the record into the same summary as the one-process ``seaservo sim`` plus the figures that
+only a distributed run has (frames, MAVLink commands, CPU seconds per process).
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common import keys
+from common.bus import open_session
+from common.clock import now
+from common.config import Config, build_config
+from common.messages import Command, Estimate, Health, Plan, PowerCommand, Truth
+from common.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
+from seaservo.report import build_summary
+from seaservo.sim import MissionResult
+from services.planner.core import PlanResult
+from services.planner.trigger import TriggerDecision
+
+__all__ = ["SERVICES", "DistributedRecord", "free_udp_port", "run_distributed"]
+
+log = logging.getLogger("seaservo.demo")
+
+#: start order: the world first (the vehicle must answer the actuator's handshake)
+SERVICES = ("simplant", "vision", "planner", "actuator")
+
+
+def free_udp_port() -> int:
+    """Return a UDP port on 127.0.0.1 that is free now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class DistributedRecord:
+    """What the observer saw, by message type (appended from Zenoh's threads)."""
+
+    truth: dict[int, list[float]] = field(default_factory=dict)
+    commands: dict[int, Command] = field(default_factory=dict)
+    plans: list[Plan] = field(default_factory=list)
+    estimates: list[Estimate] = field(default_factory=list)
+    power: list[PowerCommand] = field(default_factory=list)
+    health: dict[str, Health] = field(default_factory=dict)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def on_truth(self, m: Truth) -> None:
+        with self.lock:
+            self.truth[m.k] = list(m.state)
+
+    def on_command(self, m: Command) -> None:
+        with self.lock:
+            self.commands[m.k] = m
+
+    def on_plan(self, m: Plan) -> None:
+        with self.lock:
+            self.plans.append(m)
+
+    def on_estimate(self, m: Estimate) -> None:
+        with self.lock:
+            self.estimates.append(m)
+
+    def on_power(self, m: PowerCommand) -> None:
+        with self.lock:
+            self.power.append(m)
+
+    def on_health(self, m: Health) -> None:
+        with self.lock:
+            self.health[m.service] = m
+
+
+def run_config(
+    cfg_table: dict[str, Any], policy: str, startup_s: float
+) -> tuple[Config, dict[str, Any]]:
+    """Return the Config of one distributed run and its overrides: the user's table with the
+    policy, free ports and the mission clock ``scenario.t0 = now + startup_s``."""
+    udp = free_udp_port()
+    overrides: dict[str, Any] = peer_port_overrides()
+    overrides |= {
+        "trigger.policy": policy,
+        "scenario.t0": now() + startup_s,
+        "mavlink.url": f"udpin:127.0.0.1:{udp}",
+        "vehicle.url": f"udpout:127.0.0.1:{udp}",
+    }
+    return build_config(cfg_table, overrides), overrides
+
+
+def _plan_result(p: Plan) -> PlanResult:
+    """Return a PlanResult view of a received Plan message (for the shared summary)."""
+    return PlanResult(
+        k_start=p.k_start,
+        controls=np.asarray(p.controls, dtype=float),
+        states=np.asarray(p.states, dtype=float),
+        d=p.d_i,
+        status=p.status,
+        solver_status="remote",
+        cost=p.J,
+        alpha_f=float("nan"),
+        solve_ms=p.solve_ms,
+        decision=TriggerDecision(p.d_i, "remote"),
+    )
+
+
+def mission_result(cfg: Config, policy: str, rec: DistributedRecord, steps: int) -> MissionResult:
+    """Return the record as a MissionResult on the step grid k = 0..steps (true state
+    before each step, the control the actuator sent at each step, 1 where a plan began)."""
+    states = np.empty((steps + 1, 4))
+    states[0] = cfg.scenario.x_in
+    for k in range(1, steps + 1):
+        states[k] = rec.truth.get(k, states[k - 1])
+    controls = np.zeros((steps, 3))
+    for k in range(steps):
+        c = rec.commands.get(k)
+        if c is not None:
+            controls[k] = (c.u, c.w, c.r)
+    triggered = np.zeros(steps, dtype=int)
+    plans = [p for p in rec.plans if 0 <= p.k_start < steps]
+    for p in plans:
+        triggered[p.k_start] = 1
+    t = np.arange(steps + 1, dtype=np.float64) * cfg.scenario.dt
+    result = MissionResult(cfg, policy, t, states, controls, triggered)
+    result.plans = [_plan_result(p) for p in plans]
+    result.measured = [
+        (e.k, np.asarray(e.state, dtype=float)) for e in rec.estimates if e.ok and 0 <= e.k <= steps
+    ]
+    vision = rec.health.get("vision")
+    result.frames = int(vision.counters.get("frames_processed", 0)) if vision else 0
+    return result
+
+
+def run_distributed(
+    cfg_table: dict[str, Any],
+    out: Path,
+    policy: str,
+    *,
+    duration_s: float | None = None,
+    startup_s: float = 8.0,
+    stop: threading.Event | None = None,
+) -> dict[str, Any]:
+    """Run one distributed mission and return its summary (also written by the caller).
+
+    ``cfg_table`` is the user's TOML table (merged over the defaults); ``out`` receives
+    ``config.toml`` and ``logs/``. Raises RuntimeError when a service fails to start.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    cfg, overrides = run_config(cfg_table, policy, startup_s)
+    duration = duration_s or cfg.scenario.duration_s
+    steps = round(duration / cfg.scenario.dt)
+    table = dict(cfg_table)
+    for key, value in nested(overrides).items():
+        table[key] = {**table.get(key, {}), **value} if isinstance(value, dict) else value
+    cfg_path = write_toml(out / "config.toml", table)
+    stop = stop or threading.Event()
+    rec = DistributedRecord()
+    observer = open_session(cfg, "launcher", alive=False)
+    vid = cfg.bus.vehicle_id
+    try:
+        observer.subscribe(keys.truth_key(vid), Truth, rec.on_truth)
+        observer.subscribe(keys.command_key(vid), Command, rec.on_command)
+        observer.subscribe(keys.plan_key(vid), Plan, rec.on_plan)
+        observer.subscribe(keys.estimate_key(vid), Estimate, rec.on_estimate)
+        observer.subscribe(keys.power_key(vid), PowerCommand, rec.on_power)
+        observer.subscribe(keys.health_pattern(vid), Health, rec.on_health)
+        group = ProcessGroup(
+            [ServiceSpec(n) for n in SERVICES], config=cfg_path, log_dir=out / "logs"
+        )
+        with group:
+            group.start()
+            group.wait_alive(observer, timeout=max(1.0, cfg.scenario.t0 - now() - 0.2))
+            t_end = cfg.scenario.t0 + (steps + 1) * cfg.scenario.dt + 0.3
+            died: list[str] = []
+            while now() < t_end and not stop.is_set():
+                died = [n for n in SERVICES if group.poll(n) is not None]
+                if died:
+                    break
+                time.sleep(0.1)
+            results = group.stop()
+        if died:
+            tails = "; ".join(f"{n}: {group.log_tail(n, 600)}" for n in died)
+            raise RuntimeError(f"service(s) {', '.join(died)} exited during the mission: {tails}")
+    finally:
+        observer.close()
+    with rec.lock:
+        result = mission_result(cfg, policy, rec, steps)
+        summary = build_summary(result)
+        simplant = rec.health.get("simplant")
+        vision = rec.health.get("vision")
+        sim_counters = simplant.counters if simplant else {}
+        summary.update(
+            {
+                "distributed": True,
+                "vision_frames": result.frames,
+                "frames_rendered": int(sim_counters.get("frames_rendered", 0)),
+                "frames_while_asleep": int(vision.counters.get("frames_while_asleep", 0))
+                if vision
+                else 0,
+                "mavlink_commands": int(sim_counters.get("vehicle.setpoints", 0))
+                + int(sim_counters.get("vehicle.manual_controls", 0)),
+                "commands_sent": len(rec.commands),
+                "neutral_commands": sum(c.neutral for c in rec.commands.values()),
+                "truth_steps": len(rec.truth),
+                "estimates": len(rec.estimates),
+                "wakes": sum(p.state == "awake" for p in rec.power),
+                "cpu_s": {name: r.cpu_s for name, r in results.items()},
+                "exit_codes": {name: r.returncode for name, r in results.items()},
+            }
+        )
+    return summary

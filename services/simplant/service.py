@@ -1,0 +1,204 @@
+"""The simplant service: the simulated world as a process.
+
+Owns, in one real-time loop on the mission clock (``scenario.t0``, ``scenario.dt``):
+
+- the vehicle: an ArduSub-like MAVLink 2 endpoint (``services.simplant.vehicle``) that the
+  actuator commands exactly as it would a real autopilot;
+- the plant (6): stepped at every step boundary with the mean of the velocity the vehicle
+  actually applied (first-order thrust response, sampled ``simplant.substeps`` times per
+  step), plus sway and current (``services.simplant.plant``);
+- the camera: while vision asks (``vision/camera``), frames rendered at the current true
+  state at ``simplant.camera_fps`` on ``simplant/frame``, stamped with the wake they
+  answer; none otherwise;
+- ground truth on ``simplant/truth`` once per step, for tests and telemetry only (no other
+  service may use it for control).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+
+import numpy as np
+
+from common import keys
+from common.bus import Bus, Inbox, open_session
+from common.clock import StepClock, now
+from common.config import Config, ConfigError, load_config
+from common.messages import Frame, Health, PowerCommand, Truth
+from common.model import current_step, nominal_step
+from services.simplant.camera import UnderwaterCamera
+from services.simplant.plant import Plant
+from services.simplant.vehicle import ArduSubVehicle
+
+__all__ = ["SimplantService", "main"]
+
+log = logging.getLogger("seaservo.simplant")
+SERVICE = "simplant"
+
+
+class SimplantService:
+    """The simulated vehicle, camera and world, on the mission clock."""
+
+    def __init__(self, cfg: Config, bus: Bus, stop: threading.Event | None = None) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.vid = cfg.bus.vehicle_id
+        self.stop = stop or threading.Event()
+        self.dt = cfg.scenario.dt
+        self.plant = Plant(cfg)
+        self.camera = UnderwaterCamera(cfg, seed=cfg.scenario.seed)
+        self.vehicle = ArduSubVehicle(cfg.vehicle)
+        self.requests: Inbox[PowerCommand] = Inbox(maxsize=16)
+        bus.subscribe(keys.camera_key(self.vid), PowerCommand, self.requests.put)
+        self.camera_on = False
+        self.wake_id = 0
+        self.seq = 0
+        self.k = 0  # the step in progress
+        self.counters: dict[str, int] = {"steps": 0, "frames_rendered": 0, "camera_requests": 0}
+        self._v_sum = np.zeros(3)
+        self._v_n = 0
+        self._last_health = 0.0
+
+    def _camera_request(self, req: PowerCommand) -> None:
+        if req.target != "camera":
+            return
+        self.counters["camera_requests"] += 1
+        self.camera_on = req.state == "awake"
+        if self.camera_on:
+            self.wake_id = req.wake_id
+
+    def _state_now(self, t: float, clock: StepClock) -> np.ndarray:
+        """Return the true state at ``t``: the last step's state advanced by the velocity
+        applied now over the part of the step already gone (m, rad)."""
+        frac = max(0.0, min(self.dt, t - clock.time_of(self.k)))
+        V = self.vehicle.body_velocity(t)
+        return np.asarray(nominal_step(self.plant.state, V, frac), dtype=float)
+
+    def _render(self, t: float, clock: StepClock) -> None:
+        x = self._state_now(t, clock)
+        image = self.camera.render(x, self.seq)
+        h, w = image.shape[:2]
+        self.bus.publish(
+            keys.frame_key(self.vid),
+            Frame(
+                stamp=now(),
+                k=max(-1, self.k),
+                seq=self.seq,
+                camera_stamp=t,
+                wake_id=self.wake_id,
+                width=w,
+                height=h,
+                encoding="bgr8",
+                data=image.tobytes(),
+            ),
+        )
+        self.seq += 1
+        self.counters["frames_rendered"] += 1
+
+    def _step(self, t: float) -> None:
+        """Close step ``k``: apply the mean applied velocity to the plant, publish truth."""
+        V = self._v_sum / self._v_n if self._v_n else np.zeros(3)
+        x = self.plant.step(V)
+        self._v_sum[:] = 0.0
+        self._v_n = 0
+        self.k += 1
+        self.counters["steps"] += 1
+        dist = self.plant.last
+        self.vehicle.set_state(x.tolist(), t)
+        self.bus.publish(
+            keys.truth_key(self.vid),
+            Truth(
+                stamp=t,
+                k=self.k,
+                state=[float(v) for v in x],
+                sway=float(dist.v) if dist else 0.0,
+                current=self._current_velocity(dist.delta_c if dist else 0.0),
+            ),
+        )
+
+    def _current_velocity(self, speed: float) -> list[float]:
+        """Return the current's velocity in G (m/s) for ``speed``, eq. (5) divided by dt."""
+        d = self.cfg.disturbance
+        beta, alpha = math.radians(d.current_beta_deg), math.radians(d.current_alpha_deg)
+        return [float(v) for v in current_step(speed, beta, alpha, 1.0)[:3]]
+
+    def _health(self, t: float) -> None:
+        if t - self._last_health < self.cfg.planner.health_period_s:
+            return
+        self._last_health = t
+        counters = dict(self.counters)
+        counters.update({f"vehicle.{k}": int(v) for k, v in self.vehicle.counters.items()})
+        counters["vehicle.armed"] = int(self.vehicle.armed)
+        self.bus.publish(
+            keys.health_key(self.vid, SERVICE),
+            Health(stamp=t, k=max(-1, self.k), service=SERVICE, state="ok", counters=counters),
+        )
+
+    def run(self, clock: StepClock) -> int:
+        """Run the world until ``stop`` is set; return the exit code (0).
+
+        Before ``clock.t0`` the plant holds x_in (the mission has not started); the vehicle
+        endpoint already answers heartbeats, arming and mode changes.
+        """
+        sub_dt = self.dt / self.cfg.simplant.substeps
+        frame_dt = 1.0 / self.cfg.simplant.camera_fps
+        self.vehicle.set_state(self.plant.state.tolist(), now())
+        next_sub = clock.t0
+        next_frame = 0.0
+        while not self.stop.is_set():
+            t = now()
+            wake = min(next_sub, next_frame if self.camera_on else next_sub)
+            self.vehicle.poll(t, timeout_s=max(0.0, min(0.02, wake - t)))
+            for req in self.requests.drain():
+                self._camera_request(req)
+            t = now()
+            if t >= next_sub:
+                if t >= clock.t0:
+                    self._v_sum += np.asarray(self.vehicle.body_velocity(t), dtype=float)
+                    self._v_n += 1
+                    while t >= clock.time_of(self.k + 1):
+                        self._step(t)
+                next_sub = max(next_sub + sub_dt, t - sub_dt)
+            if self.camera_on and t >= next_frame and t >= clock.t0 - 1.0:
+                self._render(t, clock)
+                next_frame = t + frame_dt
+            self._health(t)
+        self.vehicle.close()
+        return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m services.simplant --config F``: run the simulated world; exit code."""
+    parser = argparse.ArgumentParser(prog="python -m services.simplant", description=__doc__)
+    parser.add_argument("--config", help="TOML config merged over the defaults")
+    parser.add_argument("--log-level", default="WARNING")
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s simplant %(levelname)s %(message)s"
+    )
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        print(f"simplant: configuration refused: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        bus = open_session(cfg, SERVICE, alive=False)
+    except Exception as exc:
+        print(f"simplant: cannot open the bus: {exc}", file=sys.stderr)
+        return 1
+    try:
+        service = SimplantService(cfg, bus, stop)
+        bus.declare_alive()
+        t0 = cfg.scenario.t0 if cfg.scenario.t0 >= 0 else now()
+        return service.run(StepClock(t0, cfg.scenario.dt))
+    finally:
+        bus.close()

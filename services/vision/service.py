@@ -1,0 +1,297 @@
+"""The vision service: frames in, pose estimates out, only while the planner wants one.
+
+Owns: the power state of the camera pipeline. Asleep, it neither grabs nor processes a
+frame (frames that still arrive are dropped and counted). Woken by the planner
+(``PowerCommand(awake, wake_id)`` on ``planner/power``) it starts the camera, estimates
+the pose from each fresh frame of that wake, and publishes an ``Estimate`` for each
+(ok, or not ok with the reason); after the first ok estimate it stops the camera and idles
+until the planner's next command. The estimator is ``services.vision.estimator``.
+
+Frame sources (``vision.source``): ``"sim"``, frames published by simplant on
+``simplant/frame`` while vision asks for them on ``vision/camera``; ``"device:N"`` or
+``"file:PATH"``, read through OpenCV while awake (``services.vision.sources``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from common import keys
+from common.bus import Bus, Inbox, open_session
+from common.clock import now
+from common.config import Config, ConfigError, load_config
+from common.messages import Estimate, Frame, Health, PowerCommand
+from services.vision.estimator import NoEstimate, PoseEstimate, PoseEstimator
+
+__all__ = ["VisionService", "frame_image", "main"]
+
+log = logging.getLogger("seaservo.vision")
+
+SERVICE = "vision"
+_SLICE_S = 0.1
+
+
+def frame_image(frame: Frame) -> npt.NDArray[np.uint8] | None:
+    """Return the image of a Frame message as a uint8 array (H, W[, 3]), or None when its
+    size does not match its encoding (a corrupt frame)."""
+    data = np.frombuffer(frame.data, dtype=np.uint8)
+    if frame.encoding == "gray8" and data.size == frame.width * frame.height:
+        return data.reshape(frame.height, frame.width)
+    if frame.encoding == "bgr8" and data.size == frame.width * frame.height * 3:
+        return data.reshape(frame.height, frame.width, 3)
+    if frame.encoding in ("jpeg", "png"):
+        import cv2
+
+        img = cv2.imdecode(data, cv2.IMREAD_COLOR)
+        return None if img is None else np.asarray(img, dtype=np.uint8)
+    return None
+
+
+class VisionService:
+    """The vision process's loop around one PoseEstimator (built once)."""
+
+    def __init__(self, cfg: Config, bus: Bus, stop: threading.Event | None = None) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.vid = cfg.bus.vehicle_id
+        self.stop = stop or threading.Event()
+        self.estimator = PoseEstimator(cfg)
+        self.counters: dict[str, int] = {
+            "wakes": 0,
+            "frames_processed": 0,
+            "frames_while_asleep": 0,
+            "frames_stale": 0,
+            "frames_corrupt": 0,
+            "estimates_ok": 0,
+            "estimates_failed": 0,
+        }
+        self.awake = False
+        self.wake_id = 0
+        self.predicted: list[float] | None = None
+        self.done = False  # an ok estimate of this wake was sent
+        self.power: Inbox[PowerCommand] = Inbox(maxsize=16)
+        self.frames: Inbox[Frame] = Inbox(maxsize=2)  # only the newest frames matter
+        self.source_kind = cfg.vision.source
+        self._source: Any = None
+        bus.subscribe(keys.power_key(self.vid), PowerCommand, self._on_power)
+        if self.source_kind == "sim":
+            bus.subscribe(keys.frame_key(self.vid), Frame, self._on_frame)
+        self._last_health = 0.0
+
+    # -- callbacks (Zenoh's thread: never block) --------------------------------------
+    def _on_power(self, msg: PowerCommand) -> None:
+        if msg.target == SERVICE:
+            self.power.put(msg)
+
+    def _on_frame(self, msg: Frame) -> None:
+        if not self.awake or self.done:
+            self.counters["frames_while_asleep"] += 1
+            return
+        self.frames.put(msg)
+
+    # -- camera control ---------------------------------------------------------------
+    def _camera(self, on: bool, k: int) -> None:
+        """Start or stop the frame source (simplant's camera, or the OpenCV capture)."""
+        if self.source_kind == "sim":
+            self.bus.publish(
+                keys.camera_key(self.vid),
+                PowerCommand(
+                    stamp=now(),
+                    k=max(-1, k),
+                    target="camera",
+                    state="awake" if on else "asleep",
+                    wake_id=self.wake_id if on else 0,
+                ),
+            )
+        elif on and self._source is None:
+            from services.vision.sources import open_source
+
+            self._source = open_source(self.source_kind, self.cfg)
+        elif not on and self._source is not None:
+            self._source.close()
+            self._source = None
+
+    def _apply_power(self, cmd: PowerCommand) -> None:
+        if cmd.state == "awake":
+            self.awake, self.done = True, False
+            self.wake_id = cmd.wake_id
+            self.predicted = list(cmd.predicted) if cmd.predicted else None
+            self.counters["wakes"] += 1
+            self.frames.drain()  # frames of an earlier wake are not fresh
+            self._camera(True, cmd.k)
+        else:
+            if self.awake and not self.done:
+                self._camera(False, cmd.k)
+            self.awake = False
+            self.frames.drain()
+
+    # -- estimation -------------------------------------------------------------------
+    def process(self, image: Any, k: int, frame_stamp: float) -> Estimate:
+        """Estimate the pose in ``image`` (frame of step ``k``, taken at ``frame_stamp``
+        monotonic s) and return the Estimate message for the current wake."""
+        self.counters["frames_processed"] += 1
+        result = self.estimator.estimate(image, self.predicted)
+        if isinstance(result, PoseEstimate):
+            self.counters["estimates_ok"] += 1
+            return Estimate(
+                stamp=now(),
+                k=k,
+                ok=True,
+                wake_id=self.wake_id,
+                frame_stamp=frame_stamp,
+                state=[float(v) for v in result.x],
+                covariance=[float(v) for v in np.asarray(result.covariance).ravel()],
+                reproj_px=float(result.reproj_px),
+                n_corners=int(result.n_corners),
+                range_m=float(result.range_m),
+            )
+        assert isinstance(result, NoEstimate)
+        self.counters["estimates_failed"] += 1
+        return Estimate(
+            stamp=now(),
+            k=k,
+            ok=False,
+            wake_id=self.wake_id,
+            frame_stamp=frame_stamp,
+            reason=str(result.reason.value),
+        )
+
+    def _handle_frame(self, frame: Frame) -> None:
+        if frame.wake_id != self.wake_id:
+            self.counters["frames_stale"] += 1
+            return
+        image = frame_image(frame)
+        if image is None:
+            self.counters["frames_corrupt"] += 1
+            est = Estimate(
+                stamp=now(),
+                k=frame.k,
+                ok=False,
+                wake_id=self.wake_id,
+                frame_stamp=frame.camera_stamp,
+                reason="corrupt_frame",
+            )
+        else:
+            est = self.process(image, frame.k, frame.camera_stamp)
+        self._publish_estimate(est)
+
+    def _publish_estimate(self, est: Estimate) -> None:
+        self.bus.publish(keys.estimate_key(self.vid), est)
+        if est.ok:
+            self.done = True
+            self._camera(False, est.k)
+
+    def _read_device_frame(self) -> None:
+        """Grab and process one frame from an OpenCV source (device or file)."""
+        frame = self._source.read() if self._source is not None else None
+        if frame is None:
+            est = Estimate(
+                stamp=now(),
+                k=-1,
+                ok=False,
+                wake_id=self.wake_id,
+                frame_stamp=now(),
+                reason="no_frame",
+            )
+            self._publish_estimate(est)
+            self.stop.wait(0.05)
+            return
+        self._publish_estimate(self.process(frame.image, -1, now()))
+
+    # -- loop -------------------------------------------------------------------------
+    def _health(self) -> None:
+        t = now()
+        if t - self._last_health < self.cfg.planner.health_period_s:
+            return
+        self._last_health = t
+        counters = dict(self.counters)
+        counters.update({f"bus.{k}": v for k, v in self.bus.counters().items()})
+        self.bus.publish(
+            keys.health_key(self.vid, SERVICE),
+            Health(
+                stamp=t,
+                k=-1,
+                service=SERVICE,
+                state="awake" if self.awake and not self.done else "asleep",
+                counters=counters,
+            ),
+        )
+
+    def run(self) -> int:
+        """Serve wakes until ``stop`` is set; return the exit code (0)."""
+        try:
+            while not self.stop.is_set():
+                for cmd in self.power.drain():
+                    self._apply_power(cmd)
+                if self.awake and not self.done:
+                    if self.source_kind == "sim":
+                        frame = self.frames.get(timeout=_SLICE_S)
+                        if frame is not None and len(self.power) == 0:
+                            self._handle_frame(frame)
+                    else:
+                        self._read_device_frame()
+                else:
+                    waited = self.power.get(timeout=_SLICE_S)
+                    if waited is not None:
+                        self._apply_power(waited)
+                self._health()
+        finally:
+            if self.awake and not self.done:
+                self._camera(False, -1)
+            self.last_health_final()
+        return 0
+
+    def last_health_final(self) -> None:
+        """Publish a final Health (state "stopped") with the counters."""
+        try:
+            self.bus.publish(
+                keys.health_key(self.vid, SERVICE),
+                Health(
+                    stamp=now(),
+                    k=-1,
+                    service=SERVICE,
+                    state="stopped",
+                    counters=dict(self.counters),
+                ),
+            )
+        except Exception as exc:  # closing down: a lost message is no reason to crash
+            log.debug("final health not sent: %s", exc)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m services.vision --config F``: run the vision service; exit code."""
+    parser = argparse.ArgumentParser(prog="python -m services.vision", description=__doc__)
+    parser.add_argument("--config", help="TOML config merged over the defaults")
+    parser.add_argument("--log-level", default="WARNING")
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s vision %(levelname)s %(message)s"
+    )
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        print(f"vision: configuration refused: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        bus = open_session(cfg, SERVICE, alive=False)
+    except Exception as exc:
+        print(f"vision: cannot open the bus: {exc}", file=sys.stderr)
+        return 1
+    try:
+        service = VisionService(cfg, bus, stop)  # estimator built before we say "alive"
+        bus.declare_alive()
+        return service.run()
+    finally:
+        bus.close()
