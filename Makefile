@@ -28,7 +28,7 @@ test: lint
 	$(VENV)/bin/pytest -q
 
 demo: $(STAMP)
-	$(VENV)/bin/seaservo compare --out $(OUT)
+	$(VENV)/bin/seaservo demo --out $(OUT)
 
 compare: $(STAMP)
 	$(VENV)/bin/seaservo compare --out runs/compare

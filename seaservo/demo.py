@@ -32,7 +32,14 @@ from seaservo.sim import MissionResult
 from services.planner.core import PlanResult
 from services.planner.trigger import TriggerDecision
 
-__all__ = ["SERVICES", "DistributedRecord", "free_udp_port", "run_distributed"]
+__all__ = [
+    "SERVICES",
+    "DistributedRecord",
+    "awake_windows",
+    "estimates_outside_wake",
+    "free_udp_port",
+    "run_distributed",
+]
 
 log = logging.getLogger("seaservo.demo")
 
@@ -143,6 +150,29 @@ def mission_result(cfg: Config, policy: str, rec: DistributedRecord, steps: int)
     return result
 
 
+def awake_windows(rec: DistributedRecord) -> list[tuple[float, float]]:
+    """Return the intervals (monotonic s) during which the planner had vision awake."""
+    windows: list[tuple[float, float]] = []
+    start: float | None = None
+    for p in sorted(rec.power, key=lambda m: m.stamp):
+        if p.state == "awake" and start is None:
+            start = p.stamp
+        elif p.state == "asleep" and start is not None:
+            windows.append((start, p.stamp))
+            start = None
+    if start is not None:
+        windows.append((start, float("inf")))
+    return windows
+
+
+def estimates_outside_wake(rec: DistributedRecord) -> int:
+    """Return how many estimates were made from a frame taken while vision was asleep."""
+    windows = awake_windows(rec)
+    return sum(
+        not any(a - 1e-3 <= e.frame_stamp <= b + 1e-3 for a, b in windows) for e in rec.estimates
+    )
+
+
 def run_distributed(
     cfg_table: dict[str, Any],
     out: Path,
@@ -182,6 +212,9 @@ def run_distributed(
         with group:
             group.start()
             group.wait_alive(observer, timeout=max(1.0, cfg.scenario.t0 - now() - 0.2))
+            while now() < cfg.scenario.t0 and not stop.is_set():
+                time.sleep(min(0.05, max(0.0, cfg.scenario.t0 - now())))
+            cpu_start = {n: group.cpu_seconds(n) for n in SERVICES}
             t_end = cfg.scenario.t0 + (steps + 1) * cfg.scenario.dt + 0.3
             died: list[str] = []
             while now() < t_end and not stop.is_set():
@@ -189,6 +222,7 @@ def run_distributed(
                 if died:
                     break
                 time.sleep(0.1)
+            cpu_mission = {n: group.cpu_seconds(n) - cpu_start[n] for n in SERVICES}
             results = group.stop()
         if died:
             tails = "; ".join(f"{n}: {group.log_tail(n, 600)}" for n in died)
@@ -216,7 +250,9 @@ def run_distributed(
                 "truth_steps": len(rec.truth),
                 "estimates": len(rec.estimates),
                 "wakes": sum(p.state == "awake" for p in rec.power),
-                "cpu_s": {name: r.cpu_s for name, r in results.items()},
+                "cpu_s": cpu_mission,
+                "cpu_total_s": {name: r.cpu_s for name, r in results.items()},
+                "estimates_outside_wake": estimates_outside_wake(rec),
                 "exit_codes": {name: r.returncode for name, r in results.items()},
             }
         )

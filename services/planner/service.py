@@ -42,6 +42,7 @@ from common.bus import Bus, BusError, Inbox, open_session
 from common.clock import StepClock, now, sleep_until
 from common.config import Config, ConfigError, load_config
 from common.messages import Estimate, Health, Plan, PowerCommand
+from common.model import nominal_step
 from services.planner.core import Planner, PlanResult
 
 __all__ = ["PlannerService", "main", "mission_clock"]
@@ -194,9 +195,13 @@ class PlannerService:
             if not self.stop.is_set():
                 self.publish_power("asleep", k, wake_id, until_k=next_k)
             return next_k
-        # The plan starts at the step of the measured frame (normally k itself).
+        # The plan starts at the step of the measured frame (normally k itself); a frame
+        # taken before that step starts (the wake lead) is predicted forward to its start.
         k_plan = max(k, min(est.k, self.clock.step_now()))
-        result = self.planner.plan(np.asarray(est.state, dtype=float), k_plan)
+        x_meas = self.advance(
+            np.asarray(est.state, dtype=float), est.frame_stamp, self.clock.time_of(k_plan)
+        )
+        result = self.planner.plan(x_meas, k_plan)
         self.count("solves")
         self.count({"optimal": "optimal", "fallback": "fallbacks"}.get(result.status, "holds"))
         self.last = result
@@ -235,6 +240,34 @@ class PlannerService:
             plan.solve_ms,
         )
         return next_k
+
+    def control_at(self, j: int) -> np.ndarray:
+        """Return the control the actuator applies during step ``j``: the open-loop part of
+        the last plan, or zero (neutral) outside it; [u, w, r] in m/s, m/s, rad/s."""
+        last = self.last
+        if last is not None and last.k_start <= j < last.k_start + last.d:
+            return np.asarray(last.controls[j - last.k_start], dtype=float)
+        return np.zeros(3)
+
+    def advance(self, x: np.ndarray, t_from: float, t_to: float) -> np.ndarray:
+        """Return the nominal state (3) at ``t_to`` from ``x`` measured at ``t_from``
+        (monotonic s) under the controls in flight; ``x`` itself when ``t_to <= t_from``.
+        The prediction covers the wake lead, a few tens of ms."""
+        t = t_from
+        while t < t_to - 1e-9:
+            j = self.clock.step_at(t)
+            t_next = min(t_to, self.clock.time_of(j + 1))
+            x = np.asarray(nominal_step(x, self.control_at(j), t_next - t), dtype=float)
+            t = t_next
+        return x
+
+    def predicted_at(self, k: int) -> list[float]:
+        """Return the last plan's prediction of the state at step ``k`` (G, m, rad), or []
+        when the last plan does not reach that far (vision then searches the whole frame)."""
+        last = self.last
+        if last is not None and 0 <= k - last.k_start < last.states.shape[0]:
+            return [float(v) for v in last.states[k - last.k_start]]
+        return []
 
     def await_estimate(self, wake_id: int, deadline: float) -> Estimate | None:
         """Return the first ok Estimate of ``wake_id`` arriving before ``deadline``
@@ -300,6 +333,7 @@ class PlannerService:
             state="awake" if state == "awake" else "asleep",
             wake_id=wake_id,
             until_k=until_k,
+            predicted=self.predicted_at(k) if state == "awake" else [],
         )
         self.bus.publish(keys.power_key(self.vid), msg)
 

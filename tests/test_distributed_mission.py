@@ -1,0 +1,58 @@
+"""The whole distributed mission: four processes over Zenoh and MAVLink on loopback.
+
+Slow by nature (a real-time mission): one self-triggered run of 45 s mission time.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from common.config import default_config
+from seaservo.demo import run_distributed
+from seaservo.report import build_summary
+from seaservo.sim import run_mission
+from services.vision.pipeline import VisionMeasurer
+
+DURATION = 45.0
+
+
+@pytest.fixture(scope="module")
+def mission(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    out: Path = tmp_path_factory.mktemp("distributed")
+    return run_distributed({}, out, "selftriggered", duration_s=DURATION, startup_s=8.0)
+
+
+def test_distributed_mission_converges_without_violation(mission: dict) -> None:
+    assert mission["converged"], mission["settled_error"]
+    assert mission["max_state_violation"] == 0.0
+    assert mission["max_input_violation"] == 0.0
+    assert mission["truth_steps"] >= mission["steps"] - 1  # simplant stepped the whole time
+    assert all(code == 0 for code in mission["exit_codes"].values()), mission["exit_codes"]
+
+
+def test_vision_processed_no_frame_while_asleep(mission: dict) -> None:
+    assert mission["estimates_outside_wake"] == 0
+    assert mission["vision_frames"] == mission["estimates"]  # every frame processed answered
+    assert mission["vision_frames"] <= 0.4 * mission["steps"]
+    assert mission["frames_rendered"] <= mission["vision_frames"] + mission["wakes"]
+
+
+def test_actuator_drove_the_vehicle_over_mavlink(mission: dict) -> None:
+    assert mission["mavlink_commands"] >= mission["steps"] * 0.9
+    assert mission["commands_sent"] >= mission["steps"] * 0.95
+
+
+def test_distributed_run_agrees_with_the_one_process_loop(mission: dict) -> None:
+    cfg = default_config()
+    sim = build_summary(
+        run_mission(
+            cfg,
+            "selftriggered",
+            measurer=VisionMeasurer(cfg, seed=cfg.scenario.seed),
+            duration_s=DURATION,
+        )
+    )
+    assert abs(mission["final_error"] - sim["final_error"]) <= 0.02
+    assert abs(mission["solves"] - sim["solves"]) <= 0.1 * sim["solves"]
