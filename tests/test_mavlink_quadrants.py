@@ -52,6 +52,7 @@ def test_yaw_rate_sign_in_every_quadrant(command_mode: str, psi0: float, r_sign:
         assert math.copysign(1.0, d_yaw) == -r_sign  # port is anticlockwise: NED yaw falls
         psi_tel = psi_from_yaw_ned(yaws[-1], heading)
         assert wrap_pi(psi_tel - psi0) * r_sign > 0.1
-        assert wrap_pi(psi_tel - x[3]) == pytest.approx(0.0, abs=0.25 * 0.15)  # <= ~1 ATTITUDE late
+        # at most one ATTITUDE period late (plus float rounding)
+        assert wrap_pi(psi_tel - x[3]) == pytest.approx(0.0, abs=0.25 * 0.15 + 1e-6)
         assert depths[-1] > depths[0] + 0.05  # w > 0 is down
         assert x[3] - psi0 == pytest.approx(r_sign * (abs(x[3] - psi0)))
