@@ -8,9 +8,11 @@ build of the NLP functions) and N = 10, 20, 30:
 - cold: the same measured states and terminal levels re-solved from the zero-input guess
   (states held at x0), as the Planner does when it has no previous plan.
 
-Per case: median / p95 / max of the solver call (ms), of the whole ``Planner.plan`` call
-(warm only), iteration counts, how many solves converged and how many were replaced by the
-(15) fallback, and the final error of the warm mission (to see that quality held).
+Per case: median / p95 / max of the solver call (wall ms: the figure the targets are
+about); the CPU time of the thread over the whole ``Planner.plan`` call (warm) or the
+solve (cold), which on a shared machine leaves out the time the process was preempted;
+iteration counts; how many solves converged and how many plans were the (15) fallback;
+and the final error of the warm mission (to see that the quality held).
 
 ``python -m bench.bench_nmpc [--solvers ipopt,fatrop-jit] [--N 20] [--repeats R]``;
 ``run()`` is what ``python -m bench`` calls.
@@ -148,6 +150,8 @@ def bench_case(
     steps = round(vcfg.scenario.duration_s / dt)
     warm_ms: list[float] = []
     plan_ms: list[float] = []
+    plan_cpu_ms: list[float] = []
+    cold_cpu_ms: list[float] = []
     warm_iter: list[int] = []
     cold_ms: list[float] = []
     cold_iter: list[int] = []
@@ -162,8 +166,9 @@ def bench_case(
         points: list[tuple[np.ndarray, float]] = []
         for k in range(steps):
             x = plant.state
-            tp = time.perf_counter()
+            tp, tc = time.perf_counter(), time.thread_time()
             plan = planner.plan(x, k)
+            plan_cpu_ms.append((time.thread_time() - tc) * 1000.0)
             plan_ms.append((time.perf_counter() - tp) * 1000.0)
             if ocp.last is not None:
                 warm_iter.append(ocp.last.iterations)
@@ -176,7 +181,10 @@ def bench_case(
         final_errors.append(float(np.linalg.norm(plant.state - x_d)))
         zeros = np.zeros((N, 3))
         for x, alpha_f in points:
-            sol = ocp.solve(x, alpha_f, rollout(x, zeros, dt), zeros)
+            guess = rollout(x, zeros, dt)
+            tc = time.thread_time()
+            sol = ocp.solve(x, alpha_f, guess, zeros)
+            cold_cpu_ms.append((time.thread_time() - tc) * 1000.0)
             cold_ms.append(sol.solve_ms)
             cold_iter.append(sol.iterations)
             cold_ok += int(sol.ok)
@@ -191,18 +199,22 @@ def bench_case(
         "warm": {
             "solve_ms": stats_ms(warm_ms),
             "plan_ms": stats_ms(plan_ms),
+            "plan_cpu_ms": stats_ms(plan_cpu_ms),
             "optimal": counts["optimal"],
             "fallback": counts["fallback"],
             "hold": counts["hold"],
             "failed_status": bad_status,
             "final_error_m": round(float(np.mean(final_errors)), 4),
             "iterations_median": float(np.median(warm_iter)) if warm_iter else float("nan"),
+            "iterations_max": int(max(warm_iter)) if warm_iter else -1,
         },
         "cold": {
             "solve_ms": stats_ms(cold_ms),
+            "solve_cpu_ms": stats_ms(cold_cpu_ms),
             "converged": cold_ok,
             "failed": len(cold_ms) - cold_ok,
             "iterations_median": float(np.median(cold_iter)) if cold_iter else float("nan"),
+            "iterations_max": int(max(cold_iter)) if cold_iter else -1,
         },
     }
 
@@ -246,7 +258,8 @@ def run(
 _HEADER = " ".join(
     [
         f"{'variant':13s} {'N':>3s} {'build s':>7s} {'cc s':>5s} |",
-        f"{'warm med':>8s} {'p95':>6s} {'max':>6s} {'opt':>4s} {'fb':>3s} |",
+        f"{'warm med':>8s} {'p95':>6s} {'max':>6s} {'cpu med':>7s} {'p95':>6s}",
+        f"{'opt':>4s} {'fb':>3s} |",
         f"{'cold med':>8s} {'p95':>6s} {'max':>6s} {'fail':>4s} | {'final m':>7s}",
     ]
 )
@@ -261,6 +274,7 @@ def _row(c: dict[str, Any]) -> str:
         [
             f"{name:13s} {c['N']:3d} {c['build_s']:7.2f} {cc:>5s} |",
             f"{ws['median']:8.2f} {ws['p95']:6.2f} {ws['max']:6.2f}",
+            f"{w['plan_cpu_ms']['median']:7.2f} {w['plan_cpu_ms']['p95']:6.2f}",
             f"{w['optimal']:4d} {w['fallback']:3d} |",
             f"{cs['median']:8.2f} {cs['p95']:6.2f} {cs['max']:6.2f} {co['failed']:4d} |",
             f"{w['final_error_m']:7.4f}",
@@ -282,6 +296,31 @@ def report(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def markdown(result: dict[str, Any]) -> str:
+    """Return the figures of :func:`run` as a Markdown table (ms) for docs/performance.md."""
+    head = (
+        "| variant | N | warm median | warm p95 | warm max | optimal / fallback "
+        "| plan CPU median / p95 | iterations median / max "
+        "| cold median | cold p95 | cold max | cold not converged "
+        "| JIT compile s |\n"
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
+    )
+    rows = [head]
+    for c in result["cases"]:
+        w, co = c["warm"], c["cold"]
+        ws, cs = w["solve_ms"], co["solve_ms"]
+        cc = "-" if c.get("jit_compile_s") is None else f"{c['jit_compile_s']:.1f}"
+        rows.append(
+            f"| {c['variant']} | {c['N']} | {ws['median']:.2f} | {ws['p95']:.2f} "
+            f"| {ws['max']:.1f} | {w['optimal']} / {w['fallback']} "
+            f"| {w['plan_cpu_ms']['median']:.2f} / {w['plan_cpu_ms']['p95']:.2f} "
+            f"| {w['iterations_median']:.0f} / {w['iterations_max']} "
+            f"| {cs['median']:.2f} "
+            f"| {cs['p95']:.2f} | {cs['max']:.1f} | {co['failed']} | {cc} |"
+        )
+    return "\n".join(rows)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the NMPC benchmark from the command line, print it and merge it into results."""
     ap = argparse.ArgumentParser(prog="python -m bench.bench_nmpc", description=__doc__)
@@ -289,7 +328,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--N", default="10,20,30", help="comma-separated horizons")
     ap.add_argument("--repeats", type=int, default=1, help="closed loops per case")
     ap.add_argument("--no-save", action="store_true", help="do not write bench/results.json")
+    ap.add_argument(
+        "--markdown", action="store_true", help="print the saved results as a Markdown table"
+    )
     args = ap.parse_args(argv)
+    if args.markdown:
+        from bench.__main__ import RESULTS
+
+        print(markdown(json.loads(RESULTS.read_text())["bench_nmpc"]))
+        return 0
     variants = [v for v in args.solvers.split(",") if v]
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
@@ -306,6 +353,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {RESULTS}")
     else:
         print(json.dumps(result["machine"]))
+        print(markdown(result))
     return 0
 
 
