@@ -53,8 +53,9 @@ def test_failing_process_is_reported_and_the_others_are_stopped(tmp_path: Path) 
             pids = [group.pid(n) for n in ("vision", "planner")]
             group.wait_alive(watcher, timeout=10.0)
         assert group.results["vision"].stopped_by == "SIGINT"
-        # 0 if it had installed its SIGINT handler yet, else killed by SIGINT.
-        assert group.results["vision"].returncode in (0, -signal.SIGINT)
+        # 0 if it had installed its SIGINT handler yet, else killed by SIGINT, or 1 when
+        # the KeyboardInterrupt hit it while still importing (a stop during start-up).
+        assert group.results["vision"].returncode in (0, 1, -signal.SIGINT)
         assert group.results["planner"].returncode == 3
         assert not any(psutil.pid_exists(p) for p in pids)
     finally:
