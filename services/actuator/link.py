@@ -47,6 +47,24 @@ class VehicleLink(Protocol):
 
     def close(self) -> None: ...
 
+    def status(self) -> LinkStatus | None: ...
+
+
+@dataclass(frozen=True, slots=True)
+class LinkStatus:
+    """What a link knows of the vehicle: ``armed``, ``mode`` (autopilot mode name),
+    ``attitude`` [roll, pitch, yaw] (rad, NED body; None before telemetry), ``depth`` (m,
+    positive down; None before telemetry), ``battery_v`` (V, -1 unknown), ``link_ok``
+    (the vehicle's heartbeat is fresh), ``heartbeat_age_s`` (s)."""
+
+    armed: bool
+    mode: str
+    attitude: tuple[float, float, float] | None
+    depth: float | None
+    battery_v: float
+    link_ok: bool
+    heartbeat_age_s: float
+
 
 @dataclass(frozen=True, slots=True)
 class SentCommand:
@@ -105,6 +123,10 @@ class LoggingLink:
         self.armed = False
         self.closed = True
 
+    def status(self) -> LinkStatus | None:
+        """A LoggingLink has no vehicle: no status."""
+        return None
+
 
 class MavlinkVehicleLink:
     """:class:`VehicleLink` over :class:`services.actuator.mavlink_link.MavlinkLink`."""
@@ -134,6 +156,24 @@ class MavlinkVehicleLink:
     def close(self) -> None:
         """Disarm (if configured) and close the socket."""
         self.link.close()
+
+    def status(self) -> LinkStatus | None:
+        """Return the vehicle's status from its telemetry (None before its first HEARTBEAT)."""
+        tel = self.link.telemetry
+        if tel.last_heartbeat is None:
+            return None
+        attitude = None
+        if tel.roll is not None and tel.pitch is not None and tel.yaw is not None:
+            attitude = (float(tel.roll), float(tel.pitch), float(tel.yaw))
+        return LinkStatus(
+            armed=bool(tel.armed),
+            mode=tel.mode_name,
+            attitude=attitude,
+            depth=None if tel.depth_m is None else float(tel.depth_m),
+            battery_v=-1.0 if tel.battery_v is None else float(tel.battery_v),
+            link_ok=not self.link.vehicle_lost,
+            heartbeat_age_s=max(0.0, time.monotonic() - tel.last_heartbeat),
+        )
 
 
 def open_link(cfg: Config) -> VehicleLink:

@@ -26,7 +26,7 @@ from common import keys
 from common.bus import Bus, BusError, Inbox, PeerChange
 from common.clock import StepClock, now
 from common.config import Config
-from common.messages import Command, Plan
+from common.messages import Command, Health, Plan, VehicleStatus
 from services.actuator.buffer import PlanBuffer
 from services.actuator.link import VehicleLink
 
@@ -36,6 +36,8 @@ log = logging.getLogger("seaservo.actuator")
 
 #: Longest sleep between two looks at the link (heartbeat, telemetry), s.
 POLL_PERIOD_S: Final = 0.1
+#: Period of the VehicleStatus message, s.
+STATUS_PERIOD_S: Final = 0.5
 
 
 class _Stop:
@@ -74,6 +76,9 @@ class ActuatorService:
         self._planner_lost = False
         self._had_plan = False
         self._logged: set[str] = set()
+        self._next_status = 0.0
+        self._next_health = 0.0
+        self._vehicle_lost = False
 
     # -- control from outside --------------------------------------------------------
 
@@ -110,9 +115,74 @@ class ActuatorService:
                     self._on_planner(item)
                 self._send_due()
                 self.link.poll()
+                self._report()
         finally:
             self._shutdown()
         return 0
+
+    def _report(self) -> None:
+        """Publish VehicleStatus (every STATUS_PERIOD_S) and Health (every
+        planner.health_period_s); raise the alarm and go neutral when the vehicle is lost."""
+        t = now()
+        vid = self.cfg.bus.vehicle_id
+        st = self.link.status()
+        if st is not None:
+            if not st.link_ok and not self._vehicle_lost:
+                self._vehicle_lost = True
+                self.counters["vehicle_lost"] += 1
+                log.error("actuator: vehicle lost (no HEARTBEAT for %.1f s)", st.heartbeat_age_s)
+                self._send_neutral(self._current_step(), "vehicle_lost")
+                self._next_status = self._next_health = t  # report the loss at once
+            elif st.link_ok and self._vehicle_lost:
+                self._vehicle_lost = False
+                log.warning("actuator: vehicle heartbeat is back")
+                self._next_status = self._next_health = t
+            if t >= self._next_status:
+                self._next_status = t + STATUS_PERIOD_S
+                try:
+                    self.bus.publish(
+                        keys.status_key(vid),
+                        VehicleStatus(
+                            stamp=t,
+                            k=max(-1, self._current_step()),
+                            armed=st.armed,
+                            mode=st.mode,
+                            attitude=list(st.attitude) if st.attitude else [0.0, 0.0, 0.0],
+                            depth=st.depth if st.depth is not None else 0.0,
+                            battery_v=st.battery_v,
+                            link_ok=st.link_ok,
+                            heartbeat_age_s=st.heartbeat_age_s,
+                        ),
+                    )
+                except (BusError, ValueError) as exc:
+                    self._log_once("status", f"actuator: cannot publish VehicleStatus: {exc}")
+        if t >= self._next_health:
+            self._next_health = t + self.cfg.planner.health_period_s
+            self._publish_health("degraded" if self._vehicle_lost or self._planner_lost else "ok")
+
+    def _publish_health(self, state: str) -> None:
+        """Publish the actuator's Health: counters (its own and the bus's) and alarms."""
+        alarms = []
+        if self._vehicle_lost:
+            alarms.append("vehicle lost: no HEARTBEAT")
+        if self._planner_lost:
+            alarms.append("planner lost: neutral")
+        counters = {k: int(v) for k, v in self.counters.items()}
+        counters.update({f"bus.{k}": v for k, v in self.bus.counters().items()})
+        try:
+            self.bus.publish(
+                keys.health_key(self.cfg.bus.vehicle_id, "actuator"),
+                Health(
+                    stamp=now(),
+                    k=max(-1, self._current_step()),
+                    service="actuator",
+                    state=state,
+                    counters=counters,
+                    alarms=alarms,
+                ),
+            )
+        except (BusError, ValueError) as exc:
+            self._log_once("health", f"actuator: cannot publish Health: {exc}")
 
     def _wait_s(self) -> float:
         """Return how long (s) the loop may sleep: until the next step, at most the poll
@@ -140,9 +210,12 @@ class ActuatorService:
     def _send_step(self, k: int) -> None:
         """Send step ``k``'s buffered control, or neutral if there is none."""
         self.buffer.forget_before(k)
-        control = None if self._planner_lost else self.buffer.control_at(k)
+        lost = self._planner_lost or self._vehicle_lost
+        control = None if lost else self.buffer.control_at(k)
         if control is None:
-            if self._planner_lost:
+            if self._vehicle_lost:
+                reason = "vehicle_lost"
+            elif self._planner_lost:
                 reason = "planner_lost"
             else:
                 reason = "underrun" if self._had_plan else "no_plan"
@@ -243,4 +316,5 @@ class ActuatorService:
             self.link.close()
         except Exception:
             log.exception("actuator: closing the link failed")
+        self._publish_health("stopped")
         log.info("actuator: stopped; counters %s", dict(self.counters))
