@@ -56,3 +56,12 @@ def test_distributed_run_agrees_with_the_one_process_loop(mission: dict) -> None
     )
     assert abs(mission["final_error"] - sim["final_error"]) <= 0.02
     assert abs(mission["solves"] - sim["solves"]) <= 0.1 * sim["solves"]
+
+
+def test_manual_control_mode_flies_the_reference_mission(tmp_path: Path) -> None:
+    """MANUAL mode with MANUAL_CONTROL sticks (the mode a vehicle without DVL needs)."""
+    table = {"mavlink": {"command_mode": "manual_control"}}
+    s = run_distributed(table, tmp_path, "selftriggered", duration_s=30.0, startup_s=8.0)
+    assert s["max_state_violation"] == 0.0 and s["max_input_violation"] == 0.0
+    assert s["settled_error"] <= 0.1, s["settled_error"]
+    assert s["mavlink_commands"] >= s["steps"] * 0.9
