@@ -39,6 +39,7 @@ __all__ = [
     "estimates_outside_wake",
     "free_udp_port",
     "run_distributed",
+    "trigger_latency_ms",
 ]
 
 log = logging.getLogger("seaservo.demo")
@@ -165,6 +166,49 @@ def awake_windows(rec: DistributedRecord) -> list[tuple[float, float]]:
     return windows
 
 
+def trigger_latency_ms(rec: DistributedRecord) -> dict[str, dict[str, float]]:
+    """Return the latency figures of the triggers, ms (median, p95, max, n):
+
+    - ``plan``: from the planner's wake to its plan leaving it (frame, estimate, solve);
+    - ``plan_after_frame``: the same without the wait for the frame (exposure, render);
+    - ``first_control``: from the wake to the first control of that plan leaving the
+      actuator. The planner wakes ``planner.wake_lead_s`` before the step so that this
+      control leaves at its step start: this figure is about the lead, by design.
+    """
+    by_k = {p.k: (p.stamp, p.wake_id) for p in rec.power if p.state == "awake"}
+    frame_of = {e.wake_id: e.frame_stamp for e in rec.estimates if e.ok}
+    plan_ms: list[float] = []
+    after_frame_ms: list[float] = []
+    first_ms: list[float] = []
+    for p in rec.plans:
+        if p.k_start not in by_k:
+            continue
+        t_wake, wake_id = by_k[p.k_start]
+        plan_ms.append((p.stamp - t_wake) * 1000.0)
+        if wake_id in frame_of:
+            after_frame_ms.append((p.stamp - frame_of[wake_id]) * 1000.0)
+        cmd = rec.commands.get(p.k_start)
+        if cmd is not None and cmd.plan_id == p.plan_id:
+            first_ms.append((cmd.stamp - t_wake) * 1000.0)
+
+    def stats(v: list[float]) -> dict[str, float]:
+        if not v:
+            return {"median": float("nan"), "p95": float("nan"), "max": float("nan"), "n": 0}
+        a = np.asarray(v)
+        return {
+            "median": float(np.median(a)),
+            "p95": float(np.percentile(a, 95)),
+            "max": float(a.max()),
+            "n": len(v),
+        }
+
+    return {
+        "plan": stats(plan_ms),
+        "plan_after_frame": stats(after_frame_ms),
+        "first_control": stats(first_ms),
+    }
+
+
 def estimates_outside_wake(rec: DistributedRecord) -> int:
     """Return how many estimates were made from a frame taken while vision was asleep."""
     windows = awake_windows(rec)
@@ -253,6 +297,7 @@ def run_distributed(
                 "cpu_s": cpu_mission,
                 "cpu_total_s": {name: r.cpu_s for name, r in results.items()},
                 "estimates_outside_wake": estimates_outside_wake(rec),
+                "trigger_latency_ms": trigger_latency_ms(rec),
                 "exit_codes": {name: r.returncode for name, r in results.items()},
             }
         )

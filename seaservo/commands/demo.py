@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -51,9 +52,14 @@ def run(args: argparse.Namespace) -> int:
     summaries = []
     for policy in policies:
         print(f"seaservo demo: {policy} (four processes, startup {args.startup:.0f} s) ...")
-        summary = run_distributed(
-            table, out / policy, policy, duration_s=args.duration, startup_s=args.startup
-        )
+        try:
+            summary = run_distributed(
+                table, out / policy, policy, duration_s=args.duration, startup_s=args.startup
+            )
+        except RuntimeError as exc:  # a service died or did not come up: all are stopped
+            print(f"seaservo demo: {policy} run failed: {exc}", file=sys.stderr)
+            print(f"seaservo demo: logs in {out / policy / 'logs'}", file=sys.stderr)
+            return 1
         (out / policy / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
         summaries.append(summary)
     (out / "summary.json").write_text(json.dumps(_jsonable(summaries[0]), indent=2))
