@@ -20,6 +20,8 @@ COMMANDS: dict[str, str] = {
     "demo": "demo",
     "target": "target",
     "record": "record",
+    "view": "view",
+    "plots": "plots",
 }
 
 _HELP: dict[str, str] = {
@@ -28,6 +30,8 @@ _HELP: dict[str, str] = {
     "demo": "run the paper's experiment as the distributed system (four processes)",
     "target": "write the printable fiducial target (PNG at true scale with DPI, SVG)",
     "record": "record a rendered mission to a video file (FFV1 lossless) with its true states",
+    "view": "open the recording(s) of a finished run in the Rerun viewer",
+    "plots": "draw the PNG figures of a run's recording(s), all runs side by side",
 }
 
 

@@ -11,8 +11,10 @@ only a distributed run has (frames, MAVLink commands, CPU seconds per process).
 
 from __future__ import annotations
 
+import json
 import logging
 import socket
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -217,6 +219,15 @@ def estimates_outside_wake(rec: DistributedRecord) -> int:
     )
 
 
+def _wait_ready(group: ProcessGroup, ready: Path, deadline: float) -> None:
+    """Wait until the recorder created ``ready`` (it is subscribed); raise RuntimeError if
+    it exits or ``deadline`` (monotonic s) passes first."""
+    while not ready.exists():
+        if group.poll("recorder") is not None or now() > deadline:
+            raise RuntimeError(f"the recorder is not ready: {group.log_tail('recorder', 600)}")
+        time.sleep(0.05)
+
+
 def run_distributed(
     cfg_table: dict[str, Any],
     out: Path,
@@ -225,11 +236,16 @@ def run_distributed(
     duration_s: float | None = None,
     startup_s: float = 8.0,
     stop: threading.Event | None = None,
+    recording: bool = True,
+    viewer_url: str | None = None,
 ) -> dict[str, Any]:
     """Run one distributed mission and return its summary (also written by the caller).
 
     ``cfg_table`` is the user's TOML table (merged over the defaults); ``out`` receives
-    ``config.toml`` and ``logs/``. Raises RuntimeError when a service fails to start.
+    ``config.toml`` and ``logs/``. With ``recording`` (or a ``viewer_url`` to stream to)
+    the topside recorder runs as a fifth process, started first, and writes
+    ``out/recording.rrd``; its counts go into the summary's ``recorder``.
+    Raises RuntimeError when a service fails to start.
     """
     out.mkdir(parents=True, exist_ok=True)
     cfg, overrides = run_config(cfg_table, policy, startup_s)
@@ -250,23 +266,35 @@ def run_distributed(
         observer.subscribe(keys.estimate_key(vid), Estimate, rec.on_estimate)
         observer.subscribe(keys.power_key(vid), PowerCommand, rec.on_power)
         observer.subscribe(keys.health_pattern(vid), Health, rec.on_health)
-        group = ProcessGroup(
-            [ServiceSpec(n) for n in SERVICES], config=cfg_path, log_dir=out / "logs"
-        )
+        specs = [ServiceSpec(n) for n in SERVICES]
+        rrd = out / "recording.rrd"
+        if recording or viewer_url:
+            argv = [sys.executable, "-m", "services.recorder", "--config", str(cfg_path)]
+            argv += ["--rrd", str(rrd)] if recording else ["--stats", f"{rrd}.stats.json"]
+            argv += ["--connect", viewer_url] if viewer_url else []
+            argv += ["--ready", str(out / "logs" / "recorder.ready")]
+            specs.insert(0, ServiceSpec("recorder", argv=argv))
+            (out / "logs" / "recorder.ready").unlink(missing_ok=True)
+        names = [s.name for s in specs]
+        group = ProcessGroup(specs, config=cfg_path, log_dir=out / "logs")
         with group:
             group.start()
-            group.wait_alive(observer, timeout=max(1.0, cfg.scenario.t0 - now() - 0.2))
+            if "recorder" in names:
+                _wait_ready(group, out / "logs" / "recorder.ready", cfg.scenario.t0 - 0.2)
+            group.wait_alive(
+                observer, timeout=max(1.0, cfg.scenario.t0 - now() - 0.2), names=SERVICES
+            )
             while now() < cfg.scenario.t0 and not stop.is_set():
                 time.sleep(min(0.05, max(0.0, cfg.scenario.t0 - now())))
-            cpu_start = {n: group.cpu_seconds(n) for n in SERVICES}
+            cpu_start = {n: group.cpu_seconds(n) for n in names}
             t_end = cfg.scenario.t0 + (steps + 1) * cfg.scenario.dt + 0.3
             died: list[str] = []
             while now() < t_end and not stop.is_set():
-                died = [n for n in SERVICES if group.poll(n) is not None]
+                died = [n for n in names if group.poll(n) is not None]
                 if died:
                     break
                 time.sleep(0.1)
-            cpu_mission = {n: group.cpu_seconds(n) - cpu_start[n] for n in SERVICES}
+            cpu_mission = {n: group.cpu_seconds(n) - cpu_start[n] for n in names}
             results = group.stop()
         if died:
             tails = "; ".join(f"{n}: {group.log_tail(n, 600)}" for n in died)
@@ -301,4 +329,9 @@ def run_distributed(
                 "exit_codes": {name: r.returncode for name, r in results.items()},
             }
         )
+    stats = Path(f"{rrd}.stats.json")
+    if "recorder" in names and stats.exists():
+        summary["recorder"] = json.loads(stats.read_text()) | {
+            "rrd_bytes": rrd.stat().st_size if rrd.exists() else 0
+        }
     return summary

@@ -26,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/demo", help="output directory")
     parser.add_argument("--duration", type=float, help="mission length in seconds")
     parser.add_argument("--startup", type=float, default=8.0, help="seconds before step 0")
+    from seaservo.viewer import add_recording_arguments
+
+    add_recording_arguments(parser)
 
 
 def _table(path: str | None) -> dict[str, Any]:
@@ -49,12 +52,21 @@ def run(args: argparse.Namespace) -> int:
     build_config(table)  # refuse a broken or unsafe config before anything starts
     out = Path(args.out)
     policies = [args.policy] if args.policy else list(POLICIES)
+    from seaservo.viewer import viewer_url
+
+    url = viewer_url(args.viewer)
     summaries = []
     for policy in policies:
         print(f"seaservo demo: {policy} (four processes, startup {args.startup:.0f} s) ...")
         try:
             summary = run_distributed(
-                table, out / policy, policy, duration_s=args.duration, startup_s=args.startup
+                table,
+                out / policy,
+                policy,
+                duration_s=args.duration,
+                startup_s=args.startup,
+                recording=not args.no_recording,
+                viewer_url=url,
             )
         except RuntimeError as exc:  # a service died or did not come up: all are stopped
             print(f"seaservo demo: {policy} run failed: {exc}", file=sys.stderr)
@@ -77,4 +89,9 @@ def run(args: argparse.Namespace) -> int:
         for s in summaries
     )
     print(f"wrote {out}/summary.json" + (" and comparison.json" if len(summaries) > 1 else ""))
+    if not args.no_recording:
+        from seaservo.recording import RECORDING, write_plots
+
+        files = write_plots([out / p / RECORDING for p in policies], out / "plots")
+        print(f"wrote {', '.join(map(str, files))} from the recordings (seaservo view {out})")
     return 0 if ok else 1

@@ -4,8 +4,13 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
+from common.config import Config
 from seaservo.commands._common import add_mission_arguments, config_from_args, measurer_for
+
+if TYPE_CHECKING:
+    from services.recorder.simlog import SimTelemetry
 
 HELP = "Run the closed loop in one process; write summary.json, trajectory.csv and plots."
 
@@ -16,6 +21,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--policy", choices=["periodic", "paper", "selftriggered"], help="trigger policy"
     )
     add_mission_arguments(parser, "runs/sim")
+    from seaservo.viewer import add_recording_arguments
+
+    add_recording_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -25,12 +33,37 @@ def run(args: argparse.Namespace) -> int:
 
     overrides = {"trigger.policy": args.policy} if args.policy else {}
     cfg = config_from_args(args, **overrides)
-    result = run_mission(cfg, measurer=measurer_for(args, cfg))
+    measurer = measurer_for(args, cfg)
+    telemetry = _telemetry(args, cfg, measurer)
+    if telemetry is None:
+        result = run_mission(cfg, measurer=measurer)
+    else:
+        try:
+            result = run_mission(cfg, measurer=telemetry.measurer, on_step=telemetry.on_step)
+        finally:
+            telemetry.close()
     summary = write_run(result, Path(args.out))
     print_table([summary])
     sk = summary["station_keeping"]
     if not sk["feasible"]:
         print(f"warning: x_d cannot be held against the current: {sk['reason']}")
     print(f"wrote {args.out}/summary.json, trajectory.csv, states.png, triggers.png, inputs.png")
+    if telemetry is not None and not args.no_recording:
+        print(f"wrote {args.out}/recording.rrd (seaservo view {args.out})")
     ok = summary["converged"] and summary["max_state_violation"] == 0.0
     return 0 if ok and summary["max_input_violation"] == 0.0 else 1
+
+
+def _telemetry(args: argparse.Namespace, cfg: Config, measurer: Any) -> SimTelemetry | None:
+    """Return the step logger into OUT/recording.rrd and/or a live viewer, or None."""
+    if args.no_recording and args.viewer is None:
+        return None
+    from seaservo.viewer import viewer_url
+    from services.recorder.simlog import SimTelemetry
+    from services.recorder.telemetry import Telemetry, open_stream
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rrd = None if args.no_recording else str(out / "recording.rrd")
+    stream = open_stream(rrd, viewer_url(args.viewer))
+    return SimTelemetry(cfg, Telemetry(cfg, stream), measurer)
