@@ -101,12 +101,14 @@ def _insert(zc: zenoh.Config, key: str, value: Any) -> None:
     zc.insert_json5(key, json.dumps(value))
 
 
-def _base_config(bus: BusConfig) -> zenoh.Config:
-    """Return the json5 file of ``bus.zenoh_config`` (or Zenoh's defaults) with our options."""
+def _base_config(bus: BusConfig, zenoh_file: str | None = None) -> zenoh.Config:
+    """Return the json5 file ``zenoh_file`` (default ``bus.zenoh_config``; none: Zenoh's
+    defaults) with our options inserted over it."""
+    path = bus.zenoh_config if zenoh_file is None else zenoh_file
     try:
-        zc = zenoh.Config.from_file(bus.zenoh_config) if bus.zenoh_config else zenoh.Config()
+        zc = zenoh.Config.from_file(path) if path else zenoh.Config()
     except zenoh.ZError as exc:
-        raise BusError(f"bus.zenoh_config {bus.zenoh_config!r}: {exc}") from exc
+        raise BusError(f"zenoh config {path!r}: {exc}") from exc
     _insert(zc, "scouting/multicast/enabled", bus.multicast_scouting)
     _insert(zc, "transport/shared_memory/enabled", bus.shared_memory)
     _insert(zc, "transport/link/tx/lease", bus.lease_ms)
@@ -527,15 +529,25 @@ class Router:
 
 
 def open_router(
-    cfg: Config, *, listen: list[str] | None = None, connect: list[str] | None = None
+    cfg: Config,
+    *,
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    zenoh_file: str | None = None,
+    extra: dict[str, Any] | None = None,
 ) -> Router:
     """Open a Zenoh router in this process, listening on ``bus.router.listen`` and
     connecting to ``bus.router.connect`` (or the given endpoints); return the Router.
 
+    ``zenoh_file`` replaces ``bus.zenoh_config`` as the json5 loaded first (e.g. the
+    router's access control); ``extra`` maps Zenoh config keys (``"transport/link/tls"``)
+    to values inserted over everything else (e.g. certificate paths).
     Raises BusError if Zenoh cannot open it (e.g. the port is taken).
     """
     bus = cfg.bus
-    zc = _base_config(bus)
+    zc = _base_config(bus, zenoh_file)
+    for key, value in (extra or {}).items():
+        _insert(zc, key, value)
     listen = list(bus.router.listen if listen is None else listen)
     _insert(zc, "mode", "router")
     _insert(zc, "listen/endpoints", listen)

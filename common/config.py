@@ -29,6 +29,9 @@ __all__ = [
     "Config",
     "ConfigError",
     "Cost",
+    "Deploy",
+    "DeployRestart",
+    "DeployRoles",
     "Disturbance",
     "Limits",
     "Mavlink",
@@ -366,6 +369,76 @@ class Vehicle(_Section):
     signing_key_file: str
 
 
+RestartPolicy = Literal["always", "on-failure", "never"]
+
+
+class DeployRoles(_Section):
+    """The services each role of ``seaservo launch`` runs, in start order (``[deploy.roles]``).
+
+    Placement is configuration: the planner may be listed under ``vehicle`` or ``topside``.
+    """
+
+    vehicle: list[str]
+    topside: list[str]
+    sim: list[str]
+
+    def __post_init__(self) -> None:
+        for role in ("vehicle", "topside", "sim"):
+            names = getattr(self, role)
+            for name in names:
+                if re.fullmatch(r"[A-Za-z0-9_-]{1,64}", name) is None:
+                    raise ValueError(f"deploy.roles.{role}: {name!r} is not a service name")
+            if len(set(names)) != len(names):
+                raise ValueError(f"deploy.roles.{role} lists a service twice: {names}")
+
+
+class DeployRestart(_Section):
+    """Restart policy per service under ``seaservo launch`` (``[deploy.restart]``):
+    "always", "on-failure" (exit code != 0 or a signal) or "never"."""
+
+    simplant: RestartPolicy
+    vision: RestartPolicy
+    planner: RestartPolicy
+    actuator: RestartPolicy
+    recorder: RestartPolicy
+
+
+class Deploy(_Section):
+    """``seaservo launch`` (seaservo/launch.py, docs/deploy.md): this host's tether identity
+    (``identity``, the certificate's common name; "" = no TLS), ``certs_dir`` with
+    ``ca.pem``, ``<identity>.pem`` and ``<identity>.key``, the router's Zenoh json5
+    (``router_zenoh_config``: access control; relative paths are taken from the directory of
+    the config file that names them), and the supervision: a service must be alive within
+    ``start_timeout_s`` (s); at most ``max_restarts`` restarts within ``restart_window_s``
+    (s), ``restart_delay_s`` (s) apart; a service in ``optional`` may fail for good without
+    stopping the others."""
+
+    identity: str
+    certs_dir: str
+    router_zenoh_config: str
+    start_timeout_s: float
+    max_restarts: int
+    restart_window_s: float
+    restart_delay_s: float
+    optional: list[str]
+    roles: DeployRoles
+    restart: DeployRestart
+
+    def __post_init__(self) -> None:
+        if self.identity and re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", self.identity) is None:
+            raise ValueError(f"deploy.identity {self.identity!r} must be 1-64 of [A-Za-z0-9_.-]")
+        if bool(self.identity) != bool(self.certs_dir):
+            raise ValueError("deploy.identity and deploy.certs_dir must be set together")
+        for name in ("start_timeout_s", "restart_window_s", "restart_delay_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.0 <= value <= 3600.0):
+                raise ValueError(f"deploy.{name} = {value} outside [0, 3600] s")
+        if self.start_timeout_s <= 0.0:
+            raise ValueError("deploy.start_timeout_s must be > 0")
+        if not 0 <= self.max_restarts <= 1000:
+            raise ValueError(f"deploy.max_restarts = {self.max_restarts} outside [0, 1000]")
+
+
 class Config(_Section):
     """The whole configuration, one Struct per TOML section."""
 
@@ -385,6 +458,7 @@ class Config(_Section):
     actuator: Actuator
     planner: PlannerService
     simplant: Simplant
+    deploy: Deploy
 
     @property
     def a(self) -> float:

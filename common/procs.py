@@ -253,6 +253,12 @@ class ProcessGroup:
                 out.close()
         self.results.pop(spec.name, None)
 
+    def start_one(self, name: str) -> None:
+        """Start the process ``name`` of the specs if it is not running (again, if it ended)."""
+        if name in self.procs and self.poll(name) is None:
+            return
+        self._start_one(next(s for s in self.specs if s.name == name))
+
     def restart(self, name: str) -> None:
         """Stop ``name`` if it still runs, then start it again (same command line)."""
         self.stop_one(name)

@@ -20,6 +20,8 @@ COMMANDS: dict[str, str] = {
     "demo": "demo",
     "target": "target",
     "record": "record",
+    "launch": "launch",
+    "certs": "certs",
     "view": "view",
     "plots": "plots",
 }
@@ -30,6 +32,8 @@ _HELP: dict[str, str] = {
     "demo": "run the paper's experiment as the distributed system (four processes)",
     "target": "write the printable fiducial target (PNG at true scale with DPI, SVG)",
     "record": "record a rendered mission to a video file (FFV1 lossless) with its true states",
+    "launch": "run this host's router and its role's services (vehicle, topside, sim)",
+    "certs": "make the CA and the vehicle / topside certificates (openssl)",
     "view": "open the recording(s) of a finished run in the Rerun viewer",
     "plots": "draw the PNG figures of a run's recording(s), all runs side by side",
 }
