@@ -19,6 +19,7 @@ from services.planner.trigger import (
     make_policy,
     paper_condition_19,
     selftriggered_bound,
+    selftriggered_bounds,
 )
 from services.simplant.plant import Plant
 
@@ -80,6 +81,12 @@ def test_repeated_failures_raise_an_alarm(monkeypatch: pytest.MonkeyPatch) -> No
     results = [planner.plan(np.array(CFG.scenario.x_in), k) for k in range(1, 7)]
     assert results[3].alarms == ()
     assert results[4].alarms and "consecutive solver failures" in results[4].alarms[0]
+    # the (15) fallback until then, neutral (a zero "hold" plan of one step) from then on
+    assert [r.status for r in results[:4]] == ["fallback"] * 4
+    for r in results[4:]:
+        assert r.status == "hold" and r.d == 1
+        assert np.allclose(r.controls, 0.0)
+        assert "neutral" in r.alarms[0]
 
 
 def _ctx(
@@ -171,3 +178,26 @@ def test_selftriggered_is_periodic_when_nothing_can_be_certified() -> None:
 def test_unknown_policy_is_refused() -> None:
     with pytest.raises(ValueError, match="unknown trigger policy"):
         make_policy("sometimes")
+
+
+@pytest.mark.parametrize("kind", ["tight", "paper"])
+@pytest.mark.parametrize("N,d_max", [(20, 19), (10, 9), (30, 19), (20, 4)])
+def test_selftriggered_bounds_equal_the_per_d_bound(kind: str, N: int, d_max: int) -> None:
+    """The vectorised bounds the policy uses are selftriggered_bound(ctx, d) for every d,
+    and the decision is the one the per-d loop would make."""
+    consts = constants_from_config(CFG, kind)
+    rng = np.random.default_rng(N + d_max)
+    for trial in range(20):
+        errors = rng.normal(0.0, 0.2 if trial % 2 else 0.02, (N + 1, 4))
+        controls = rng.uniform(-0.2, 0.2, (N, 3))
+        cost = float(rng.uniform(0.01, 3.0))
+        ctx = _ctx(errors, controls, consts, cost=cost, d_max=d_max, level=0.5)
+        increase, decrease = selftriggered_bounds(ctx)
+        best = 1
+        for d in range(1, d_max + 1):
+            inc, dec = selftriggered_bound(ctx, d)
+            assert increase[d - 1] == pytest.approx(inc, rel=1e-12, abs=1e-15)
+            assert decrease[d - 1] == pytest.approx(dec, rel=1e-12, abs=1e-15)
+            if inc <= ctx.sigma * dec or cost - dec + inc <= ctx.ultimate_level:
+                best = d
+        assert SelfTriggeredPolicy().decide(ctx).d == best

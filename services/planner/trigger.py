@@ -35,6 +35,7 @@ __all__ = [
     "make_policy",
     "paper_condition_19",
     "selftriggered_bound",
+    "selftriggered_bounds",
 ]
 
 FloatArray = npt.NDArray[np.float64]
@@ -175,6 +176,41 @@ def selftriggered_bound(ctx: TriggerContext, d: int) -> tuple[float, float]:
     return ext + dev_stage + dev_ext + dev_term, decrease
 
 
+def selftriggered_bounds(ctx: TriggerContext) -> tuple[FloatArray, FloatArray]:
+    """Return (increase, decrease) of :func:`selftriggered_bound` for d = 1..d_max at once.
+
+    Element d - 1 equals ``selftriggered_bound(ctx, d)`` up to rounding (the sums run in
+    another order); the policy evaluates every d, so this does it in one pass of array
+    operations instead of one Python-level pass per d.
+    """
+    c, N, D = ctx.consts, ctx.N, ctx.d_max
+    stage = _stage_costs(ctx)
+    decrease = np.cumsum(stage)[:D]
+    d = np.arange(1, D + 1, dtype=float)[:, None]  # (D, 1)
+    i = np.arange(N + 1, dtype=float)[None, :]  # (1, N + 1)
+    rho = c.w_bar_total * np.cumsum(c.L_f ** np.arange(D, dtype=float))  # rho_d, d = 1..D
+    # delta[d, i] = rho_d L_f^(i - d): the deviation bound of x(k_i + i), i >= d
+    tail = i >= d
+    delta = np.where(tail, rho[:, None] * c.L_f ** np.where(tail, i - d, 0.0), 0.0)
+    stage_mask = tail & (i < N)  # the remaining stage costs j = d..N-1
+    delta_N = delta[:, N]
+    e_N = ctx.errors[N]
+    ext = d[:, 0] * float(np.sum(ctx.Q * e_N * e_N))
+    if c.kind == "tight":
+        qe = np.linalg.norm(ctx.Q * ctx.errors, axis=1)[None, :]  # (1, N + 1)
+        q_max = float(np.max(ctx.Q))
+        dev_stage = np.sum(
+            np.where(stage_mask, 2.0 * qe * delta + q_max * delta * delta, 0.0), axis=1
+        )
+        dev_ext = d[:, 0] * _quad_increase(ctx.Q, e_N, delta_N)
+        dev_term = _quad_increase(ctx.P, e_N, delta_N)
+    else:
+        dev_stage = c.L_F * np.sum(np.where(stage_mask, delta, 0.0), axis=1)
+        dev_ext = d[:, 0] * c.L_F * delta_N
+        dev_term = c.L_E * delta_N
+    return ext + dev_stage + dev_ext + dev_term, decrease
+
+
 class SelfTriggeredPolicy:
     """The derived rule: the largest d with a certified decrease or a certified stay in
     the ultimate set {J* <= J_ub}."""
@@ -184,18 +220,17 @@ class SelfTriggeredPolicy:
     def decide(self, ctx: TriggerContext) -> TriggerDecision:
         """Return the largest admissible d in 1..d_max (1 when none is admissible)."""
         best, reason = 1, "no d certified: re-solve next step"
-        lhs: list[float] = []
-        rhs: list[float] = []
-        for d in range(1, ctx.d_max + 1):
-            increase, decrease = selftriggered_bound(ctx, d)
-            lhs.append(increase)
-            rhs.append(ctx.sigma * decrease)
-            decreasing = increase <= ctx.sigma * decrease
-            bound = ctx.cost - decrease + increase
-            stays = bound <= ctx.ultimate_level
-            if decreasing or stays:
-                best = d
-                reason = "decrease certified" if decreasing else "stays in ultimate set"
+        increase, decrease = selftriggered_bounds(ctx)
+        rhs_a = ctx.sigma * decrease
+        decreasing = increase <= rhs_a
+        stays = ctx.cost - decrease + increase <= ctx.ultimate_level
+        ok = np.flatnonzero(decreasing | stays)
+        if ok.size:
+            j = int(ok[-1])
+            best = j + 1
+            reason = "decrease certified" if decreasing[j] else "stays in ultimate set"
+        lhs = [float(v) for v in increase]
+        rhs = [float(v) for v in rhs_a]
         if not math.isfinite(ctx.cost):
             return TriggerDecision(1, "non-finite cost", lhs, rhs)
         return TriggerDecision(best, reason, lhs, rhs)
