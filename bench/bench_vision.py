@@ -12,7 +12,8 @@ band, |bearing| <= 40 deg around the target, |elevation| <= 23 deg, heading with
   (no prediction), estimate with the ROI of a predicted state (truth + 2 cm / 1 deg
   noise) and how often the ROI sufficed.
 
-``python -m bench.bench_vision [--n 500] [--threads T]``; ``run()`` is what
+``python -m bench.bench_vision [--n 500] [--threads T]`` (default: one OpenCV thread, as
+the vision service runs); ``run()`` is what
 ``python -m bench`` calls. Benchmarks are not tests: nothing here asserts.
 """
 
@@ -31,7 +32,12 @@ import numpy as np
 from common.config import Config, default_config
 from common.optics import wrap_angle
 from services.simplant.camera import UnderwaterCamera
-from services.vision.estimator import NoEstimate, PoseEstimate, PoseEstimator
+from services.vision.estimator import (
+    NoEstimate,
+    PoseEstimate,
+    PoseEstimator,
+    use_one_opencv_thread,
+)
 
 #: Water presets relative to the defaults (docs/vision.md).
 WATERS: dict[str, dict[str, Any]] = {
@@ -158,10 +164,12 @@ def speed(cfg: Config, n: int, seed: int) -> dict[str, Any]:
 
 def run(n: int = 500, threads: int | None = None) -> dict[str, Any]:
     """Run the whole benchmark and return its figures (see the module docstring)."""
-    if threads is not None:
+    if threads is None:
+        use_one_opencv_thread()  # what the vision service and VisionMeasurer run with
+    else:
         cv2.setNumThreads(threads)
     out: dict[str, Any] = {
-        "machine": platform.platform(),
+        "platform": platform.platform(),
         "opencv": cv2.__version__,
         "opencv_threads": cv2.getNumThreads(),
         "accuracy": {},
@@ -177,7 +185,7 @@ def run(n: int = 500, threads: int | None = None) -> dict[str, Any]:
 
 def report(res: dict[str, Any]) -> str:
     """Return the figures as a plain-text table."""
-    lines = [f"OpenCV {res['opencv']}, {res['opencv_threads']} thread(s), {res['machine']}"]
+    lines = [f"OpenCV {res['opencv']}, {res['opencv_threads']} thread(s), {res.get('platform')}"]
     lines.append(
         f"{'case':<24}{'frames':>7}{'detect':>8}{'pos med':>9}{'p95':>7}{'yaw med':>9}"
         f"{'p95':>7}  rejected"
@@ -210,7 +218,7 @@ def main() -> None:
     """Command line: run and print the figures."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=500, help="frames of the main case")
-    ap.add_argument("--threads", type=int, help="cv2.setNumThreads (default: OpenCV's)")
+    ap.add_argument("--threads", type=int, help="cv2.setNumThreads (default: 1, as the service)")
     args = ap.parse_args()
     print(report(run(args.n, args.threads)))
 

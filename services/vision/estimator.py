@@ -46,7 +46,7 @@ from common.target import TargetLayout, aruco_dictionary
 if TYPE_CHECKING:
     from common.config import Config
 
-__all__ = ["NoEstimate", "PoseEstimate", "PoseEstimator", "Reason"]
+__all__ = ["NoEstimate", "PoseEstimate", "PoseEstimator", "Reason", "use_one_opencv_thread"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -123,6 +123,17 @@ class _Candidate:
     R_CG: FloatArray
     t: FloatArray
     J4: FloatArray | None = None
+
+
+def use_one_opencv_thread() -> None:
+    """Run OpenCV's functions on the calling thread only (process-wide setting).
+
+    A 640x480 frame is too small for OpenCV's thread pool to pay: on the 2-core machine
+    of docs/performance.md the default pool (2 threads) spent ~8.4 ms of CPU per frame
+    of the closed loop (render + detection + pose) against ~6.0 ms with one thread, at
+    the same wall time. The vision process and the one-process vision loop call this.
+    """
+    cv2.setNumThreads(1)
 
 
 class PoseEstimator:

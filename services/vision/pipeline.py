@@ -20,7 +20,12 @@ import numpy.typing as npt
 
 from common.optics import wrap_angle
 from services.simplant.camera import UnderwaterCamera
-from services.vision.estimator import NoEstimate, PoseEstimate, PoseEstimator
+from services.vision.estimator import (
+    NoEstimate,
+    PoseEstimate,
+    PoseEstimator,
+    use_one_opencv_thread,
+)
 
 if TYPE_CHECKING:
     from common.config import Config
@@ -56,6 +61,7 @@ class VisionMeasurer:
     failures: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        use_one_opencv_thread()  # docs/performance.md: less CPU per frame, same wall time
         self.camera = UnderwaterCamera(self.cfg, self.seed)
         self.estimator = PoseEstimator(self.cfg)
 

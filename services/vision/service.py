@@ -30,7 +30,12 @@ from common.bus import Bus, Inbox, open_session
 from common.clock import now
 from common.config import Config, ConfigError, load_config
 from common.messages import Estimate, Frame, Health, PowerCommand
-from services.vision.estimator import NoEstimate, PoseEstimate, PoseEstimator
+from services.vision.estimator import (
+    NoEstimate,
+    PoseEstimate,
+    PoseEstimator,
+    use_one_opencv_thread,
+)
 
 __all__ = ["VisionService", "frame_image", "main"]
 
@@ -281,6 +286,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"vision: configuration refused: {exc}", file=sys.stderr)
         return 2
+    use_one_opencv_thread()  # docs/performance.md: less CPU per frame, same wall time
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
