@@ -166,16 +166,28 @@ class Vision(_Section):
 class Simplant(_Section):
     """The simulated world's process (services/simplant/service.py): ``substeps`` samples
     of the vehicle's applied velocity per control step, and ``camera_fps`` (Hz), the frame
-    rate of the simulated camera while vision asks for frames."""
+    rate of the simulated camera while vision asks for frames. ``occlusions``: mission-time
+    windows [t_start, t_end] (s after step 0) in which the target is hidden from the camera
+    (frames show only water): fault injection for the lost-target tests."""
 
     substeps: int
     camera_fps: float
+    occlusions: list[list[float]] = msgspec.field(default_factory=list)
 
     def __post_init__(self) -> None:
         if not 1 <= self.substeps <= 100:
             raise ValueError(f"simplant.substeps = {self.substeps} outside [1, 100]")
         if not (math.isfinite(self.camera_fps) and 0.5 <= self.camera_fps <= 120.0):
             raise ValueError(f"simplant.camera_fps = {self.camera_fps} outside [0.5, 120]")
+        for w in self.occlusions:
+            if len(w) != 2 or not all(math.isfinite(v) for v in w) or not w[0] < w[1]:
+                raise ValueError(
+                    f"simplant.occlusions: window {w} must be [t_start, t_end] with t_start < t_end"
+                )
+
+    def occluded(self, t_mission: float) -> bool:
+        """Return whether the target is hidden at mission time ``t_mission`` (s)."""
+        return any(a <= t_mission < b for a, b in self.occlusions)
 
 
 class Disturbance(_Section):
@@ -319,12 +331,31 @@ class PlannerService(_Section):
     estimate_timeout_s: float
     retry_period_s: float
     health_period_s: float
+    #: consistency check of an estimate against the last plan's prediction: the position
+    #: may deviate by Lemma 2's rho_j plus this (m), the heading by this (rad)
+    jump_gate_m: float = 0.25
+    jump_gate_rad: float = 0.35
+    #: consecutive rejected estimates after which the next one is trusted (the prediction
+    #: itself is then the suspect) and the planner starts afresh
+    max_jump_rejects: int = 3
+    #: consecutive failed solves after which the planner publishes neutral (zero) plans
+    neutral_after_failures: int = 5
 
     def __post_init__(self) -> None:
         for name in ("wake_lead_s", "estimate_timeout_s", "retry_period_s", "health_period_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and 0.0 <= value <= 60.0):
                 raise ValueError(f"planner.{name} = {value} outside [0, 60] s")
+        for name in ("jump_gate_m", "jump_gate_rad"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.0 < value <= 10.0):
+                raise ValueError(f"planner.{name} = {value} outside (0, 10]")
+        if not 0 <= self.max_jump_rejects <= 100:
+            raise ValueError(f"planner.max_jump_rejects = {self.max_jump_rejects} outside [0, 100]")
+        if not 1 <= self.neutral_after_failures <= 1000:
+            raise ValueError(
+                f"planner.neutral_after_failures = {self.neutral_after_failures} outside [1, 1000]"
+            )
         if self.estimate_timeout_s <= 0.0 or self.health_period_s <= 0.0:
             raise ValueError("planner.estimate_timeout_s and health_period_s must be > 0")
 

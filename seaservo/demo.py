@@ -17,6 +17,7 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from common import keys
-from common.bus import open_session
+from common.bus import PeerChange, open_session
 from common.clock import now
 from common.config import Config, build_config
 from common.messages import Command, Estimate, Health, Plan, PowerCommand, Truth
@@ -63,10 +64,14 @@ class DistributedRecord:
 
     truth: dict[int, list[float]] = field(default_factory=dict)
     commands: dict[int, Command] = field(default_factory=dict)
+    command_log: list[Command] = field(default_factory=list)  # every Command, in order
     plans: list[Plan] = field(default_factory=list)
     estimates: list[Estimate] = field(default_factory=list)
     power: list[PowerCommand] = field(default_factory=list)
     health: dict[str, Health] = field(default_factory=dict)
+    health_log: list[Health] = field(default_factory=list)  # every Health, in order
+    #: (monotonic s, service, alive) for every liveliness change the observer saw
+    liveliness: list[tuple[float, str, bool]] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def on_truth(self, m: Truth) -> None:
@@ -76,6 +81,7 @@ class DistributedRecord:
     def on_command(self, m: Command) -> None:
         with self.lock:
             self.commands[m.k] = m
+            self.command_log.append(m)
 
     def on_plan(self, m: Plan) -> None:
         with self.lock:
@@ -92,6 +98,11 @@ class DistributedRecord:
     def on_health(self, m: Health) -> None:
         with self.lock:
             self.health[m.service] = m
+            self.health_log.append(m)
+
+    def on_peer(self, change: PeerChange) -> None:
+        with self.lock:
+            self.liveliness.append((now(), change.service, change.alive))
 
 
 def run_config(
@@ -238,6 +249,8 @@ def run_distributed(
     stop: threading.Event | None = None,
     recording: bool = True,
     viewer_url: str | None = None,
+    record: DistributedRecord | None = None,
+    during: Callable[[ProcessGroup, float], Collection[str]] | None = None,
 ) -> dict[str, Any]:
     """Run one distributed mission and return its summary (also written by the caller).
 
@@ -245,7 +258,11 @@ def run_distributed(
     ``config.toml`` and ``logs/``. With ``recording`` (or a ``viewer_url`` to stream to)
     the topside recorder runs as a fifth process, started first, and writes
     ``out/recording.rrd``; its counts go into the summary's ``recorder``.
-    Raises RuntimeError when a service fails to start.
+    ``record``: the observer's record to fill (the caller keeps it; a new one otherwise).
+    ``during`` (fault injection, tests): called about every 0.1 s of the mission with the
+    process group and the mission time (s after step 0); it returns the names of the
+    services it has taken down on purpose, which do not count as died.
+    Raises RuntimeError when a service fails to start or dies during the mission.
     """
     out.mkdir(parents=True, exist_ok=True)
     cfg, overrides = run_config(cfg_table, policy, startup_s)
@@ -256,7 +273,7 @@ def run_distributed(
         table[key] = {**table.get(key, {}), **value} if isinstance(value, dict) else value
     cfg_path = write_toml(out / "config.toml", table)
     stop = stop or threading.Event()
-    rec = DistributedRecord()
+    rec = record if record is not None else DistributedRecord()
     observer = open_session(cfg, "launcher", alive=False)
     vid = cfg.bus.vehicle_id
     try:
@@ -266,6 +283,7 @@ def run_distributed(
         observer.subscribe(keys.estimate_key(vid), Estimate, rec.on_estimate)
         observer.subscribe(keys.power_key(vid), PowerCommand, rec.on_power)
         observer.subscribe(keys.health_pattern(vid), Health, rec.on_health)
+        observer.watch_liveliness(None, rec.on_peer)
         specs = [ServiceSpec(n) for n in SERVICES]
         rrd = out / "recording.rrd"
         if recording or viewer_url:
@@ -290,7 +308,8 @@ def run_distributed(
             t_end = cfg.scenario.t0 + (steps + 1) * cfg.scenario.dt + 0.3
             died: list[str] = []
             while now() < t_end and not stop.is_set():
-                died = [n for n in names if group.poll(n) is not None]
+                down = set(during(group, now() - cfg.scenario.t0)) if during else set()
+                died = [n for n in names if n not in down and group.poll(n) is not None]
                 if died:
                     break
                 time.sleep(0.1)
@@ -310,6 +329,7 @@ def run_distributed(
         summary.update(
             {
                 "distributed": True,
+                "t0": cfg.scenario.t0,
                 "vision_frames": result.frames,
                 "frames_rendered": int(sim_counters.get("frames_rendered", 0)),
                 "frames_while_asleep": int(vision.counters.get("frames_while_asleep", 0))

@@ -133,8 +133,9 @@ def test_planner_wakes_plans_sleeps_and_stops_cleanly(
             if wake3.k != plan.k_start + plan.d_i:
                 assert wake3.k > plan.k_start + plan.d_i
                 assert wait_counter(health, "late_triggers") > 0
-            # After the malformed payload the service still plans.
-            bus.publish(keys.estimate_key(vid), estimate_for(wake3, x_in))
+            # After the malformed payload the service still plans (from an estimate that
+            # agrees with the plan's prediction: the consistency check would refuse a jump).
+            bus.publish(keys.estimate_key(vid), estimate_for(wake3, list(plan.states[-1])))
             plan2 = next_message(plans)
             assert plan2.k_start == wake3.k and plan2.plan_id > plan.plan_id
 

@@ -32,12 +32,15 @@ class VehicleLink(Protocol):
     (u m/s surge, w m/s heave down, r rad/s yaw rate) and returns what actually left (after
     the link's own clamping); ``send_neutral`` commands zero; ``poll`` does the link's
     housekeeping (heartbeat, telemetry) without blocking; ``close`` disarms (best effort)
-    and releases the link.
+    and releases the link; ``reconnect`` re-does the handshake after the vehicle was lost
+    and heard again (raises if it fails).
     """
 
     mode: str  # "guided" or "manual": how commands go out (Command.mode)
 
     def start(self) -> None: ...
+
+    def reconnect(self) -> None: ...
 
     def send_velocity(self, u: float, w: float, r: float) -> tuple[float, float, float]: ...
 
@@ -115,6 +118,9 @@ class LoggingLink:
         """Record a neutral (zero) command."""
         self.send_velocity(0.0, 0.0, 0.0)
 
+    def reconnect(self) -> None:
+        """Nothing to re-do: a LoggingLink never loses its vehicle."""
+
     def poll(self) -> None:
         """Nothing to do."""
 
@@ -139,6 +145,10 @@ class MavlinkVehicleLink:
 
     def start(self) -> None:
         """Handshake: wait for the vehicle, set the mode, arm (raises HandshakeError)."""
+        self.link.handshake()
+
+    def reconnect(self) -> None:
+        """Handshake again after a vehicle loss (raises HandshakeError)."""
         self.link.handshake()
 
     def send_velocity(self, u: float, w: float, r: float) -> tuple[float, float, float]:

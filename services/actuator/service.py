@@ -7,7 +7,10 @@ sleeps on it until the next step starts (no spinning), then sends that step's bu
 control, or neutral (zero velocity) when the buffer ran out or the planner vanished, and
 publishes a :class:`common.messages.Command` for every command it sent. The planner's
 loss wakes the loop at once: neutral leaves within milliseconds, and every following step
-is neutral until a new plan comes from a planner that is alive again. On stop
+is neutral until a new plan comes from a planner that is alive again. A vehicle lost
+(no HEARTBEAT for ``mavlink.vehicle_timeout_s``) means neutral and an alarm; when its
+heartbeat returns the handshake is done again (mode, arm) and the buffer emptied: only a
+plan received after that moves the vehicle. On stop
 (SIGINT / SIGTERM): neutral, then the link disarms and closes.
 
 Timing (docs/messages.md "Actuator timing"): step k starts at ``t0 + k dt`` on the host's
@@ -38,6 +41,8 @@ log = logging.getLogger("seaservo.actuator")
 POLL_PERIOD_S: Final = 0.1
 #: Period of the VehicleStatus message, s.
 STATUS_PERIOD_S: Final = 0.5
+#: After a failed re-handshake, the next try comes no sooner than this, s.
+RECONNECT_PERIOD_S: Final = 1.0
 
 
 class _Stop:
@@ -79,6 +84,8 @@ class ActuatorService:
         self._next_status = 0.0
         self._next_health = 0.0
         self._vehicle_lost = False
+        self._next_reconnect = 0.0
+        self._fresh_after = -1.0  # plans stamped before this (monotonic s) are stale
 
     # -- control from outside --------------------------------------------------------
 
@@ -133,10 +140,8 @@ class ActuatorService:
                 log.error("actuator: vehicle lost (no HEARTBEAT for %.1f s)", st.heartbeat_age_s)
                 self._send_neutral(self._current_step(), "vehicle_lost")
                 self._next_status = self._next_health = t  # report the loss at once
-            elif st.link_ok and self._vehicle_lost:
-                self._vehicle_lost = False
-                log.warning("actuator: vehicle heartbeat is back")
-                self._next_status = self._next_health = t
+            elif st.link_ok and self._vehicle_lost and t >= self._next_reconnect:
+                self._reconnect(t)
             if t >= self._next_status:
                 self._next_status = t + STATUS_PERIOD_S
                 try:
@@ -159,6 +164,28 @@ class ActuatorService:
         if t >= self._next_health:
             self._next_health = t + self.cfg.planner.health_period_s
             self._publish_health("degraded" if self._vehicle_lost or self._planner_lost else "ok")
+
+    def _reconnect(self, t: float) -> None:
+        """The vehicle's heartbeat is back after a loss: handshake again (mode, arm); on
+        success forget every buffered control, so that only a plan received from now on
+        moves the vehicle; on failure stay neutral and try again RECONNECT_PERIOD_S later."""
+        log.warning("actuator: vehicle heartbeat is back; handshake again")
+        try:
+            self.link.reconnect()
+        except Exception as exc:
+            self.counters["reconnect_failures"] += 1
+            self._next_reconnect = now() + RECONNECT_PERIOD_S
+            log.error("actuator: handshake after the vehicle loss failed: %s", exc)
+            return
+        self._vehicle_lost = False
+        self.buffer.clear()
+        self._had_plan = False
+        self._fresh_after = now()
+        self.counters["reconnects"] += 1
+        log.warning("actuator: vehicle back under control; waiting for a fresh plan")
+        self._next_status = self._next_health = now()
+        self._send_neutral(self._current_step(), "reconnected")
+        del t
 
     def _publish_health(self, state: str) -> None:
         """Publish the actuator's Health: counters (its own and the bus's) and alarms."""
@@ -262,6 +289,9 @@ class ActuatorService:
         that was already commanded is sent at once."""
         if self._planner_lost:
             self._reject("planner_lost", f"plan {plan.plan_id} while the planner is gone")
+            return
+        if plan.stamp < self._fresh_after:
+            self._reject("stale", f"plan {plan.plan_id} made before the vehicle came back")
             return
         if self.clock is None:
             # No configured t0: the plan's first step starts now.

@@ -81,8 +81,9 @@ class Planner:
         self.d_max = max(1, min(self.N - 1, cfg.trigger.max_open_loop_steps))
         self.last: PlanResult | None = None
         self.failures = 0
-        #: after this many consecutive failed solves the planner raises an alarm
-        self.max_failures = 5
+        #: after this many consecutive failed solves the planner raises an alarm and plans
+        #: neutral (zero input) instead of the (15) fallback
+        self.max_failures = cfg.planner.neutral_after_failures
 
     def reset(self) -> None:
         """Forget the previous plan (after a restart or a lost target)."""
@@ -113,7 +114,9 @@ class Planner:
         """Return the plan for step ``k`` from the measured state ``x0`` (G, m/rad).
 
         Never raises on a solver problem: a failed or late solve yields the (15)
-        fallback with d = 1, so that the next step re-solves from a fresh measurement.
+        fallback with d = 1, so that the next step re-solves from a fresh measurement;
+        from the ``planner.neutral_after_failures``-th failure in a row on, a zero-input
+        "hold" plan (neutral) with an alarm instead.
         """
         x0a = np.asarray(x0, dtype=float)
         cand = self.candidate(x0a, k)
@@ -150,7 +153,13 @@ class Planner:
             decision = TriggerDecision(1, f"solver failed ({sol.status}): {status}")
             log.warning("step %d: solve failed (%s); applying %s", k, sol.status, status)
             if self.failures >= self.max_failures:
-                alarms.append(f"{self.failures} consecutive solver failures")
+                # The solver keeps failing: stop steering on an ageing sequence, hold still.
+                controls = np.zeros((self.N, 3))
+                states = rollout(x0a, controls, self.ocp.dt)
+                cost = self.ocp.cost_of(states, controls)
+                status = "hold"
+                decision = TriggerDecision(1, f"{self.failures} solver failures: neutral")
+                alarms.append(f"{self.failures} consecutive solver failures: neutral")
         result = PlanResult(
             k_start=k,
             controls=np.asarray(controls, dtype=float),

@@ -42,7 +42,7 @@ from common.bus import Bus, BusError, Inbox, open_session
 from common.clock import StepClock, now, sleep_until
 from common.config import Config, ConfigError, load_config
 from common.messages import Estimate, Health, Plan, PowerCommand
-from common.model import nominal_step
+from common.model import constants_from_config, deviation_bounds, nominal_step
 from services.planner.core import Planner, PlanResult
 
 __all__ = ["PlannerService", "main", "mission_clock"]
@@ -81,6 +81,9 @@ class PlannerService:
         self.wake_id = 0
         self.plan_id = 0
         self.failed_wakes = 0  # consecutive
+        self.jump_rejects = 0  # consecutive estimates rejected by the consistency check
+        consts = constants_from_config(cfg)
+        self._w_bar, self._L_f = consts.w_bar_total, consts.L_f_tight
         self.last: PlanResult | None = None
         self._lock = threading.Lock()
         self._counts: Counter[str] = Counter()
@@ -109,6 +112,7 @@ class PlannerService:
                     "estimate_timeouts",
                     "estimates_not_ok",
                     "estimates_ignored",
+                    "estimates_rejected_jump",
                     "late_triggers",
                     "errors",
                 )
@@ -125,6 +129,8 @@ class PlannerService:
         alarms = list(last.alarms) if last is not None else []
         if self.failed_wakes >= _ALARM_FAILED_WAKES:
             alarms.append(f"no estimate for {self.failed_wakes} wakes")
+        if self.jump_rejects:
+            alarms.append(f"{self.jump_rejects} estimate(s) in a row failed the consistency check")
         if state is None:
             if last is None:
                 state = "starting"
@@ -201,6 +207,26 @@ class PlannerService:
         x_meas = self.advance(
             np.asarray(est.state, dtype=float), est.frame_stamp, self.clock.time_of(k_plan)
         )
+        jump = self.implausible(x_meas, k_plan)
+        if jump is not None:
+            self.count("estimates_rejected_jump")
+            self.jump_rejects += 1
+            if self.jump_rejects <= self.cfg.planner.max_jump_rejects:
+                log.warning("wake %d: estimate rejected (%s); measuring again", wake_id, jump)
+                self.failed_wakes += 1
+                next_k = self.retry_step(k_plan, t_wake)
+                self.publish_power("asleep", k_plan, wake_id, until_k=next_k)
+                return next_k
+            log.warning(
+                "wake %d: %d estimates in a row disagree with the prediction (%s); "
+                "trusting this one and planning afresh",
+                wake_id,
+                self.jump_rejects,
+                jump,
+            )
+            self.planner.reset()
+            self.last = None
+        self.jump_rejects = 0
         result = self.planner.plan(x_meas, k_plan)
         self.count("solves")
         self.count({"optimal": "optimal", "fallback": "fallbacks"}.get(result.status, "holds"))
@@ -260,6 +286,31 @@ class PlannerService:
             x = np.asarray(nominal_step(x, self.control_at(j), t_next - t), dtype=float)
             t = t_next
         return x
+
+    def implausible(self, x_meas: np.ndarray, k: int) -> str | None:
+        """Return why the measured state ``x_meas`` (G, m and rad) at step ``k`` is not
+        consistent with the last plan's prediction, or None when it is (or there is none).
+
+        The prediction is the last plan's state at ``k`` (its last open-loop state once the
+        plan has run out: the actuator then holds neutral). The position may deviate by
+        Lemma 2's rho_j (sway and current over the j steps since the measurement the plan
+        came from) plus ``planner.jump_gate_m`` (vision noise, thrust lag), the heading by
+        ``planner.jump_gate_rad``.
+        """
+        last = self.last
+        if last is None or k < last.k_start:
+            return None
+        j = k - last.k_start
+        x_pred = last.states[min(j, last.d, last.states.shape[0] - 1)]
+        p = self.cfg.planner
+        rho = float(deviation_bounds(self._w_bar, self._L_f, min(j, 200))[-1])
+        dpos = float(np.linalg.norm(x_meas[:3] - x_pred[:3]))
+        dpsi = abs(math.remainder(float(x_meas[3] - x_pred[3]), 2.0 * math.pi))
+        if dpos > rho + p.jump_gate_m:
+            return f"position {dpos:.3f} m from the prediction, gate {rho + p.jump_gate_m:.3f} m"
+        if dpsi > p.jump_gate_rad:
+            return f"heading {dpsi:.3f} rad from the prediction, gate {p.jump_gate_rad:.3f} rad"
+        return None
 
     def predicted_at(self, k: int) -> list[float]:
         """Return the last plan's prediction of the state at step ``k`` (G, m, rad), or []

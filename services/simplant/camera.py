@@ -150,15 +150,17 @@ class UnderwaterCamera:
 
     # -- rendering ---------------------------------------------------------------------------
 
-    def render(self, x: Vector, frame_index: int = 0) -> U8Array:
+    def render(self, x: Vector, frame_index: int = 0, target_visible: bool = True) -> U8Array:
         """Return the BGR uint8 frame (height, width, 3) seen from state ``x``.
 
         ``x`` = [chi, y, z, psi] in G (m, rad); ``frame_index`` selects the noise and snow
-        of this frame (same index, same state, same seed: the same image).
+        of this frame (same index, same state, same seed: the same image). With
+        ``target_visible`` False the target is not drawn (an occlusion): water only.
         """
         rng = np.random.default_rng([self.seed, int(frame_index) & 0xFFFFFFFF])
         frame = self._background.copy()
-        self._draw_target(frame, x)
+        if target_visible:
+            self._draw_target(frame, x)
         H, W = frame.shape[:2]
         if self._snow:
             canvas = self._snow[int(rng.integers(len(self._snow)))]

@@ -61,6 +61,7 @@ class SimplantService:
         self.seq = 0
         self.k = 0  # the step in progress
         self.counters: dict[str, int] = {"steps": 0, "frames_rendered": 0, "camera_requests": 0}
+        self.counters["frames_occluded"] = 0
         self._v_sum = np.zeros(3)
         self._v_n = 0
         self._last_health = 0.0
@@ -82,7 +83,10 @@ class SimplantService:
 
     def _render(self, t: float, clock: StepClock) -> None:
         x = self._state_now(t, clock)
-        image = self.camera.render(x, self.seq)
+        visible = not self.cfg.simplant.occluded(t - clock.t0)
+        if not visible:
+            self.counters["frames_occluded"] += 1
+        image = self.camera.render(x, self.seq, target_visible=visible)
         h, w = image.shape[:2]
         self.bus.publish(
             keys.frame_key(self.vid),
@@ -152,6 +156,9 @@ class SimplantService:
         self.vehicle.set_state(self.plant.state.tolist(), now())
         next_sub = clock.t0
         next_frame = 0.0
+        # A restarted world starts at the step in progress (from x_in), not at step 0:
+        # it does not replay the steps it missed.
+        self.k = max(0, clock.step_now())
         while not self.stop.is_set():
             t = now()
             wake = min(next_sub, next_frame if self.camera_on else next_sub)

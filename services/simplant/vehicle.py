@@ -659,6 +659,7 @@ class ArduSubVehicle:
     # ------------------------------------------------------------------ logging
     def _event(self, t: float, kind: str, text: str) -> None:
         self.events.append(VehicleEvent(t, kind, text))
+        self.counters[f"event.{kind}"] = self.counters.get(f"event.{kind}", 0) + 1
         log.info("vehicle t=%.3f: %s", t - self.boot_time, text)
 
     def _log_once(self, key: str, text: str) -> None:
