@@ -14,8 +14,11 @@ solve (cold), which on a shared machine leaves out the time the process was pree
 iteration counts; how many solves converged and how many plans were the (15) fallback;
 and the final error of the warm mission (to see that the quality held).
 
-``python -m bench.bench_nmpc [--solvers ipopt,fatrop-jit] [--N 20] [--repeats R]``;
-``run()`` is what ``python -m bench`` calls.
+``python -m bench.bench_nmpc [--solvers ipopt,fatrop-jit] [--N 20] [--repeats R]``
+measures the chosen solver of ``common/default.toml`` (``mpc.solver``, ``mpc.jit``) by
+default and saves it under ``bench_nmpc`` in bench/results.json; ``--all`` measures every
+variant (about 10 minutes) and saves it under ``bench_nmpc_variants``. ``run()`` is what
+``python -m bench`` calls: the chosen solver, two closed loops per case.
 """
 
 from __future__ import annotations
@@ -219,18 +222,27 @@ def bench_case(
     }
 
 
+def chosen_variant(cfg: Config) -> str:
+    """Return the name of the variant that ``cfg`` (``mpc.solver``, ``mpc.jit``) selects."""
+    for name, (solver, jit, options) in VARIANTS.items():
+        if solver == cfg.mpc.solver and jit == cfg.mpc.jit and not options:
+            return name
+    raise ValueError(f"no benchmark variant for solver {cfg.mpc.solver!r}, jit {cfg.mpc.jit}")
+
+
 def run(
     variants: list[str] | None = None,
     horizons: tuple[int, ...] = HORIZONS,
-    repeats: int = 1,
+    repeats: int = 2,
 ) -> dict[str, Any]:
-    """Return the NMPC solve-time figures of every variant and horizon (see module doc).
+    """Return the NMPC solve-time figures of ``variants`` (default: the configured solver
+    only) at every horizon (see module doc).
 
     Keys: ``machine`` (CPU, cores, load before and after, versions, date), ``cases``: a
     list of :func:`bench_case` results, ``command``.
     """
     cfg = default_config()
-    names = variants or list(VARIANTS)
+    names = variants or [chosen_variant(cfg)]
     info = machine_info()
     cases = []
     for name in names:
@@ -324,9 +336,16 @@ def markdown(result: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Run the NMPC benchmark from the command line, print it and merge it into results."""
     ap = argparse.ArgumentParser(prog="python -m bench.bench_nmpc", description=__doc__)
-    ap.add_argument("--solvers", default=",".join(VARIANTS), help="comma-separated variants")
+    ap.add_argument(
+        "--solvers", default="", help="comma-separated variants (default: the configured one)"
+    )
+    ap.add_argument(
+        "--all",
+        action="store_true",
+        help="every variant (about 10 min); saved under bench_nmpc_variants",
+    )
     ap.add_argument("--N", default="10,20,30", help="comma-separated horizons")
-    ap.add_argument("--repeats", type=int, default=1, help="closed loops per case")
+    ap.add_argument("--repeats", type=int, default=2, help="closed loops per case")
     ap.add_argument("--no-save", action="store_true", help="do not write bench/results.json")
     ap.add_argument(
         "--markdown", action="store_true", help="print the saved results as a Markdown table"
@@ -335,21 +354,22 @@ def main(argv: list[str] | None = None) -> int:
     if args.markdown:
         from bench.__main__ import RESULTS
 
-        print(markdown(json.loads(RESULTS.read_text())["bench_nmpc"]))
+        key = "bench_nmpc_variants" if args.all else "bench_nmpc"
+        print(markdown(json.loads(RESULTS.read_text())[key]))
         return 0
-    variants = [v for v in args.solvers.split(",") if v]
+    variants = list(VARIANTS) if args.all else [v for v in args.solvers.split(",") if v]
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         print(f"unknown variant(s) {unknown}; have {list(VARIANTS)}")
         return 2
     horizons = tuple(int(n) for n in args.N.split(","))
-    result = run(variants, horizons, args.repeats)
+    result = run(variants or None, horizons, args.repeats)
     result["command"] = "python -m bench.bench_nmpc " + " ".join(argv or sys.argv[1:])
     print(report(result))
     if not args.no_save:
         from bench.__main__ import RESULTS, merge_results
 
-        merge_results(RESULTS, {"bench_nmpc": result})
+        merge_results(RESULTS, {"bench_nmpc_variants" if args.all else "bench_nmpc": result})
         print(f"wrote {RESULTS}")
     else:
         print(json.dumps(result["machine"]))

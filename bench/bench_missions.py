@@ -1,0 +1,348 @@
+"""Per mission: periodic against self-triggered on the same seeds, through vision (issue 9).
+
+For each current strength (mean magnitude with its bound ``current_bar`` 1.17 x the mean,
+as in the defaults: 0.03 / 0.035 and 0.015 / 0.0175 m/s), each seed and each policy, the
+reference mission of ``common/default.toml`` (60 s, x_in -> x_d) runs in one process
+(:func:`seaservo.sim.run_mission`) with the vision pipeline in the loop
+(:class:`services.vision.pipeline.VisionMeasurer`: render the frame at the true state,
+estimate the pose from it). Per mission: solves, frames processed, fallbacks, failed
+measurements, final error |x_end - x_d|, settled error (mean of the last 5 s), time after
+which the error stays below 5 cm, and the **in-process CPU seconds** of
+
+- vision: ``time.process_time()`` accumulated around every ``measure`` call (render +
+  detection + pose);
+- planner: the same around every ``Planner.plan`` call (OCP solve, candidate (15),
+  trigger rule).
+
+These are CPU seconds of this one process spent in those calls, not of the services.
+Then, once per policy (one seed, the default current), the distributed system
+(:func:`seaservo.demo.run_distributed`: simplant, vision, planner, actuator as processes
+over Zenoh) gives the CPU seconds of each **process** over the mission window, which
+include the services' idle loops, Zenoh and the messages.
+
+Averages over the seeds per (current, policy) and the ratios self-triggered / periodic
+of the averages. ``python -m bench.bench_missions [--seeds 5] [--no-distributed]
+[--set section__key=value ...] [--key NAME]``: ``--set`` changes the config of every
+mission (e.g. ``trigger__ultimate_level=0.2``, to show a trade-off), ``--key`` saves the
+result under another name (``bench_missions_<NAME>``) next to the default run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+from unittest import mock
+
+import numpy as np
+import numpy.typing as npt
+
+import seaservo.sim
+from bench.util import load1, machine_info
+from common.config import Config, default_config
+from seaservo.report import build_summary
+from services.planner.core import Planner, PlanResult
+from services.vision.pipeline import VisionMeasurement, VisionMeasurer
+
+POLICIES = ("periodic", "selftriggered")
+#: (current_mean, current_bar) in m/s
+CURRENTS = ((0.03, 0.035), (0.015, 0.0175))
+SEEDS = (1, 2, 3, 4, 5)
+
+
+class CpuMeter:
+    """Accumulated ``time.process_time()`` (s) and call counts of two kinds of call."""
+
+    def __init__(self) -> None:
+        self.vision_s = 0.0
+        self.planner_s = 0.0
+        self.plans = 0
+
+    @contextlib.contextmanager
+    def planner_patched(self) -> Iterator[None]:
+        """Make :func:`seaservo.sim.run_mission` build a Planner whose ``plan`` is timed."""
+        meter = self
+
+        class TimedPlanner(Planner):
+            def plan(self, x0: npt.ArrayLike, k: int) -> PlanResult:
+                t0 = time.process_time()
+                try:
+                    return super().plan(x0, k)
+                finally:
+                    meter.planner_s += time.process_time() - t0
+                    meter.plans += 1
+
+        with mock.patch.object(seaservo.sim, "Planner", TimedPlanner):
+            yield
+
+
+class TimedVisionMeasurer(VisionMeasurer):
+    """A :class:`VisionMeasurer` whose ``measure`` calls are timed into ``meter``."""
+
+    meter: CpuMeter | None = None
+
+    def measure(
+        self,
+        x_true: Any,
+        x_pred: Any,
+        k: int,
+    ) -> VisionMeasurement:
+        """Measure as the parent does, adding the process CPU time of the call."""
+        t0 = time.process_time()
+        try:
+            return super().measure(x_true, x_pred, k)
+        finally:
+            if self.meter is not None:
+                self.meter.vision_s += time.process_time() - t0
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """Return ``section__key=value`` strings as default_config overrides (TOML values)."""
+    import tomllib
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or "__" not in key:
+            raise ValueError(f"expected section__key=value, got {item!r}")
+        out[key] = tomllib.loads(f"v = {value}")["v"]
+    return out
+
+
+def mission_config(current: tuple[float, float], **overrides: Any) -> Config:
+    """Return the default config with the current's mean and bound (and ``overrides``)."""
+    mean, bar = current
+    return default_config(disturbance__current_mean=mean, disturbance__current_bar=bar, **overrides)
+
+
+def one_mission(
+    cfg: Config, policy: str, seed: int, duration_s: float, vision: bool = True
+) -> dict[str, Any]:
+    """Run one mission and return its figures (see the module docstring)."""
+    meter = CpuMeter()
+    measurer: Any = None
+    if vision:
+        measurer = TimedVisionMeasurer(cfg, seed)
+        measurer.meter = meter
+    t_cpu = time.process_time()
+    with meter.planner_patched():
+        result = seaservo.sim.run_mission(
+            cfg, policy, measurer=measurer, duration_s=duration_s, seed=seed
+        )
+    total_cpu = time.process_time() - t_cpu
+    s = build_summary(result)
+    return {
+        "policy": policy,
+        "seed": seed,
+        "solves": s["solves"],
+        "frames": s["vision_frames"],
+        "fallbacks": s["fallbacks"],
+        "failed_measurements": s["failed_measurements"],
+        "final_error_m": round(s["final_error"], 5),
+        "settled_error_m": round(s["settled_error"], 5),
+        "time_to_5cm_s": s["time_to_5cm_s"],
+        "max_state_violation": s["max_state_violation"],
+        "cpu_vision_s": round(meter.vision_s, 4),
+        "cpu_planner_s": round(meter.planner_s, 4),
+        "cpu_mission_s": round(total_cpu, 4),
+        "solve_ms_median": round(s["solve_ms"]["median"], 3),
+        "wall_s": round(result.wall_s, 3),
+    }
+
+
+def _mean(values: list[float]) -> float:
+    return round(float(np.mean(values)), 5) if values else float("nan")
+
+
+def aggregate(missions: list[dict[str, Any]]) -> dict[str, Any]:
+    """Return the per-policy averages over the seeds and the ratios self / periodic."""
+    out: dict[str, Any] = {}
+    for policy in POLICIES:
+        ms = [m for m in missions if m["policy"] == policy]
+        reached = [m["time_to_5cm_s"] for m in ms if m["time_to_5cm_s"] is not None]
+        out[policy] = {
+            "missions": len(ms),
+            **{
+                key: _mean([m[key] for m in ms])
+                for key in (
+                    "solves",
+                    "frames",
+                    "fallbacks",
+                    "failed_measurements",
+                    "final_error_m",
+                    "settled_error_m",
+                    "cpu_vision_s",
+                    "cpu_planner_s",
+                    "cpu_mission_s",
+                )
+            },
+            "cpu_vision_planner_s": _mean([m["cpu_vision_s"] + m["cpu_planner_s"] for m in ms]),
+            "time_to_5cm_s": _mean(reached),
+            "reached_5cm": len(reached),
+        }
+    p, s = out["periodic"], out["selftriggered"]
+
+    def ratio(key: str) -> float:
+        return round(s[key] / p[key], 4) if p[key] else float("nan")
+
+    diffs = [
+        b["final_error_m"] - a["final_error_m"]
+        for a in missions
+        if a["policy"] == "periodic"
+        for b in missions
+        if b["policy"] == "selftriggered" and b["seed"] == a["seed"]
+    ]
+    out["ratio"] = {
+        "solves": ratio("solves"),
+        "frames": ratio("frames"),
+        "cpu_vision": ratio("cpu_vision_s"),
+        "cpu_planner": ratio("cpu_planner_s"),
+        "cpu_vision_planner": ratio("cpu_vision_planner_s"),
+        "final_error_diff_m": round(s["final_error_m"] - p["final_error_m"], 5),
+        "final_error_diff_max_m": round(max(diffs), 5) if diffs else float("nan"),
+    }
+    return out
+
+
+def distributed(seed: int, duration_s: float, current: tuple[float, float]) -> dict[str, Any]:
+    """Return, per policy, the distributed mission's figures (process CPU seconds)."""
+    out: dict[str, Any] = {}
+    mean, bar = current
+    table = {
+        "scenario": {"seed": seed},
+        "disturbance": {"current_mean": mean, "current_bar": bar},
+    }
+    from seaservo.demo import run_distributed  # heavy imports only when used
+
+    for policy in POLICIES:
+        with tempfile.TemporaryDirectory() as tmp:
+            load = load1()
+            s = run_distributed(table, Path(tmp), policy, duration_s=duration_s, recording=False)
+        cpu = {k: round(v, 3) for k, v in s["cpu_s"].items()}
+        out[policy] = {
+            "seed": seed,
+            "duration_s": duration_s,
+            "load1_before": load,
+            "solves": s["solves"],
+            "frames": s["vision_frames"],
+            "frames_rendered": s.get("frames_rendered"),
+            "final_error_m": round(s["final_error"], 5),
+            "time_to_5cm_s": s["time_to_5cm_s"],
+            "cpu_s": cpu,
+            "cpu_vision_planner_s": round(cpu.get("vision", 0.0) + cpu.get("planner", 0.0), 3),
+        }
+    p, st = out["periodic"], out["selftriggered"]
+    out["ratio"] = {
+        key: round(st[key] / p[key], 4) if p[key] else float("nan")
+        for key in ("solves", "frames", "cpu_vision_planner_s")
+    }
+    return out
+
+
+def run(
+    seeds: tuple[int, ...] = SEEDS,
+    currents: tuple[tuple[float, float], ...] = CURRENTS,
+    duration_s: float = 60.0,
+    with_distributed: bool = True,
+    distributed_s: float = 60.0,
+    overrides: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Return the per-mission comparison (see the module docstring); ``overrides``
+    (``section__key`` -> value) change the config of the one-process missions."""
+    info = machine_info()
+    cases: list[dict[str, Any]] = []
+    for current in currents:
+        cfg = mission_config(current, **(overrides or {}))
+        missions: list[dict[str, Any]] = []
+        for seed in seeds:
+            for policy in POLICIES:  # interleaved, so that the load affects both alike
+                m = one_mission(cfg, policy, seed, duration_s)
+                missions.append(m)
+                print(
+                    f"current {current[0]} seed {seed} {policy:13s} solves {m['solves']:4d} "
+                    f"frames {m['frames']:4d} cpu v {m['cpu_vision_s']:.2f} "
+                    f"p {m['cpu_planner_s']:.2f} final {m['final_error_m']:.4f}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+        cases.append(
+            {
+                "current_mean": current[0],
+                "current_bar": current[1],
+                "missions": missions,
+                "summary": aggregate(missions),
+            }
+        )
+    out: dict[str, Any] = {
+        "machine": info,
+        "measurement": "vision (rendered frame, pose estimator)",
+        "duration_s": duration_s,
+        "seeds": list(seeds),
+        "overrides": dict(overrides or {}),
+        "cases": cases,
+    }
+    if with_distributed:
+        out["distributed"] = distributed(seeds[0], distributed_s, currents[0])
+    out["machine"]["loadavg_after"] = [round(v, 2) for v in os.getloadavg()]
+    return out
+
+
+def report(result: dict[str, Any]) -> str:
+    """Return the averages and ratios as a plain-text table."""
+    lines = [f"seeds {result['seeds']}, {result['duration_s']} s, {result['measurement']}"]
+    for case in result["cases"]:
+        sm = case["summary"]
+        lines.append(f"current {case['current_mean']} / {case['current_bar']} m/s")
+        for policy in POLICIES:
+            a = sm[policy]
+            lines.append(
+                f"  {policy:13s} solves {a['solves']:7.1f} frames {a['frames']:7.1f} "
+                f"cpu vision {a['cpu_vision_s']:.3f} planner {a['cpu_planner_s']:.3f} s "
+                f"final {a['final_error_m']:.4f} m t5cm {a['time_to_5cm_s']}"
+            )
+        lines.append(f"  ratio {sm['ratio']}")
+    if "distributed" in result:
+        d = result["distributed"]
+        for policy in POLICIES:
+            lines.append(f"  distributed {policy}: {d[policy]}")
+        lines.append(f"  distributed ratio {d['ratio']}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line: run, print and merge into bench/results.json."""
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_missions", description=__doc__)
+    ap.add_argument("--seeds", type=int, default=len(SEEDS), help="seeds 1..S")
+    ap.add_argument("--duration", type=float, default=60.0, help="mission length, s")
+    ap.add_argument("--no-distributed", action="store_true", help="skip the distributed runs")
+    ap.add_argument("--no-save", action="store_true", help="do not write bench/results.json")
+    ap.add_argument("--set", action="append", default=[], help="section__key=value override")
+    ap.add_argument("--key", default="", help="save as bench_missions_<KEY>")
+    args = ap.parse_args(argv)
+    result = run(
+        tuple(range(1, args.seeds + 1)),
+        duration_s=args.duration,
+        with_distributed=not args.no_distributed,
+        overrides=parse_overrides(args.set),
+    )
+    result["command"] = " ".join(["python -m bench.bench_missions", *(argv or sys.argv[1:])])
+    print(report(result))
+    if not args.no_save:
+        from bench.__main__ import RESULTS, merge_results
+
+        key = f"bench_missions_{args.key}" if args.key else "bench_missions"
+        merge_results(RESULTS, {key: result})
+    else:
+        print(json.dumps(result["machine"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

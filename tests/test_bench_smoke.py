@@ -1,0 +1,47 @@
+"""Smoke test of the benchmark plumbing: tiny runs of the mission benchmarks and the
+generated Markdown. Benchmarks are not tests: nothing here checks a time."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from bench import bench_missions, bench_nmpc, bench_sweep, report
+from bench.__main__ import discover, merge_results
+
+
+def test_every_bench_module_is_discovered() -> None:
+    names = discover()
+    for name in ("bench_nmpc", "bench_vision", "bench_missions", "bench_sweep", "bench_trigger"):
+        assert name in names
+
+
+def test_missions_sweep_and_report_tiny(tmp_path: Path) -> None:
+    missions = bench_missions.run(
+        seeds=(1,), currents=((0.015, 0.0175),), duration_s=3.0, with_distributed=False
+    )
+    case = missions["cases"][0]
+    assert {m["policy"] for m in case["missions"]} == {"periodic", "selftriggered"}
+    per = case["summary"]["periodic"]
+    assert per["frames"] > 0 and per["cpu_vision_s"] > 0.0 and per["cpu_planner_s"] > 0.0
+    assert "cpu_vision_planner" in case["summary"]["ratio"]
+    sweep = bench_sweep.run(
+        seeds=(1,), duration_s=3.0, grid={"sigma": (0.5, 0.8)}, plot=tmp_path / "s.png"
+    )
+    assert len(sweep["points"]) == 2 and (tmp_path / "s.png").stat().st_size > 0
+    nmpc = bench_nmpc.run(horizons=(10,), repeats=1)
+    assert nmpc["cases"][0]["variant"] == bench_nmpc.chosen_variant(bench_nmpc.default_config())
+    results = tmp_path / "results.json"
+    merged = merge_results(
+        results, {"bench_missions": missions, "bench_sweep": sweep, "bench_nmpc": nmpc}
+    )
+    assert json.loads(results.read_text()).keys() == merged.keys()
+    doc = tmp_path / "performance.md"
+    stale = f"{report.BEGIN}\nSTALE-BLOCK\n{report.END}"
+    doc.write_text(f"# Performance\n\nprose\n\n{stale}\n\nafter\n")
+    report.write_doc(merged, doc)
+    text = doc.read_text()
+    assert "STALE-BLOCK" not in text
+    assert text.startswith("# Performance") and text.endswith("after\n")
+    assert "### Targets (issue 9)" in text and "self / periodic" in text
+    assert "/home/" not in json.dumps(merged) and str(Path.cwd()) not in json.dumps(merged)
