@@ -14,7 +14,7 @@ vision/camera               PowerCommand    vision     simplant (the camera sour
 planner/plan                Plan            planner    actuator
 planner/power               PowerCommand    planner    vision
 actuator/command            Command         actuator   tests, telemetry
-actuator/status             VehicleStatus   actuator   planner, telemetry
+actuator/status             VehicleStatus   actuator   telemetry, tests
 <service>/health            Health          each       launcher, telemetry
 alive/<service>             (liveliness)    each       every service that depends on it
 ==========================  ==============  =========  ===============================
@@ -182,7 +182,7 @@ def subscribed_keys(vehicle_id: str, service: str) -> list[str]:
     table: dict[str, list[str]] = {
         "simplant": [camera_key(vehicle_id)],
         "vision": [frame_key(vehicle_id), power_key(vehicle_id)],
-        "planner": [estimate_key(vehicle_id), status_key(vehicle_id)],
+        "planner": [estimate_key(vehicle_id)],  # not actuator/status: unused there
         "actuator": [plan_key(vehicle_id)],
     }
     return table.get(_name("service", service), [])

@@ -143,7 +143,8 @@ def wait_until(
 class UdpRelay:
     """A MAVLink router stand-in: listens for the vehicle on a free port (like mavproxy's
     ``--master=udp:...``) and forwards to ``out_port`` (like ``--out=udpout:...``), both
-    ways. ``tap`` sees every datagram going to the vehicle."""
+    ways. ``tap`` sees every datagram going to the vehicle. While ``paused`` is set,
+    datagrams are dropped both ways (a link outage)."""
 
     def __init__(self, out_port: int, tap: Callable[[bytes], None] | None = None) -> None:
         self.master = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -154,6 +155,8 @@ class UdpRelay:
         self.vehicle_addr: tuple[str, int] | None = None
         self.tap = tap
         self.forwarded = 0
+        self.dropped = 0
+        self.paused = threading.Event()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -168,6 +171,9 @@ class UdpRelay:
                 try:
                     data, addr = s.recvfrom(65536)
                 except OSError:
+                    continue
+                if self.paused.is_set():
+                    self.dropped += 1
                     continue
                 if s is self.master:
                     self.vehicle_addr = addr

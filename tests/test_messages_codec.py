@@ -302,3 +302,49 @@ def test_random_msgpack_never_raises_anything_but_decode_error(data: bytes) -> N
 def test_deeply_nested_payload_is_rejected_not_crashing() -> None:
     deep = b"\x91" * 100_000 + b"\x00"
     assert kind_of(deep, Plan) in {"message", "malformed", "type", "size"}
+
+
+@st.composite
+def _mutated(draw: st.DrawFn) -> tuple[bytes, type[Message], set[str]]:
+    """A valid message's payload with one of the faults of issue 8, and the kinds it may get:
+    truncated anywhere, a wrong schema version, NaN or infinity in any float field or any
+    entry of a float vector, a payload past the type's size limit."""
+    msg = draw(st.sampled_from(samples()))
+    cls, enc, table = type(msg), encode(msg), msgspec.to_builtins(msg, builtin_types=(bytes,))
+    floats = [f for f, v in table.items() if isinstance(v, float)]
+    vectors = [
+        (f, i, j)
+        for f, v in table.items()
+        if isinstance(v, list)
+        for i, row in enumerate(v)
+        for j, x in enumerate(row if isinstance(row, list) else [row])
+        if isinstance(x, float)
+    ]
+    fault = draw(st.sampled_from(["truncated", "schema", "nonfinite", "vector", "size"]))
+    bad = draw(st.sampled_from([math.nan, math.inf, -math.inf]))
+    if fault == "truncated":
+        return enc[: draw(st.integers(1, len(enc) - 1))], cls, {"truncated"}
+    if fault == "schema":
+        table["schema"] = draw(st.integers(-(2**63), 2**64 - 1).filter(lambda s: s != 1))
+        return msgspec.msgpack.encode(table), cls, {"schema"}
+    if fault == "vector" and vectors:
+        f, i, j = draw(st.sampled_from(vectors))
+        if isinstance(table[f][i], list):
+            table[f][i][j] = bad
+        else:
+            table[f][i] = bad
+        return msgspec.msgpack.encode(table), cls, {"nonfinite"}
+    if fault == "size":
+        table["pad"] = b"\x00" * (cls.MAX_SIZE + draw(st.integers(0, 1000)))
+        return msgspec.msgpack.encode(table), cls, {"size"}
+    table[draw(st.sampled_from(floats))] = bad
+    return msgspec.msgpack.encode(table), cls, {"nonfinite"}
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(case=_mutated())
+def test_every_fault_of_a_valid_payload_is_rejected_with_its_kind(
+    case: tuple[bytes, type[Message], set[str]],
+) -> None:
+    data, cls, expected = case
+    assert kind_of(data, cls) in expected
