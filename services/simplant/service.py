@@ -16,22 +16,20 @@ Owns, in one real-time loop on the mission clock (``scenario.t0``, ``scenario.dt
 
 from __future__ import annotations
 
-import argparse
 import logging
 import math
-import signal
-import sys
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from common import keys
-from common.bus import Bus, Inbox, open_session
+from common.bus import Bus, Inbox
 from common.clock import StepClock, now
-from common.config import Config, ConfigError, load_config
+from common.config import Config
 from common.messages import Frame, Health, PowerCommand, Truth
 from common.model import current_step, nominal_step
+from common.service_main import serve
 from services.simplant.camera import UnderwaterCamera
 from services.simplant.plant import Plant
 from services.simplant.vehicle import ArduSubVehicle
@@ -183,30 +181,10 @@ class SimplantService:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m services.simplant --config F``: run the simulated world; exit code."""
-    parser = argparse.ArgumentParser(prog="python -m services.simplant", description=__doc__)
-    parser.add_argument("--config", help="TOML config merged over the defaults")
-    parser.add_argument("--log-level", default="WARNING")
-    args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s simplant %(levelname)s %(message)s"
-    )
-    try:
-        cfg = load_config(args.config)
-    except ConfigError as exc:
-        print(f"simplant: configuration refused: {exc}", file=sys.stderr)
-        return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    try:
-        bus = open_session(cfg, SERVICE, alive=False)
-    except Exception as exc:
-        print(f"simplant: cannot open the bus: {exc}", file=sys.stderr)
-        return 1
-    try:
+
+    def make(cfg: Config, bus: Bus, stop: threading.Event) -> Callable[[], int]:
         service = SimplantService(cfg, bus, stop)
-        bus.declare_alive()
         t0 = cfg.scenario.t0 if cfg.scenario.t0 >= 0 else now()
-        return service.run(StepClock(t0, cfg.scenario.dt))
-    finally:
-        bus.close()
+        return lambda: service.run(StepClock(t0, cfg.scenario.dt))
+
+    return serve(SERVICE, __doc__, make, argv)

@@ -14,22 +14,20 @@ Frame sources (``vision.source``): ``"sim"``, frames published by simplant on
 
 from __future__ import annotations
 
-import argparse
 import logging
-import signal
-import sys
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from common import keys
-from common.bus import Bus, Inbox, open_session
+from common.bus import Bus, Inbox
 from common.clock import now
-from common.config import Config, ConfigError, load_config
+from common.config import Config
 from common.messages import Estimate, Frame, Health, PowerCommand
+from common.service_main import serve
 from services.vision.estimator import (
     NoEstimate,
     PoseEstimate,
@@ -274,30 +272,9 @@ class VisionService:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m services.vision --config F``: run the vision service; exit code."""
-    parser = argparse.ArgumentParser(prog="python -m services.vision", description=__doc__)
-    parser.add_argument("--config", help="TOML config merged over the defaults")
-    parser.add_argument("--log-level", default="WARNING")
-    args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s vision %(levelname)s %(message)s"
-    )
-    try:
-        cfg = load_config(args.config)
-    except ConfigError as exc:
-        print(f"vision: configuration refused: {exc}", file=sys.stderr)
-        return 2
-    use_one_opencv_thread()  # docs/performance.md: less CPU per frame, same wall time
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    try:
-        bus = open_session(cfg, SERVICE, alive=False)
-    except Exception as exc:
-        print(f"vision: cannot open the bus: {exc}", file=sys.stderr)
-        return 1
-    try:
-        service = VisionService(cfg, bus, stop)  # estimator built before we say "alive"
-        bus.declare_alive()
-        return service.run()
-    finally:
-        bus.close()
+
+    def make(cfg: Config, bus: Bus, stop: threading.Event) -> Callable[[], int]:
+        use_one_opencv_thread()  # docs/performance.md: less CPU per frame, same wall time
+        return VisionService(cfg, bus, stop).run  # the estimator is built here
+
+    return serve(SERVICE, __doc__, make, argv)
