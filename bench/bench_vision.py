@@ -31,7 +31,7 @@ import numpy as np
 
 from common.config import Config, default_config
 from common.optics import wrap_angle
-from services.simplant.camera import UnderwaterCamera
+from services.simplant.camera import UnderwaterCamera, random_poses_in_view
 from services.vision.estimator import (
     NoEstimate,
     PoseEstimate,
@@ -59,22 +59,6 @@ WATERS: dict[str, dict[str, Any]] = {
 BANDS: tuple[tuple[float, float], ...] = ((0.4, 1.5), (1.5, 2.5), (2.5, 3.5))
 
 
-def poses_in_view(
-    cam: UnderwaterCamera, n: int, lo: float, hi: float, seed: int
-) -> list[list[float]]:
-    """Return ``n`` random states [chi, y, z, psi] at range lo..hi m that see the marker."""
-    rng = np.random.default_rng(seed)
-    out: list[list[float]] = []
-    while len(out) < n:
-        d, az, el = rng.uniform(lo, hi), rng.uniform(-0.7, 0.7), rng.uniform(-0.4, 0.4)
-        p = [-d * math.cos(el) * math.cos(az), d * math.cos(el) * math.sin(az), d * math.sin(el)]
-        psi = math.atan2(p[1], -p[0]) + rng.uniform(-0.4, 0.4)
-        x = [*p, psi]
-        if abs(psi) < math.radians(45) and cam.sees_whole_target(x, 4.0):
-            out.append(x)
-    return out
-
-
 def _stats(values: list[float], scale: float) -> dict[str, float]:
     if not values:
         return {"median": math.nan, "p95": math.nan, "max": math.nan}
@@ -90,7 +74,7 @@ def accuracy(cfg: Config, n: int, lo: float, hi: float, seed: int) -> dict[str, 
     """Return the accuracy figures of ``n`` frames at range lo..hi m (no prediction)."""
     cam = UnderwaterCamera(cfg, seed)
     est = PoseEstimator(cfg)
-    poses = poses_in_view(cam, n, lo, hi, seed)
+    poses = random_poses_in_view(cam, n, lo, hi, seed)
     pos: list[float] = []
     yaw: list[float] = []
     ranges: list[float] = []
@@ -134,7 +118,7 @@ def speed(cfg: Config, n: int, seed: int) -> dict[str, Any]:
     """Return wall-time medians / p95 (ms) of render, full-frame and ROI estimation."""
     cam = UnderwaterCamera(cfg, seed)
     est = PoseEstimator(cfg)
-    poses = poses_in_view(cam, n, 0.4, 2.5, seed)
+    poses = random_poses_in_view(cam, n, 0.4, 2.5, seed)
     rng = np.random.default_rng(seed)
     t_render, t_full, t_roi = [], [], []
     roi_hits = found = 0

@@ -12,7 +12,7 @@ import pytest
 
 from common.config import default_config
 from common.optics import wrap_angle
-from services.simplant.camera import UnderwaterCamera
+from services.simplant.camera import UnderwaterCamera, random_poses_in_view
 from services.vision.estimator import NoEstimate, PoseEstimate, PoseEstimator, Reason
 
 CFG = default_config()
@@ -26,22 +26,6 @@ def camera() -> UnderwaterCamera:
 @pytest.fixture(scope="module")
 def estimator() -> PoseEstimator:
     return PoseEstimator(CFG)
-
-
-def random_poses_in_view(
-    cam: UnderwaterCamera, n: int, lo: float, hi: float, seed: int
-) -> list[list[float]]:
-    """Poses at range lo..hi m around the target that see the whole marker (4 px margin)."""
-    rng = np.random.default_rng(seed)
-    out: list[list[float]] = []
-    while len(out) < n:
-        d, az, el = rng.uniform(lo, hi), rng.uniform(-0.7, 0.7), rng.uniform(-0.4, 0.4)
-        p = [-d * math.cos(el) * math.cos(az), d * math.cos(el) * math.sin(az), d * math.sin(el)]
-        psi = math.atan2(p[1], -p[0]) + rng.uniform(-0.4, 0.4)
-        x = [*p, psi]
-        if abs(psi) < math.radians(45) and cam.sees_whole_target(x, 4.0):
-            out.append(x)
-    return out
 
 
 def test_rendered_pose_is_recovered_within_tolerance(

@@ -40,7 +40,7 @@ from common.target import TargetLayout
 if TYPE_CHECKING:
     from common.config import Config
 
-__all__ = ["UnderwaterCamera"]
+__all__ = ["UnderwaterCamera", "random_poses_in_view"]
 
 U8Array = npt.NDArray[np.uint8]
 FloatArray = npt.NDArray[np.float64]
@@ -222,3 +222,21 @@ class UnderwaterCamera:
             blended = cv2.GaussianBlur(blended, (0, 0), sigma)
         roi[...] = blended
         del centre_uv, centre_depth
+
+
+def random_poses_in_view(
+    cam: UnderwaterCamera, n: int, lo: float, hi: float, seed: int
+) -> list[list[float]]:
+    """Return ``n`` random states [chi, y, z, psi] in G (m, rad) at range ``lo``..``hi`` m
+    around the target, |psi| < 45 deg, from which ``cam`` sees the whole marker with a 4 px
+    margin (for accuracy benchmarks and tests)."""
+    rng = np.random.default_rng(seed)
+    out: list[list[float]] = []
+    while len(out) < n:
+        d, az, el = rng.uniform(lo, hi), rng.uniform(-0.7, 0.7), rng.uniform(-0.4, 0.4)
+        p = [-d * math.cos(el) * math.cos(az), d * math.cos(el) * math.sin(az), d * math.sin(el)]
+        psi = math.atan2(p[1], -p[0]) + rng.uniform(-0.4, 0.4)
+        x = [*p, psi]
+        if abs(psi) < math.radians(45) and cam.sees_whole_target(x, 4.0):
+            out.append(x)
+    return out
