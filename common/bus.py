@@ -144,6 +144,7 @@ class Inbox(Generic[T]):
         self._items: collections.deque[T] = collections.deque()
         self._maxsize = maxsize
         self._cond = threading.Condition()
+        self._woken = False
         self.dropped = 0
 
     def put(self, item: T) -> None:
@@ -156,11 +157,21 @@ class Inbox(Generic[T]):
             self._cond.notify()
 
     def get(self, timeout: float | None = None) -> T | None:
-        """Return the oldest item, waiting up to ``timeout`` s (None: forever); None if none."""
+        """Return the oldest item, waiting up to ``timeout`` s (None: forever); None if none
+        came, or at once after :meth:`wake`."""
         with self._cond:
-            if not self._items:
+            if not self._items and not self._woken:
                 self._cond.wait(timeout)
+            self._woken = False
             return self._items.popleft() if self._items else None
+
+    def wake(self) -> None:
+        """Make the :meth:`get` waiting now, or the next one, return at once (None when
+        nothing is queued): how a stop request ends a long wait. Safe in a signal handler
+        of the waiting thread (the lock is reentrant)."""
+        with self._cond:
+            self._woken = True
+            self._cond.notify_all()
 
     def drain(self) -> list[T]:
         """Return and remove every queued item, oldest first, without waiting."""

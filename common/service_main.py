@@ -18,7 +18,30 @@ from collections.abc import Callable, Sequence
 from common.bus import Bus, open_session
 from common.config import Config, ConfigError, load_config
 
-__all__ = ["serve"]
+__all__ = ["StopEvent", "serve"]
+
+
+class StopEvent(threading.Event):
+    """The stop request of a service: an Event that also runs the callbacks registered
+    with :meth:`on_set` when set (e.g. :meth:`common.bus.Inbox.wake`), so that a loop
+    blocked on an inbox for a long time ends at once instead of at its next timeout."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._callbacks: list[Callable[[], None]] = []
+
+    def on_set(self, callback: Callable[[], None]) -> None:
+        """Run ``callback`` when the event is set (at once if it already is)."""
+        self._callbacks.append(callback)
+        if self.is_set():
+            callback()
+
+    def set(self) -> None:
+        """Set the event, then run the registered callbacks."""
+        super().set()
+        for callback in list(self._callbacks):
+            callback()
+
 
 #: builds the service from (config, bus, stop) and returns its run function (-> exit code)
 ServiceFactory = Callable[[Config, Bus, threading.Event], Callable[[], int]]
@@ -47,7 +70,7 @@ def serve(
     except ConfigError as exc:
         print(f"{service}: configuration refused: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
+    stop = StopEvent()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:

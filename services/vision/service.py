@@ -27,7 +27,7 @@ from common.bus import Bus, Inbox
 from common.clock import now
 from common.config import Config
 from common.messages import Estimate, Frame, Health, PowerCommand
-from common.service_main import serve
+from common.service_main import StopEvent, serve
 from services.vision.estimator import (
     NoEstimate,
     PoseEstimate,
@@ -89,6 +89,9 @@ class VisionService:
         if self.source_kind == "sim":
             bus.subscribe(keys.frame_key(self.vid), Frame, self._on_frame)
         self._last_health = 0.0
+        if isinstance(self.stop, StopEvent):  # a stop ends the long wait while asleep
+            self.stop.on_set(self.power.wake)
+            self.stop.on_set(self.frames.wake)
 
     # -- callbacks (Zenoh's thread: never block) --------------------------------------
     def _on_power(self, msg: PowerCommand) -> None:
@@ -243,7 +246,11 @@ class VisionService:
                     else:
                         self._read_device_frame()
                 else:
-                    waited = self.power.get(timeout=_SLICE_S)
+                    # Asleep: block until a command or the next Health (one wake-up per
+                    # health period, not per slice: each wake-up of an idle process costs
+                    # ~0.3 ms of CPU on the machine of docs/performance.md).
+                    due = self._last_health + self.cfg.planner.health_period_s - now()
+                    waited = self.power.get(timeout=min(max(due, 0.0), 1.0) + 1e-3)
                     if waited is not None:
                         self._apply_power(waited)
                 self._health()
