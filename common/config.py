@@ -168,11 +168,15 @@ class Simplant(_Section):
     of the vehicle's applied velocity per control step, and ``camera_fps`` (Hz), the frame
     rate of the simulated camera while vision asks for frames. ``occlusions``: mission-time
     windows [t_start, t_end] (s after step 0) in which the target is hidden from the camera
-    (frames show only water): fault injection for the lost-target tests."""
+    (frames show only water): fault injection for the lost-target tests.
+    ``frame_encoding``: the pixel format of the frames it publishes, "gray8" (what the
+    pose estimator uses; a third of the bytes on the bus) or "bgr8" (colour, e.g. to see
+    the water's colour in the viewer)."""
 
     substeps: int
     camera_fps: float
     occlusions: list[list[float]] = msgspec.field(default_factory=list)
+    frame_encoding: Literal["gray8", "bgr8"] = "gray8"
 
     def __post_init__(self) -> None:
         if not 1 <= self.substeps <= 100:
@@ -219,12 +223,20 @@ class Mpc(_Section):
 
 
 class Trigger(_Section):
-    """The trigger policy and its parameters (eq. 19-20 and docs/math.md)."""
+    """The trigger policy and its parameters (eq. 19-20 and docs/math.md).
+
+    ``ultimate_level`` is J_ub (cost units) at the disturbance bound
+    ``ultimate_reference_mps`` (sway_bar + current_bar, m/s); with ``ultimate_scaling`` =
+    "disturbance" J_ub scales in proportion to the configured bound, with "fixed" it is
+    ``ultimate_level`` (common.model.ultimate_level).
+    """
 
     policy: Literal["periodic", "paper", "selftriggered"]
     sigma: float
     max_open_loop_steps: int
     ultimate_level: float
+    ultimate_scaling: Literal["disturbance", "fixed"] = "disturbance"
+    ultimate_reference_mps: float = 0.045
 
 
 class BusPorts(_Section):
@@ -695,6 +707,7 @@ def validate(cfg: Config) -> None:
         "mpc.eps_0": cfg.mpc.eps_0,
         "mpc.terminal_radius_m": cfg.mpc.terminal_radius_m,
         "mpc.time_budget_ms": cfg.mpc.time_budget_ms,
+        "trigger.ultimate_reference_mps": cfg.trigger.ultimate_reference_mps,
         "disturbance.current_tau_s": cfg.disturbance.current_tau_s,
         "disturbance.sway_scale_m": cfg.disturbance.sway_scale_m,
     }

@@ -266,3 +266,44 @@ def test_embedded_mesh_connects_services_and_survives_a_restart() -> None:
     finally:
         vision.close()
         launcher.close()
+
+
+def test_inbox_wake_ends_a_long_wait_and_stop_event_runs_its_callbacks() -> None:
+    """A stop request wakes a service loop blocked on an inbox at once, not at its timeout
+    (the vision service waits up to a health period while asleep)."""
+    import threading
+    import time
+
+    from common.bus import Inbox
+    from common.service_main import StopEvent
+
+    inbox: Inbox[int] = Inbox()
+    stop = StopEvent()
+    stop.on_set(inbox.wake)
+    got: list[object] = []
+
+    def wait() -> None:
+        got.append(inbox.get(timeout=30.0))
+
+    t = threading.Thread(target=wait)
+    t0 = time.monotonic()
+    t.start()
+    time.sleep(0.2)
+    stop.set()
+    t.join(timeout=5.0)
+    assert not t.is_alive() and got == [None]
+    assert time.monotonic() - t0 < 5.0
+    inbox.put(7)
+    assert inbox.get(timeout=0.0) == 7  # a wake does not swallow items
+    late: list[int] = []
+    stop.on_set(lambda: late.append(1))  # registered after the stop: runs at once
+    assert late == [1]
+
+
+def test_frame_encoding_is_checked() -> None:
+    from common.config import ConfigError, default_config
+
+    assert default_config().simplant.frame_encoding == "gray8"
+    assert default_config(simplant__frame_encoding="bgr8").simplant.frame_encoding == "bgr8"
+    with pytest.raises(ConfigError, match="frame_encoding"):
+        default_config(simplant__frame_encoding="rgb8")

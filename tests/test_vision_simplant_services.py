@@ -132,7 +132,7 @@ def test_simplant_renders_only_while_asked_and_steps_the_world(tmp_path: Path) -
             f = next_message(frames)
             assert f.wake_id == 3 and (f.width, f.height) == (640, 480)
             vision.session.put(keys.camera_key(vid), b"\xff\xfe garbage")  # route exists now
-            assert len(f.data) == 640 * 480 * 3
+            assert f.encoding == "gray8" and len(f.data) == 640 * 480  # simplant.frame_encoding
             vision.publish(keys.camera_key(vid), PowerCommand(
                 stamp=now(), k=0, target="camera", state="asleep", wake_id=0))  # fmt: skip
             time.sleep(0.5)

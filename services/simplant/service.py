@@ -21,6 +21,7 @@ import math
 import threading
 from collections.abc import Callable, Sequence
 
+import cv2
 import numpy as np
 
 from common import keys
@@ -85,6 +86,9 @@ class SimplantService:
         if not visible:
             self.counters["frames_occluded"] += 1
         image = self.camera.render(x, self.seq, target_visible=visible)
+        encoding = self.cfg.simplant.frame_encoding
+        if encoding == "gray8":
+            image = np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), dtype=np.uint8)
         h, w = image.shape[:2]
         self.bus.publish(
             keys.frame_key(self.vid),
@@ -96,7 +100,7 @@ class SimplantService:
                 wake_id=self.wake_id,
                 width=w,
                 height=h,
-                encoding="bgr8",
+                encoding=encoding,
                 data=image.tobytes(),
             ),
         )
