@@ -33,6 +33,7 @@ __all__ = [
     "rollout",
     "sway_step",
     "tight_lipschitz_f",
+    "ultimate_level",
 ]
 
 FloatArray = npt.NDArray[np.float64]
@@ -163,3 +164,21 @@ def constants_from_config(cfg: Config, kind: str | None = None) -> Constants:
     else:
         raise ValueError(f"unknown constant set {kind!r}")
     return Constants(kind, L_f, L_F, L_E, L_f_tight, w_bar_total, q_min)
+
+
+def ultimate_level(cfg: Config) -> float:
+    """Return the ultimate level J_ub of the self-triggered rule (cost units).
+
+    ``trigger.ultimate_scaling = "disturbance"`` (default): J_ub = ``ultimate_level`` x
+    (sway_bar + current_bar) / ``ultimate_reference_mps``, i.e. proportional to the
+    disturbance bound w_bar that the worst-case increase I(d) of docs/math.md section 5
+    is proportional to (to first order), so that near x_d the rule certifies the same
+    open-loop runs at every disturbance size while the set it lets the vehicle drift in
+    shrinks with the disturbance, as periodic MPC's error does. ``"fixed"``: J_ub =
+    ``ultimate_level`` whatever the bounds.
+    """
+    t = cfg.trigger
+    if t.ultimate_scaling == "fixed":
+        return t.ultimate_level
+    w = cfg.disturbance.sway_bar + cfg.disturbance.current_bar
+    return t.ultimate_level * w / t.ultimate_reference_mps

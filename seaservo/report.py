@@ -17,7 +17,7 @@ import numpy as np
 
 from common.config import Config
 from common.constraints import FovGeometry, input_violation, state_violation
-from common.model import constants_from_config
+from common.model import constants_from_config, ultimate_level
 from seaservo.sim import MissionResult
 from services.planner.feasibility import station_keeping
 
@@ -60,6 +60,7 @@ def params_of(cfg: Config) -> dict[str, Any]:
         "L_f_tight": c.L_f_tight,
         "constants": c.kind,
         "ultimate_level": cfg.trigger.ultimate_level,
+        "J_ub": ultimate_level(cfg),
         "current_mean": cfg.disturbance.current_mean,
         "current_bar": cfg.disturbance.current_bar,
         "sway_bar": cfg.disturbance.sway_bar,

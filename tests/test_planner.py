@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from common.config import default_config
+from common.config import ConfigError, default_config
 from common.constraints import state_constraints
 from common.model import Constants, constants_from_config, rollout
 from services.planner.core import Planner
@@ -201,3 +201,24 @@ def test_selftriggered_bounds_equal_the_per_d_bound(kind: str, N: int, d_max: in
             if inc <= ctx.sigma * dec or cost - dec + inc <= ctx.ultimate_level:
                 best = d
         assert SelfTriggeredPolicy().decide(ctx).d == best
+
+
+def test_ultimate_level_scales_with_the_disturbance_bound() -> None:
+    """J_ub is trigger.ultimate_level at the reference bound, proportional to
+    sway_bar + current_bar elsewhere, and ultimate_level itself when "fixed"."""
+    from common.model import ultimate_level
+
+    base = default_config()
+    assert math.isclose(ultimate_level(base), base.trigger.ultimate_level)
+    weak = default_config(disturbance__current_bar=0.0175, disturbance__current_mean=0.015)
+    expected = base.trigger.ultimate_level * (0.01 + 0.0175) / 0.045
+    assert math.isclose(ultimate_level(weak), expected)
+    assert math.isclose(Planner(weak).J_ub, expected)
+    fixed = default_config(
+        disturbance__current_bar=0.0175,
+        disturbance__current_mean=0.015,
+        trigger__ultimate_scaling="fixed",
+    )
+    assert math.isclose(ultimate_level(fixed), base.trigger.ultimate_level)
+    with pytest.raises(ConfigError, match=r"trigger\.ultimate_reference_mps"):
+        default_config(trigger__ultimate_reference_mps=0.0)

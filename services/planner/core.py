@@ -21,7 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from common.config import Config
-from common.model import constants_from_config, rollout
+from common.model import constants_from_config, rollout, ultimate_level
 from services.planner.ocp import OcpSolver
 from services.planner.trigger import TriggerContext, TriggerDecision, make_policy
 
@@ -73,6 +73,7 @@ class Planner:
         self.N = self.ocp.N
         self.policy = make_policy(policy or cfg.trigger.policy)
         self.consts = constants_from_config(cfg)
+        self.J_ub = ultimate_level(cfg)  # trigger.ultimate_level scaled to the bounds
         self.x_d = np.asarray(cfg.scenario.x_d, dtype=float)
         self._Q = np.asarray(cfg.cost.Q, dtype=float)
         self._R = np.asarray(cfg.cost.R, dtype=float)
@@ -142,7 +143,7 @@ class Planner:
                 consts=self.consts,
                 sigma=self.cfg.trigger.sigma,
                 d_max=self.d_max,
-                ultimate_level=self.cfg.trigger.ultimate_level,
+                ultimate_level=self.J_ub,
             )
             decision = self.policy.decide(ctx)
         else:
