@@ -163,12 +163,17 @@ def bench_case(
     bad_status: dict[str, int] = {}
     final_errors: list[float] = []
     x_d = np.asarray(vcfg.scenario.x_d, dtype=float)
+    rep_ms: list[list[float]] = []
+    rep_x: list[list[np.ndarray]] = []
     for _rep in range(repeats):
         planner.reset()
         plant = Plant(vcfg)
         points: list[tuple[np.ndarray, float]] = []
+        rep_ms.append([])
+        rep_x.append([])
         for k in range(steps):
             x = plant.state
+            rep_x[-1].append(np.array(x, dtype=float))
             tp, tc = time.perf_counter(), time.thread_time()
             plan = planner.plan(x, k)
             plan_cpu_ms.append((time.thread_time() - tc) * 1000.0)
@@ -176,6 +181,7 @@ def bench_case(
             if ocp.last is not None:
                 warm_iter.append(ocp.last.iterations)
             warm_ms.append(plan.solve_ms)
+            rep_ms[-1].append(plan.solve_ms)
             counts[plan.status] = counts.get(plan.status, 0) + 1
             if plan.status != "optimal":
                 bad_status[plan.solver_status] = bad_status.get(plan.solver_status, 0) + 1
@@ -191,6 +197,7 @@ def bench_case(
             cold_ms.append(sol.solve_ms)
             cold_iter.append(sol.iterations)
             cold_ok += int(sol.ok)
+    repeat_min = min_over_repeats(rep_ms, rep_x)
     return {
         "solver": solver,
         "jit": bool(ocp.jit),
@@ -203,6 +210,8 @@ def bench_case(
             "solve_ms": stats_ms(warm_ms),
             "plan_ms": stats_ms(plan_ms),
             "plan_cpu_ms": stats_ms(plan_cpu_ms),
+            "solve_ms_repeat_min": stats_ms(repeat_min) if repeat_min else None,
+            "repeat_min_steps": len(repeat_min),
             "optimal": counts["optimal"],
             "fallback": counts["fallback"],
             "hold": counts["hold"],
@@ -222,6 +231,47 @@ def bench_case(
     }
 
 
+def min_over_repeats(rep_ms: list[list[float]], rep_x: list[list[np.ndarray]]) -> list[float]:
+    """Return, for every step whose measured state is the same in all repeated closed
+    loops, the smallest of that step's solve times (ms) over the loops.
+
+    The loops are deterministic (same seed, same warm starts) unless a solve went over
+    its budget, so the same step solves the same problem in each; a stall of the machine
+    (a vCPU descheduled by the host, see :func:`stall_probe`) hits one loop's solve, not
+    all of them. The max of these minima is the longest solve the mission needs; the raw
+    max also holds the machine's stalls. Empty with fewer than two loops.
+    """
+    if len(rep_ms) < 2:
+        return []
+    out = []
+    for k in range(min(len(r) for r in rep_ms)):
+        if all(np.array_equal(rep_x[0][k], xs[k]) for xs in rep_x[1:]):
+            out.append(min(r[k] for r in rep_ms))
+    return out
+
+
+def stall_probe(n: int = 2400) -> dict[str, float]:
+    """Time a fixed workload (six 120 x 120 matrix products, ~0.5 ms, one thread) ``n``
+    times and return its wall-time stats (ms) and ``stalls``: how many took more than 10x
+    the median. The work is the same each time: its spread is the machine's, not the
+    code's (on the shared VM of docs/performance.md single calls stall for tens of ms
+    while the thread's own CPU counter runs on, with no page fault or context switch)."""
+    rng = np.random.default_rng(0)
+    a = rng.random((120, 120))
+    times = []
+    for _ in range(n):
+        t = time.perf_counter()
+        x = a
+        for _ in range(6):
+            x = x @ a
+            x /= float(np.abs(x).max())
+        times.append((time.perf_counter() - t) * 1000.0)
+    stats = stats_ms(times)
+    stats["stalls"] = int(sum(1 for v in times if v > 10 * stats["median"]))
+    stats["n"] = n
+    return stats
+
+
 def chosen_variant(cfg: Config) -> str:
     """Return the name of the variant that ``cfg`` (``mpc.solver``, ``mpc.jit``) selects."""
     for name, (solver, jit, options) in VARIANTS.items():
@@ -233,7 +283,7 @@ def chosen_variant(cfg: Config) -> str:
 def run(
     variants: list[str] | None = None,
     horizons: tuple[int, ...] = HORIZONS,
-    repeats: int = 2,
+    repeats: int = 3,
 ) -> dict[str, Any]:
     """Return the NMPC solve-time figures of ``variants`` (default: the configured solver
     only) at every horizon (see module doc).
@@ -253,9 +303,12 @@ def run(
             case["options"] = options
             cases.append(case)
             print(_row(case), file=sys.stderr, flush=True)
+    probe = stall_probe()
+    print(f"stall probe: {probe}", file=sys.stderr, flush=True)
     info["loadavg_after"] = [round(v, 2) for v in os.getloadavg()]
     return {
         "machine": info,
+        "stall_probe_ms": probe,
         "scenario": {
             "steps": round(cfg.scenario.duration_s / cfg.scenario.dt),
             "policy": "periodic",
@@ -345,7 +398,7 @@ def main(argv: list[str] | None = None) -> int:
         help="every variant (about 10 min); saved under bench_nmpc_variants",
     )
     ap.add_argument("--N", default="10,20,30", help="comma-separated horizons")
-    ap.add_argument("--repeats", type=int, default=2, help="closed loops per case")
+    ap.add_argument("--repeats", type=int, default=3, help="closed loops per case")
     ap.add_argument("--no-save", action="store_true", help="do not write bench/results.json")
     ap.add_argument(
         "--markdown", action="store_true", help="print the saved results as a Markdown table"

@@ -86,8 +86,24 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
             rows += [
                 (f"OCP N = 20 ({name}, warm) median, ms", w["median"], 1.5, "ms"),
                 (f"OCP N = 20 ({name}, warm) p95, ms", w["p95"], 4.0, "ms"),
-                (f"OCP N = 20 ({name}, warm) max, ms", w["max"], 15.0, "ms"),
+                (
+                    f"OCP N = 20 ({name}, warm) max, raw (machine stalls included), ms",
+                    w["max"],
+                    15.0,
+                    "ms",
+                ),
             ]
+            rmin = c["warm"].get("solve_ms_repeat_min")
+            if rmin:
+                rows.append(
+                    (
+                        f"OCP N = 20 ({name}, warm) max over the mission of the per-step "
+                        "min of the repeated loops, ms",
+                        rmin["max"],
+                        15.0,
+                        "ms",
+                    )
+                )
     vis = results.get("bench_vision", {}).get("speed")
     if vis:
         roi = vis["estimate_roi_ms"]["median"]
@@ -156,21 +172,34 @@ def nmpc_section(res: dict[str, Any]) -> str:
         f"`{res.get('command', 'python -m bench')}`: {res['scenario']['repeats']} closed "
         f"loop(s) of {res['scenario']['steps']} steps per case (periodic policy), ms.",
         "",
-        "| variant | N | warm median | warm p95 | warm max | optimal / fallback "
+        "| variant | N | warm median | warm p95 | warm max | warm max of per-step min "
+        "| optimal / fallback "
         "| plan CPU median / p95 | iterations median / max | cold median | cold p95 "
         "| cold max | cold not converged |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for c in res["cases"]:
         w, co = c["warm"], c["cold"]
         ws, cs = w["solve_ms"], co["solve_ms"]
+        rmin = w.get("solve_ms_repeat_min") or {}
+        rmin_txt = f"{_f(rmin['max'], 1)} ({w['repeat_min_steps']} steps)" if rmin else "-"
         rows.append(
             f"| {c.get('variant', c['solver'])} | {c['N']} | {_f(ws['median'])} "
-            f"| {_f(ws['p95'])} | {_f(ws['max'], 1)} | {w['optimal']} / {w['fallback']} "
+            f"| {_f(ws['p95'])} | {_f(ws['max'], 1)} | {rmin_txt} "
+            f"| {w['optimal']} / {w['fallback']} "
             f"| {_f(w['plan_cpu_ms']['median'])} / {_f(w['plan_cpu_ms']['p95'])} "
             f"| {w['iterations_median']:.0f} / {w['iterations_max']} | {_f(cs['median'])} "
             f"| {_f(cs['p95'])} | {_f(cs['max'], 1)} | {co['failed']} |"
         )
+    probe = res.get("stall_probe_ms")
+    if probe:
+        rows += [
+            "",
+            f"Stall probe (`bench_nmpc.stall_probe`, the same fixed ~0.5 ms workload "
+            f"{probe['n']} times, same run): median {_f(probe['median'])}, p95 "
+            f"{_f(probe['p95'])}, max {_f(probe['max'], 1)} ms; {probe['stalls']} calls "
+            "took more than 10x the median.",
+        ]
     return "\n".join(rows)
 
 
