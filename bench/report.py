@@ -16,6 +16,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from common.config import default_config
+
 REPO = Path(__file__).resolve().parents[1]
 DOC = REPO / "docs" / "performance.md"
 RESULTS = Path(__file__).resolve().parent / "results.json"
@@ -120,10 +122,13 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
                 (f"Zenoh one-way median, messages other than frames, worst ({worst[0]}), ms",
                  worst[1].get("one_way_median_ms", math.nan), 1.0, "ms")
             )  # fmt: skip
+        # The frame the system sends (simplant.frame_encoding); the other encoding is in
+        # the latency table only.
+        sent = f"frame_{default_config().simplant.frame_encoding}_"
         for name, lat in bus.items():
-            if "frame" in name:
+            if name.startswith(sent):
                 rows.append(
-                    (f"Zenoh one-way median, {name}, ms",
+                    (f"Zenoh one-way median, {name} (the default frame), ms",
                      lat.get("one_way_median_ms", math.nan), 1.0, "ms")
                 )  # fmt: skip
     for case in results.get("bench_missions", {}).get("cases", []):
