@@ -235,7 +235,7 @@ class Trigger(_Section):
     sigma: float
     max_open_loop_steps: int
     ultimate_level: float
-    ultimate_scaling: Literal["disturbance", "fixed"] = "disturbance"
+    ultimate_scaling: Literal["disturbance", "fixed"] = "fixed"
     ultimate_reference_mps: float = 0.045
 
 

@@ -203,22 +203,23 @@ def test_selftriggered_bounds_equal_the_per_d_bound(kind: str, N: int, d_max: in
         assert SelfTriggeredPolicy().decide(ctx).d == best
 
 
-def test_ultimate_level_scales_with_the_disturbance_bound() -> None:
-    """J_ub is trigger.ultimate_level at the reference bound, proportional to
-    sway_bar + current_bar elsewhere, and ultimate_level itself when "fixed"."""
+def test_ultimate_level_fixed_or_scaled_with_the_disturbance_bound() -> None:
+    """J_ub is trigger.ultimate_level when "fixed" (default); with "disturbance" it is
+    ultimate_level at the reference bound and proportional to sway_bar + current_bar."""
     from common.model import ultimate_level
 
-    base = default_config()
+    base = default_config(trigger__ultimate_scaling="disturbance")
     assert math.isclose(ultimate_level(base), base.trigger.ultimate_level)
-    weak = default_config(disturbance__current_bar=0.0175, disturbance__current_mean=0.015)
+    weak = default_config(
+        disturbance__current_bar=0.0175,
+        disturbance__current_mean=0.015,
+        trigger__ultimate_scaling="disturbance",
+    )
     expected = base.trigger.ultimate_level * (0.01 + 0.0175) / 0.045
     assert math.isclose(ultimate_level(weak), expected)
     assert math.isclose(Planner(weak).J_ub, expected)
-    fixed = default_config(
-        disturbance__current_bar=0.0175,
-        disturbance__current_mean=0.015,
-        trigger__ultimate_scaling="fixed",
-    )
+    fixed = default_config(disturbance__current_bar=0.0175, disturbance__current_mean=0.015)
+    assert fixed.trigger.ultimate_scaling == "fixed"  # the default
     assert math.isclose(ultimate_level(fixed), base.trigger.ultimate_level)
     with pytest.raises(ConfigError, match=r"trigger\.ultimate_reference_mps"):
         default_config(trigger__ultimate_reference_mps=0.0)
