@@ -341,6 +341,7 @@ def run_distributed(
                 "neutral_commands": sum(c.neutral for c in rec.commands.values()),
                 "truth_steps": len(rec.truth),
                 "estimates": len(rec.estimates),
+                "estimates_ok": sum(e.ok for e in rec.estimates),
                 "wakes": sum(p.state == "awake" for p in rec.power),
                 "cpu_s": cpu_mission,
                 "cpu_total_s": {name: r.cpu_s for name, r in results.items()},

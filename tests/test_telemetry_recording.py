@@ -107,7 +107,8 @@ def test_recorder_drops_nothing_and_logs_one_row_per_message(
     assert rows[ENTITY["image"]] == received["Frame"] > 0
     # frames travel with congestion control DROP: Zenoh may drop one on a busy link
     assert received["Frame"] >= 0.9 * summary["frames_rendered"]
-    assert rows[ENTITY["estimate"]] == summary["estimates"]
+    # one row per ok estimate: a frame may legitimately give none (e.g. "poor_fit")
+    assert rows[ENTITY["estimate"]] == summary["estimates_ok"] >= 0.9 * summary["estimates"]
     power_rows = rows[power_entity("vision")] + rows.get(power_entity("camera"), 0)
     assert power_rows == received["PowerCommand"]
     assert rows[power_entity("vision")] >= 2 * summary["wakes"] - 1  # awake, asleep
