@@ -18,7 +18,7 @@ and the final error of the warm mission (to see that the quality held).
 measures the chosen solver of ``common/default.toml`` (``mpc.solver``, ``mpc.jit``) by
 default and saves it under ``bench_nmpc`` in bench/results.json; ``--all`` measures every
 variant (about 10 minutes) and saves it under ``bench_nmpc_variants``. ``run()`` is what
-``python -m bench`` calls: the chosen solver, two closed loops per case.
+``python -m bench`` calls: the chosen solver, three closed loops per case.
 """
 
 from __future__ import annotations
