@@ -268,7 +268,6 @@ def stall_probe(n: int = 2400) -> dict[str, float]:
         times.append((time.perf_counter() - t) * 1000.0)
     stats = stats_ms(times)
     stats["stalls"] = int(sum(1 for v in times if v > 10 * stats["median"]))
-    stats["n"] = n
     return stats
 
 

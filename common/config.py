@@ -175,8 +175,8 @@ class Simplant(_Section):
 
     substeps: int
     camera_fps: float
+    frame_encoding: Literal["gray8", "bgr8"]
     occlusions: list[list[float]] = msgspec.field(default_factory=list)
-    frame_encoding: Literal["gray8", "bgr8"] = "gray8"
 
     def __post_init__(self) -> None:
         if not 1 <= self.substeps <= 100:
@@ -225,18 +225,18 @@ class Mpc(_Section):
 class Trigger(_Section):
     """The trigger policy and its parameters (eq. 19-20 and docs/math.md).
 
-    ``ultimate_level`` is J_ub (cost units) at the disturbance bound
-    ``ultimate_reference_mps`` (sway_bar + current_bar, m/s); with ``ultimate_scaling`` =
-    "disturbance" J_ub scales in proportion to the configured bound, with "fixed" it is
-    ``ultimate_level`` (common.model.ultimate_level).
+    ``ultimate_level``: J_ub (cost units) with ``ultimate_scaling`` = "fixed"; with
+    "disturbance", J_ub at the disturbance bound ``ultimate_reference_mps`` (sway_bar +
+    current_bar, m/s), in proportion to the configured bound elsewhere
+    (common.model.ultimate_level).
     """
 
     policy: Literal["periodic", "paper", "selftriggered"]
     sigma: float
     max_open_loop_steps: int
     ultimate_level: float
-    ultimate_scaling: Literal["disturbance", "fixed"] = "fixed"
-    ultimate_reference_mps: float = 0.045
+    ultimate_scaling: Literal["fixed", "disturbance"]
+    ultimate_reference_mps: float
 
 
 class BusPorts(_Section):

@@ -169,13 +169,14 @@ def constants_from_config(cfg: Config, kind: str | None = None) -> Constants:
 def ultimate_level(cfg: Config) -> float:
     """Return the ultimate level J_ub of the self-triggered rule (cost units).
 
-    ``trigger.ultimate_scaling = "disturbance"`` (default): J_ub = ``ultimate_level`` x
+    ``trigger.ultimate_scaling = "fixed"`` (default): J_ub = ``ultimate_level`` whatever
+    the bounds. ``"disturbance"``: J_ub = ``ultimate_level`` x
     (sway_bar + current_bar) / ``ultimate_reference_mps``, i.e. proportional to the
     disturbance bound w_bar that the worst-case increase I(d) of docs/math.md section 5
     is proportional to (to first order), so that near x_d the rule certifies the same
     open-loop runs at every disturbance size while the set it lets the vehicle drift in
-    shrinks with the disturbance, as periodic MPC's error does. ``"fixed"``: J_ub =
-    ``ultimate_level`` whatever the bounds.
+    shrinks with the disturbance, as periodic MPC's error does (docs/math.md section 5
+    for its price in calm water).
     """
     t = cfg.trigger
     if t.ultimate_scaling == "fixed":

@@ -73,7 +73,7 @@ class Planner:
         self.N = self.ocp.N
         self.policy = make_policy(policy or cfg.trigger.policy)
         self.consts = constants_from_config(cfg)
-        self.J_ub = ultimate_level(cfg)  # trigger.ultimate_level scaled to the bounds
+        self.J_ub = ultimate_level(cfg)  # J_ub, fixed or scaled to the disturbance bound
         self.x_d = np.asarray(cfg.scenario.x_d, dtype=float)
         self._Q = np.asarray(cfg.cost.Q, dtype=float)
         self._R = np.asarray(cfg.cost.R, dtype=float)

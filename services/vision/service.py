@@ -41,6 +41,9 @@ log = logging.getLogger("seaservo.vision")
 
 SERVICE = "vision"
 _SLICE_S = 0.1
+#: Longest wait while asleep (s): the next Health comes first, and a stop wakes the wait
+#: at once when the stop event is a StopEvent; this bounds it for a plain Event.
+_ASLEEP_WAIT_MAX_S = 1.0
 
 
 def frame_image(frame: Frame) -> npt.NDArray[np.uint8] | None:
@@ -249,8 +252,9 @@ class VisionService:
                     # Asleep: block until a command or the next Health (one wake-up per
                     # health period, not per slice: each wake-up of an idle process costs
                     # ~0.3 ms of CPU on the machine of docs/performance.md).
+                    # (+1 ms: wake just after the Health is due, not just before it)
                     due = self._last_health + self.cfg.planner.health_period_s - now()
-                    waited = self.power.get(timeout=min(max(due, 0.0), 1.0) + 1e-3)
+                    waited = self.power.get(timeout=min(max(due, 0.0), _ASLEEP_WAIT_MAX_S) + 1e-3)
                     if waited is not None:
                         self._apply_power(waited)
                 self._health()
