@@ -7,6 +7,8 @@ import threading
 import time
 from pathlib import Path
 
+from _bus_support import first_match
+
 from common import keys
 from common.bus import Inbox, open_session
 from common.config import build_config
@@ -67,10 +69,12 @@ def test_actuator_reports_vehicle_status_and_goes_neutral_when_the_vehicle_is_lo
                     alarm = h
             assert alarm is not None, group.log_tail("actuator")
             assert alarm.state == "degraded"
-            lost_cmds = [c for c in commands.drain() if c.reason == "vehicle_lost"]
-            assert lost_cmds and all(c.neutral for c in lost_cmds)
-            after = status.drain()
-            assert after and not after[-1].link_ok
+            # Zenoh orders messages per key, not across keys and priorities: the neutral
+            # Command and the VehicleStatus published before this Health may arrive after it.
+            lost_cmd = first_match(commands, lambda c: c.reason == "vehicle_lost")
+            assert lost_cmd is not None and lost_cmd.neutral
+            assert all(c.neutral for c in commands.drain() if c.reason == "vehicle_lost")
+            assert first_match(status, lambda s: not s.link_ok) is not None
             results = group.stop()
             assert results["actuator"].returncode == 0
     finally:

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import TypeVar
 
 import pytest
+from _bus_support import first_match
 
 from common import keys
 from common.bus import Bus, Inbox, open_session
@@ -150,8 +151,9 @@ def test_planner_wakes_plans_sleeps_and_stops_cleanly(
             assert result.stopped_by == "SIGINT"
             assert result.returncode == 0, group.log_tail("planner")
             # On its way out it sent vision to sleep until told otherwise.
-            tail = [c for c in power.drain() if c.state == "asleep" and c.until_k == -1]
-            assert tail, "no final sleep command"
+            # The process has exited; its last message may still be on its way.
+            tail = first_match(power, lambda c: c.state == "asleep" and c.until_k == -1)
+            assert tail is not None, "no final sleep command"
     finally:
         group.stop()
         bus.close()
