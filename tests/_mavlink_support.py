@@ -5,6 +5,7 @@ and a tiny UDP relay standing in for a MAVLink router (mavproxy / mavlink-router
 from __future__ import annotations
 
 import contextlib
+import queue
 import select
 import socket
 import threading
@@ -49,13 +50,28 @@ class Poller:
         self._thread = threading.Thread(target=self._run, daemon=True)
         self.errors: list[BaseException] = []
 
+        self._calls: queue.Queue[tuple[Callable[[], Any], threading.Event]] = queue.Queue()
+
     def _run(self) -> None:
         while not self._stop.is_set():
             try:
                 self.target.poll(timeout_s=0.002)
+                while not self._calls.empty():
+                    fn, done = self._calls.get_nowait()
+                    try:
+                        fn()
+                    finally:
+                        done.set()
             except BaseException as exc:  # surfaced by stop()
                 self.errors.append(exc)
                 return
+
+    def call(self, fn: Callable[[], Any], timeout_s: float = 5.0) -> None:
+        """Run ``fn`` in the polling thread between two polls and wait until it ran (what
+        changes the target's state must not race with its poll)."""
+        done = threading.Event()
+        self._calls.put((fn, done))
+        assert done.wait(timeout_s), "the poller did not run the call"
 
     def start(self) -> Poller:
         self._thread.start()
@@ -123,6 +139,19 @@ def polled(vehicle: Any) -> Iterator[Poller]:
 def raw_endpoint(port: int, sysid: int, compid: int = 190, key: bytes | None = None) -> Any:
     """Return a raw MavlinkEndpoint (system ``sysid``) that sends to 127.0.0.1:``port``."""
     return MavlinkEndpoint(f"udpout:127.0.0.1:{port}", sysid, compid, key=key)
+
+
+def pilot_command(vehicle: ArduSubVehicle, command: str, *params: float) -> None:
+    """Send COMMAND_LONG ``command`` (a MAV_CMD name) with ``params`` to ``vehicle`` from a
+    GCS of system 255, as a pilot at the topside would (the vehicle must have sent
+    something already, so that its socket has a port)."""
+    pilot = raw_endpoint(vehicle.local_address[1], sysid=255)
+    try:
+        m = pilot.mavlink
+        p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
+        pilot.send(m.MAVLink_command_long_message(1, 1, getattr(m, command), 0, *p))
+    finally:
+        pilot.close()
 
 
 def wait_until(

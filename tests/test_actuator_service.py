@@ -13,12 +13,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from _bus_support import first_match
 
 from common import keys
 from common.bus import Bus, Inbox, open_session
 from common.clock import StepClock
 from common.config import Config, build_config
-from common.messages import Command, Plan
+from common.messages import Command, Health, Plan
 from common.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
 
 DT = 0.15
@@ -170,3 +171,28 @@ def test_sigterm_also_stops_cleanly(rig: Rig) -> None:
     while rig.group.poll("actuator") is None and time.monotonic() < deadline:
         time.sleep(0.02)
     assert rig.group.poll("actuator") == 0
+
+
+def test_a_flood_of_plans_is_either_refused_or_counted_as_dropped(rig: Rig) -> None:
+    """3,000 plans at once (valid, for past steps): the 64-deep plan inbox drops the
+    oldest when full; Health accounts for every one, as refused or as dropped."""
+    wait_for_neutral_stream(rig)
+    health: Inbox[Health] = Inbox(maxsize=1000)
+    rig.observer.subscribe(keys.health_key(rig.cfg.bus.vehicle_id, "actuator"), Health, health.put)
+    key = keys.plan_key(rig.cfg.bus.vehicle_id)
+    n = 3000
+    past = make_plan(1, [[0.0, 0.0, 0.0]])
+    for _ in range(n):
+        rig.planner.publish(key, past)
+
+    def accounted(h: Health) -> bool:
+        c = h.counters
+        return c.get("plans_rejected.past", 0) + c.get("inbox_dropped", 0) >= n
+
+    h = first_match(health, accounted, timeout=10.0)
+    assert h is not None, rig.group.log_tail("actuator")
+    c = h.counters
+    print(f"refused {c.get('plans_rejected.past', 0)}, dropped {c.get('inbox_dropped', 0)}")
+    assert c.get("plans_rejected.past", 0) + c.get("inbox_dropped", 0) == n
+    assert c.get("plans", 0) == 0
+    assert rig.group.poll("actuator") is None

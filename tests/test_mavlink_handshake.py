@@ -13,7 +13,7 @@ import pytest
 from _mavlink_support import link_and_vehicle, make_config, polled, raw_endpoint, wait_until
 
 from common.mavlink_io import MavlinkEndpoint
-from services.actuator.mavlink_link import HandshakeError, MavlinkLink
+from services.actuator.mavlink_link import HandshakeError, HandshakeInterruptedError, MavlinkLink
 from services.simplant.vehicle import SubMode
 
 
@@ -75,6 +75,7 @@ class _FakeAutopilot:
         self.autopilot = m.MAV_AUTOPILOT_ARDUPILOTMEGA if autopilot is None else autopilot
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
+        self.commands: list[int] = []  # the COMMAND_LONG commands received, in order
 
     def _run(self) -> None:
         m = self.ep.mavlink
@@ -89,6 +90,7 @@ class _FakeAutopilot:
                 next_hb = now + 0.1
             for msg in self.ep.recv(0.01):
                 if msg.get_type() == "COMMAND_LONG":
+                    self.commands.append(int(msg.command))
                     self.ep.send(
                         m.MAVLink_command_ack_message(
                             msg.command, m.MAV_RESULT_ACCEPTED, 0, 0, 255, 190
@@ -115,6 +117,36 @@ def test_vehicle_that_never_arms_is_a_clear_error() -> None:
         ):
             link.handshake()
         assert not link.active
+    finally:
+        link.endpoint.close()
+
+
+def test_interrupt_ends_a_handshake_waiting_for_a_silent_vehicle() -> None:
+    cfg = make_config(mavlink__heartbeat_wait_s=30.0)
+    link = MavlinkLink(cfg.mavlink, cfg.limits)
+    try:
+        threading.Timer(0.3, link.interrupt).start()
+        t0 = time.monotonic()
+        with pytest.raises(HandshakeInterruptedError):
+            link.handshake()
+        assert time.monotonic() - t0 < 1.5
+        assert not link.active
+    finally:
+        link.close()
+
+
+def test_interrupt_ends_a_stuck_arming_but_not_the_disarm_after_it() -> None:
+    cfg = make_config(mavlink__arm_wait_s=30.0)
+    link = MavlinkLink(cfg.mavlink, cfg.limits)
+    try:
+        with _FakeAutopilot(link.local_address[1]) as fake:
+            threading.Timer(0.5, link.interrupt).start()
+            t0 = time.monotonic()
+            with pytest.raises(HandshakeInterruptedError):
+                link.handshake()
+            assert time.monotonic() - t0 < 1.5
+            assert link.disarm()  # the stop's disarm still goes out and is acknowledged
+            assert fake.commands[-1] == link.mavlink.MAV_CMD_COMPONENT_ARM_DISARM
     finally:
         link.endpoint.close()
 

@@ -33,7 +33,9 @@ class VehicleLink(Protocol):
     the link's own clamping); ``send_neutral`` commands zero; ``poll`` does the link's
     housekeeping (heartbeat, telemetry) without blocking; ``close`` disarms (best effort)
     and releases the link; ``reconnect`` re-does the handshake after the vehicle was lost
-    and heard again (raises if it fails).
+    and heard again (raises if it fails); ``interrupt`` makes a ``start`` or ``reconnect``
+    in progress (and any later one) raise at once: a stop request does not wait for a
+    silent vehicle (safe from a signal handler).
     """
 
     mode: str  # "guided" or "manual": how commands go out (Command.mode)
@@ -41,6 +43,8 @@ class VehicleLink(Protocol):
     def start(self) -> None: ...
 
     def reconnect(self) -> None: ...
+
+    def interrupt(self) -> None: ...
 
     def send_velocity(self, u: float, w: float, r: float) -> tuple[float, float, float]: ...
 
@@ -58,7 +62,9 @@ class LinkStatus:
     """What a link knows of the vehicle: ``armed``, ``mode`` (autopilot mode name),
     ``attitude`` [roll, pitch, yaw] (rad, NED body; None before telemetry), ``depth`` (m,
     positive down; None before telemetry), ``battery_v`` (V, -1 unknown), ``link_ok``
-    (the vehicle's heartbeat is fresh), ``heartbeat_age_s`` (s)."""
+    (the vehicle's heartbeat is fresh), ``heartbeat_age_s`` (s), ``taken_over`` why the
+    vehicle left our control with its heartbeat fresh ("" while it is ours: see
+    :attr:`services.actuator.mavlink_link.MavlinkLink.taken_over`)."""
 
     armed: bool
     mode: str
@@ -67,6 +73,7 @@ class LinkStatus:
     battery_v: float
     link_ok: bool
     heartbeat_age_s: float
+    taken_over: str
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,6 +128,9 @@ class LoggingLink:
     def reconnect(self) -> None:
         """Nothing to re-do: a LoggingLink never loses its vehicle."""
 
+    def interrupt(self) -> None:
+        """Nothing to interrupt: a LoggingLink starts at once."""
+
     def poll(self) -> None:
         """Nothing to do."""
 
@@ -148,8 +158,12 @@ class MavlinkVehicleLink:
         self.link.handshake()
 
     def reconnect(self) -> None:
-        """Handshake again after a vehicle loss (raises HandshakeError)."""
+        """Handshake again after a vehicle loss or a hand-back (raises HandshakeError)."""
         self.link.handshake()
+
+    def interrupt(self) -> None:
+        """End a handshake in progress at once (HandshakeInterruptedError)."""
+        self.link.interrupt()
 
     def send_velocity(self, u: float, w: float, r: float) -> tuple[float, float, float]:
         """Send one velocity set-point; return what left after clamping."""
@@ -183,6 +197,7 @@ class MavlinkVehicleLink:
             battery_v=-1.0 if tel.battery_v is None else float(tel.battery_v),
             link_ok=not self.link.vehicle_lost,
             heartbeat_age_s=max(0.0, time.monotonic() - tel.last_heartbeat),
+            taken_over=self.link.taken_over,
         )
 
 

@@ -8,7 +8,9 @@ a velocity + yaw-rate type mask; MANUAL: MANUAL_CONTROL with calibrated gains, y
 clamping it to the input box so that no out-of-range or non-finite value ever leaves,
 refreshing it well inside ArduSub's 3 s guided timeout, the link-side failsafes (a stale
 command becomes neutral; no vehicle HEARTBEAT for ``vehicle_timeout_s`` = vehicle lost),
-disarming, and parsing telemetry into :class:`VehicleTelemetry`.
+noticing that someone else took the vehicle (disarmed by a pilot, a failsafe or a reboot;
+switched out of our mode) and then sending nothing but our HEARTBEAT, disarming, and
+parsing telemetry into :class:`VehicleTelemetry`.
 
 Mapping between the paper and MAVLink: common/vehicle_frame.py and docs/vehicle.md.
 Not thread-safe by itself beyond one lock: :meth:`MavlinkLink.send_velocity` and
@@ -38,6 +40,7 @@ from common.vehicle_frame import (
 __all__ = [
     "GUIDED_VELOCITY_TYPE_MASK",
     "HandshakeError",
+    "HandshakeInterruptedError",
     "MavlinkLink",
     "VehicleTelemetry",
 ]
@@ -58,6 +61,10 @@ _GRAVITY = 9.80665
 class HandshakeError(RuntimeError):
     """The vehicle did not come up for control: no HEARTBEAT, a refused or unacknowledged
     mode change or arming, or no armed flag in time. The message says which step failed."""
+
+
+class HandshakeInterruptedError(HandshakeError):
+    """:meth:`MavlinkLink.interrupt` ended a handshake before it finished (a stop request)."""
 
 
 @dataclass
@@ -134,6 +141,8 @@ class MavlinkLink:
         m = self.mavlink = self.endpoint.mavlink
         self._mav: Any = self.endpoint.mav
         self._lock = threading.Lock()
+        self._interrupt = threading.Event()  # set by interrupt(): handshakes end at once
+        self._in_handshake = False
         self.telemetry = VehicleTelemetry()
         self._target_sysid = cfg.vehicle_sysid
         self._guided = cfg.command_mode == "guided_velocity"
@@ -154,6 +163,8 @@ class MavlinkLink:
         self._active = False  # handshake done: commands may be sent
         self._have_vfr_depth = False
         self._needs_handshake = False  # set by a vehicle loss, cleared by handshake()
+        self._taken_over = ""  # why the vehicle is no longer ours ("" while it is)
+        self._expected_mode = _MODE_GUIDED if self._guided else _MODE_MANUAL
         self._acks: deque[tuple[int, int]] = deque(maxlen=50)
         self.counters: dict[str, int] = {
             "commands_sent": 0,
@@ -161,6 +172,7 @@ class MavlinkLink:
             "nonfinite": 0,
             "stale_neutral": 0,
             "vehicle_lost": 0,
+            "taken_over": 0,
             "foreign_ignored": 0,
         }
         self._prebuilt_msg = self._build_prebuilt()
@@ -175,6 +187,16 @@ class MavlinkLink:
     def vehicle_lost(self) -> bool:
         """Return True when no vehicle HEARTBEAT came within ``vehicle_timeout_s``."""
         return self.telemetry.lost
+
+    @property
+    def taken_over(self) -> str:
+        """Return why the vehicle is no longer under our control although its heartbeat is
+        fresh ("" while it is): it was disarmed (by a pilot, its own failsafe or a reboot)
+        or switched out of our mode. From then on nothing but our HEARTBEAT is sent, and
+        the link never re-arms the vehicle or changes its mode by itself: once the vehicle's
+        HEARTBEAT shows it armed in our mode again (the pilot handed it back) this is
+        cleared and :meth:`handshake` is needed before commands leave again."""
+        return self._taken_over
 
     @property
     def active(self) -> bool:
@@ -197,23 +219,43 @@ class MavlinkLink:
         telemetry rates, sets GUIDED (``guided_velocity``) or MANUAL (``manual_control``),
         sends neutral, arms with MAV_CMD_COMPONENT_ARM_DISARM and waits for its COMMAND_ACK
         and for the armed flag in HEARTBEAT. Raises HandshakeError saying which step failed
-        (with the vehicle's last STATUSTEXT, if any). May be called again after a loss.
+        (with the vehicle's last STATUSTEXT, if any), HandshakeInterruptedError at once after
+        :meth:`interrupt`. May be called again after a loss.
         """
         self._active = False
         self.telemetry.lost = False
+        self._taken_over = ""
         self._command = (0.0, 0.0, 0.0)
         self._command_time = None
-        self.wait_heartbeat(self.cfg.heartbeat_wait_s)
-        self.request_telemetry()
-        self.set_mode(_MODE_GUIDED if self._guided else _MODE_MANUAL)
-        self._send_neutral_now()
-        self.arm()
+        self._in_handshake = True
+        try:
+            self.wait_heartbeat(self.cfg.heartbeat_wait_s)
+            self.request_telemetry()
+            self.set_mode(_MODE_GUIDED if self._guided else _MODE_MANUAL)
+            self._send_neutral_now()
+            self.arm()
+        finally:
+            self._in_handshake = False
         self._active = True
         self._needs_handshake = False
         self._command_time = self.clock()
         self._send_command(self.clock())
         log.info("mavlink: vehicle %s armed in %s", self._target_sysid, self.telemetry.mode_name)
         return self.telemetry
+
+    def interrupt(self) -> None:
+        """End a handshake in progress, and any later one, at once with
+        HandshakeInterruptedError (how a stop request gets through a handshake that may wait
+        tens of seconds for a silent vehicle). Commands, polls and :meth:`disarm` are not
+        affected. Safe from a signal handler or another thread."""
+        self._interrupt.set()
+
+    def _wait_poll(self, timeout_s: float) -> None:
+        """One poll of a handshake's wait loop; raise HandshakeInterruptedError after
+        :meth:`interrupt` (only inside :meth:`handshake`: a disarm on close still runs)."""
+        if self._in_handshake and self._interrupt.is_set():
+            raise HandshakeInterruptedError("handshake interrupted by a stop request")
+        self.poll(timeout_s=timeout_s)
 
     def wait_heartbeat(self, timeout_s: float) -> int:
         """Wait up to ``timeout_s`` (s) for an autopilot HEARTBEAT from component 1 of the
@@ -222,7 +264,7 @@ class MavlinkLink:
         deadline = self.clock() + timeout_s
         start_hb = self.telemetry.last_heartbeat
         while True:
-            self.poll(timeout_s=0.02)
+            self._wait_poll(0.02)
             hb = self.telemetry.last_heartbeat
             if hb is not None and hb != start_hb and self.telemetry.sysid is not None:
                 return self.telemetry.sysid
@@ -369,9 +411,12 @@ class MavlinkLink:
         return len(msgs)
 
     def close(self) -> None:
-        """Disarm if armed and ``disarm_on_close`` (best effort), then close the socket."""
+        """Disarm if armed and ``disarm_on_close`` (best effort; not a vehicle that was
+        :attr:`taken_over`), then close the socket."""
         try:
-            if self.cfg.disarm_on_close and (self._active or self.telemetry.armed):
+            # a vehicle someone else took (a pilot driving it) is left as it is
+            mine = self._active or (self.telemetry.armed and not self._taken_over)
+            if self.cfg.disarm_on_close and mine:
                 self.disarm(timeout_s=min(self.cfg.ack_timeout_s, 1.0))
         finally:
             self._active = False
@@ -499,6 +544,7 @@ class MavlinkLink:
                 log.info("mavlink: vehicle heard again after loss")
             tel.last_heartbeat = t
             tel.lost = False
+            self._check_control_locked()
             return
         if not self._from_vehicle(msg):
             if mtype in ("ATTITUDE", "COMMAND_ACK", "VFR_HUD", "SYS_STATUS"):
@@ -536,6 +582,28 @@ class MavlinkLink:
             tel.status_texts.append(text.rstrip("\x00"))
             log.info("mavlink: vehicle says %r", text)
 
+    def _check_control_locked(self) -> None:
+        """After a vehicle HEARTBEAT (lock held): notice that the vehicle left our control
+        (disarmed, or in another mode than ours) while we drove it, and stop sending
+        anything but our HEARTBEAT; notice it handed back (armed in our mode again)."""
+        tel = self.telemetry
+        ours = tel.armed and tel.mode == self._expected_mode
+        if self._active and not self._needs_handshake and not ours:
+            if not tel.armed:
+                why = "vehicle disarmed (by a pilot, its failsafe or a reboot)"
+            else:
+                why = f"vehicle switched to {tel.mode_name}"
+            last = self._last_text()
+            self._taken_over = why + last
+            self._active = False
+            self._needs_handshake = True
+            self._command = (0.0, 0.0, 0.0)
+            self.counters["taken_over"] += 1
+            log.error("mavlink: %s: sending nothing but HEARTBEAT until handed back", why + last)
+        elif self._taken_over and ours:
+            log.warning("mavlink: vehicle armed in %s again: handed back", tel.mode_name)
+            self._taken_over = ""
+
     def _command_long(
         self,
         command: int,
@@ -558,7 +626,7 @@ class MavlinkLink:
                 )
             deadline = self.clock() + wait
             while self.clock() < deadline:
-                self.poll(timeout_s=0.01)
+                self._wait_poll(0.01)
                 for cmd, result in list(self._acks):
                     if cmd == command:
                         return result
@@ -581,7 +649,7 @@ class MavlinkLink:
                 raise HandshakeError(
                     f"no {what} within {self.cfg.arm_wait_s:g} s{self._last_text()}"
                 )
-            self.poll(timeout_s=0.01)
+            self._wait_poll(0.01)
 
     def _last_text(self) -> str:
         texts = self.telemetry.status_texts

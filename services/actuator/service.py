@@ -10,8 +10,12 @@ loss wakes the loop at once: neutral leaves within milliseconds, and every follo
 is neutral until a new plan comes from a planner that is alive again. A vehicle lost
 (no HEARTBEAT for ``mavlink.vehicle_timeout_s``) means neutral and an alarm; when its
 heartbeat returns the handshake is done again (mode, arm) and the buffer emptied: only a
-plan received after that moves the vehicle. On stop
-(SIGINT / SIGTERM): neutral, then the link disarms and closes.
+plan received after that moves the vehicle. A vehicle taken from us with its heartbeat
+fresh (disarmed by a pilot, its failsafe or a reboot; switched to another mode) means
+neutral, an alarm and nothing more sent: the actuator never re-arms it by itself; once
+the pilot hands it back (armed in our mode again) the handshake is done again and, as
+after a loss, only a fresh plan moves it. On stop (SIGINT / SIGTERM): neutral, then the
+link disarms (not a vehicle taken from us) and closes.
 
 Timing (docs/messages.md "Actuator timing"): step k starts at ``t0 + k dt`` on the host's
 monotonic clock, ``t0`` from ``[scenario] t0``, or, when that is < 0, from the first
@@ -84,14 +88,17 @@ class ActuatorService:
         self._next_status = 0.0
         self._next_health = 0.0
         self._vehicle_lost = False
+        self._taken_over = ""  # why the vehicle left our control ("" while it is ours)
         self._next_reconnect = 0.0
         self._fresh_after = -1.0  # plans stamped before this (monotonic s) are stale
 
     # -- control from outside --------------------------------------------------------
 
     def request_stop(self) -> None:
-        """Ask :meth:`run` to stop (safe from a signal handler or another thread)."""
+        """Ask :meth:`run` to stop (safe from a signal handler or another thread); a
+        handshake in progress ends at once."""
         self.stop_event.set()
+        self.link.interrupt()
         self.inbox.put(_STOP)
 
     # -- the loop --------------------------------------------------------------------
@@ -99,7 +106,8 @@ class ActuatorService:
     def run(self) -> int:
         """Start the link, stream commands until stopped, then neutral, disarm, close.
 
-        Returns the exit code: 0 after a requested stop, 2 if the link failed to start.
+        Returns the exit code: 0 after a requested stop (also one during the start-up
+        handshake), 2 if the link failed to start.
         """
         vid = self.cfg.bus.vehicle_id
         self.bus.subscribe(keys.plan_key(vid), Plan, self.inbox.put)
@@ -107,6 +115,10 @@ class ActuatorService:
         try:
             self.link.start()
         except Exception:
+            if self.stop_event.is_set():
+                log.info("actuator: stopped during the handshake")
+                self._shutdown()  # the vehicle may be half armed: disarm it
+                return 0
             log.exception("actuator: the vehicle link failed to start")
             return 2
         try:
@@ -129,7 +141,8 @@ class ActuatorService:
 
     def _report(self) -> None:
         """Publish VehicleStatus (every STATUS_PERIOD_S) and Health (every
-        planner.health_period_s); raise the alarm and go neutral when the vehicle is lost."""
+        planner.health_period_s); raise the alarm and go neutral when the vehicle is lost or
+        taken from us; handshake again when it is back (and, if it was taken, handed back)."""
         t = now()
         vid = self.cfg.bus.vehicle_id
         st = self.link.status()
@@ -140,7 +153,14 @@ class ActuatorService:
                 log.error("actuator: vehicle lost (no HEARTBEAT for %.1f s)", st.heartbeat_age_s)
                 self._send_neutral(self._current_step(), "vehicle_lost")
                 self._next_status = self._next_health = t  # report the loss at once
-            elif st.link_ok and self._vehicle_lost and t >= self._next_reconnect:
+            if st.taken_over and not self._taken_over:
+                self._taken_over = st.taken_over
+                self.counters["taken_over"] += 1
+                log.error("actuator: %s; neutral until it is handed back", st.taken_over)
+                self._send_neutral(self._current_step(), "taken_over")
+                self._next_status = self._next_health = t
+            lost = self._vehicle_lost or self._taken_over
+            if lost and st.link_ok and not st.taken_over and t >= self._next_reconnect:
                 self._reconnect(t)
             if t >= self._next_status:
                 self._next_status = t + STATUS_PERIOD_S
@@ -163,10 +183,12 @@ class ActuatorService:
                     self._log_once("status", f"actuator: cannot publish VehicleStatus: {exc}")
         if t >= self._next_health:
             self._next_health = t + self.cfg.planner.health_period_s
-            self._publish_health("degraded" if self._vehicle_lost or self._planner_lost else "ok")
+            bad = self._vehicle_lost or self._planner_lost or self._taken_over
+            self._publish_health("degraded" if bad else "ok")
 
     def _reconnect(self, t: float) -> None:
-        """The vehicle's heartbeat is back after a loss: handshake again (mode, arm); on
+        """The vehicle's heartbeat is back after a loss, or the vehicle was handed back
+        after it was taken from us: handshake again (mode, arm); on
         success forget every buffered control, so that only a plan received from now on
         moves the vehicle; on failure stay neutral and try again RECONNECT_PERIOD_S later."""
         log.warning("actuator: vehicle heartbeat is back; handshake again")
@@ -178,6 +200,7 @@ class ActuatorService:
             log.error("actuator: handshake after the vehicle loss failed: %s", exc)
             return
         self._vehicle_lost = False
+        self._taken_over = ""
         self.buffer.clear()
         self._had_plan = False
         self._fresh_after = now()
@@ -192,9 +215,15 @@ class ActuatorService:
         alarms = []
         if self._vehicle_lost:
             alarms.append("vehicle lost: no HEARTBEAT")
+        if self._taken_over:
+            alarms.append(
+                f"vehicle taken over: {self._taken_over}; hand it back armed in "
+                f"{'GUIDED' if self.link.mode == 'guided' else 'MANUAL'}"
+            )
         if self._planner_lost:
             alarms.append("planner lost: neutral")
         counters = {k: int(v) for k, v in self.counters.items()}
+        counters["inbox_dropped"] = self.inbox.dropped  # plans / peer changes lost to a flood
         counters.update({f"bus.{k}": v for k, v in self.bus.counters().items()})
         try:
             self.bus.publish(
@@ -237,11 +266,13 @@ class ActuatorService:
     def _send_step(self, k: int) -> None:
         """Send step ``k``'s buffered control, or neutral if there is none."""
         self.buffer.forget_before(k)
-        lost = self._planner_lost or self._vehicle_lost
+        lost = self._planner_lost or self._vehicle_lost or self._taken_over
         control = None if lost else self.buffer.control_at(k)
         if control is None:
             if self._vehicle_lost:
                 reason = "vehicle_lost"
+            elif self._taken_over:
+                reason = "taken_over"
             elif self._planner_lost:
                 reason = "planner_lost"
             else:

@@ -141,6 +141,7 @@ class SimplantService:
         counters = dict(self.counters)
         counters.update({f"vehicle.{k}": int(v) for k, v in self.vehicle.counters.items()})
         counters["vehicle.armed"] = int(self.vehicle.armed)
+        counters["requests_dropped"] = self.requests.dropped
         counters.update({f"bus.{k}": v for k, v in self.bus.counters().items()})
         self.bus.publish(
             keys.health_key(self.vid, SERVICE),

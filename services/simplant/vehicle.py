@@ -220,6 +220,29 @@ class ArduSubVehicle:
         self._depth = self.cfg.target_depth_m + vals[2]
         self._roll, self._pitch = roll, pitch
 
+    def reboot(self, now: float | None = None) -> None:
+        """Restart the autopilot as a watchdog reset or a brown-out would, at ``now``
+        (vehicle clock, s): disarmed, in MANUAL, no telemetry streams, the failsafe timers
+        and the boot clock restarted. Its socket stays open; a caller that wants the
+        vehicle silent for a while (the time a real autopilot takes to boot) stops polling
+        it for that long."""
+        t = self.clock() if now is None else now
+        self.armed = False  # no "Disarming motors": the autopilot just stopped
+        self._guided = self._pilot = (0.0, 0.0, 0.0)
+        self._guided_time = None
+        self.failsafe_gcs = False
+        self.mode = SubMode.MANUAL
+        self._intervals.clear()
+        self._next_due.clear()
+        self.boot_time = t
+        self._last_pilot_input = t
+        self._last_gcs_seen = None
+        self.failsafe_pilot = False
+        self._guided_timed_out = False
+        self._next_heartbeat = t
+        self._event(t, "rebooted", "autopilot rebooted")
+        self._update_target(t)
+
     def close(self) -> None:
         """Close the vehicle's socket (idempotent)."""
         self.endpoint.close()

@@ -217,13 +217,21 @@ class VisionService:
         self._publish_estimate(self.process(frame.image, -1, now()))
 
     # -- loop -------------------------------------------------------------------------
+    def _all_counters(self) -> dict[str, int]:
+        """Return the counters Health carries: the service's, what its inboxes dropped
+        (``power_dropped``; ``frames_dropped``: older frames replaced by newer ones, by
+        design) and the bus's (``bus.*``)."""
+        counters = dict(self.counters)
+        counters["power_dropped"] = self.power.dropped
+        counters["frames_dropped"] = self.frames.dropped
+        counters.update({f"bus.{k}": v for k, v in self.bus.counters().items()})
+        return counters
+
     def _health(self) -> None:
         t = now()
         if t - self._last_health < self.cfg.planner.health_period_s:
             return
         self._last_health = t
-        counters = dict(self.counters)
-        counters.update({f"bus.{k}": v for k, v in self.bus.counters().items()})
         self.bus.publish(
             keys.health_key(self.vid, SERVICE),
             Health(
@@ -231,7 +239,7 @@ class VisionService:
                 k=-1,
                 service=SERVICE,
                 state="awake" if self.awake and not self.done else "asleep",
-                counters=counters,
+                counters=self._all_counters(),
             ),
         )
 
@@ -274,7 +282,7 @@ class VisionService:
                     k=-1,
                     service=SERVICE,
                     state="stopped",
-                    counters=dict(self.counters),
+                    counters=self._all_counters(),
                 ),
             )
         except Exception as exc:  # closing down: a lost message is no reason to crash
