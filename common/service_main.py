@@ -1,9 +1,11 @@
-"""The start-up every simple service process shares (``python -m services.<name>``).
+"""The start-up the service processes share (``python -m services.<name>``).
 
-Owns: the command line (``--config``, ``--log-level``), logging, loading the config once
-(refused: exit 2), SIGINT / SIGTERM as a stop event, opening the Zenoh session (failed:
-exit 1), building the service before its liveliness token says it is ready, and closing
-the session whatever happens. Nothing runs at import time.
+Owns: the command line (``--config``, ``--log-level``, plus a service's own options),
+logging, loading the config once (refused: exit 2), SIGINT / SIGTERM as a stop event,
+opening the Zenoh session (failed: exit 1), building the service before its liveliness
+token says it is ready, and closing the session whatever happens. Used by vision,
+simplant, the planner and the actuator; the recorder keeps its own start-up (its Rerun
+stream is opened before and closed after the bus session). Nothing runs at import time.
 """
 
 from __future__ import annotations
@@ -43,8 +45,9 @@ class StopEvent(threading.Event):
             callback()
 
 
-#: builds the service from (config, bus, stop) and returns its run function (-> exit code)
-ServiceFactory = Callable[[Config, Bus, threading.Event], Callable[[], int]]
+#: builds the service from (config, bus, stop, the parsed command line) and returns its
+#: run function (-> exit code)
+ServiceFactory = Callable[[Config, Bus, StopEvent, argparse.Namespace], Callable[[], int]]
 
 
 def serve(
@@ -52,18 +55,26 @@ def serve(
     description: str | None,
     make: ServiceFactory,
     argv: Sequence[str] | None = None,
+    *,
+    add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+    log_level: str = "WARNING",
 ) -> int:
     """Run ``service`` until SIGINT / SIGTERM and return the process exit code.
 
-    0 after a requested stop (whatever ``run`` returns), 2 for a refused config, 1 when the
-    bus cannot be opened.
+    ``add_arguments`` adds the service's own options to the parser; ``log_level`` is the
+    default of ``--log-level``. Returns what ``run`` returns (0 after a requested stop),
+    2 for a refused config, 1 when the bus cannot be opened.
     """
     parser = argparse.ArgumentParser(prog=f"python -m services.{service}", description=description)
     parser.add_argument("--config", help="TOML config merged over the defaults")
-    parser.add_argument("--log-level", default="WARNING")
+    parser.add_argument("--log-level", default=log_level, help=f"(default {log_level})")
+    if add_arguments is not None:
+        add_arguments(parser)
     args = parser.parse_args(argv)
+    level = logging.getLevelName(str(args.log_level).upper())
     logging.basicConfig(
-        level=args.log_level.upper(), format=f"%(asctime)s {service} %(levelname)s %(message)s"
+        level=level if isinstance(level, int) else logging.INFO,
+        format=f"%(asctime)s {service} %(name)s %(levelname)s %(message)s",
     )
     try:
         cfg = load_config(args.config)
@@ -79,7 +90,7 @@ def serve(
         print(f"{service}: cannot open the bus: {exc}", file=sys.stderr)
         return 1
     try:
-        run = make(cfg, bus, stop)  # built before the liveliness token says "ready"
+        run = make(cfg, bus, stop, args)  # built before the liveliness token says "ready"
         bus.declare_alive()
         return run()
     finally:

@@ -45,6 +45,9 @@ log = logging.getLogger("seaservo.actuator")
 POLL_PERIOD_S: Final = 0.1
 #: Period of the VehicleStatus message, s.
 STATUS_PERIOD_S: Final = 0.5
+#: Exit code when the vehicle link failed to start (2 and 1 are a refused config and an
+#: unusable bus, common.service_main).
+EXIT_LINK_FAILED: Final = 3
 #: After a failed re-handshake, the next try comes no sooner than this, s.
 RECONNECT_PERIOD_S: Final = 1.0
 
@@ -107,7 +110,7 @@ class ActuatorService:
         """Start the link, stream commands until stopped, then neutral, disarm, close.
 
         Returns the exit code: 0 after a requested stop (also one during the start-up
-        handshake), 2 if the link failed to start.
+        handshake), EXIT_LINK_FAILED (3) if the link failed to start.
         """
         vid = self.cfg.bus.vehicle_id
         self.bus.subscribe(keys.plan_key(vid), Plan, self.inbox.put)
@@ -120,7 +123,7 @@ class ActuatorService:
                 self._shutdown()  # the vehicle may be half armed: disarm it
                 return 0
             log.exception("actuator: the vehicle link failed to start")
-            return 2
+            return EXIT_LINK_FAILED
         try:
             self._send_neutral(self._current_step(), "start")
             self._k_next = max(self._current_step() + 1, 0)

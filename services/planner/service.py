@@ -29,20 +29,20 @@ import argparse
 import contextlib
 import logging
 import math
-import signal
 import threading
 import time
 from collections import Counter
-from types import FrameType
+from collections.abc import Callable
 
 import numpy as np
 
 from common import keys
-from common.bus import Bus, BusError, Inbox, open_session
+from common.bus import Bus, Inbox
 from common.clock import StepClock, now, sleep_until
-from common.config import Config, ConfigError, load_config
+from common.config import Config
 from common.messages import Estimate, Health, Plan, PowerCommand
 from common.model import constants_from_config, deviation_bounds, nominal_step
+from common.service_main import StopEvent, serve
 from services.planner.core import Planner, PlanResult
 
 __all__ = ["PlannerService", "main", "mission_clock"]
@@ -396,45 +396,17 @@ class PlannerService:
             self.bus.publish(keys.health_key(self.vid, SERVICE), self.health("stopped"))
 
 
-def _parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m services.planner", description=__doc__)
-    parser.add_argument("--config", default=None, help="TOML config file (default: defaults)")
-    parser.add_argument("--policy", default=None, help="override trigger.policy")
-    parser.add_argument("--log-level", default="INFO")
-    return parser.parse_args(argv)
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run the planner service; return the exit code (0 clean stop, 1 bus, 2 config)."""
-    args = _parse_args(argv)
-    logging.basicConfig(
-        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
-        format="%(asctime)s %(name)s %(levelname)s %(message)s",
-    )
-    stop = threading.Event()
 
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        log.info("planner: %s, stopping", signal.Signals(signum).name)
-        stop.set()
+    def add_arguments(parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--policy", default=None, help="override trigger.policy")
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
-    try:
-        cfg = load_config(args.config)
-    except ConfigError as exc:
-        log.error("%s", exc)
-        return 2
-    t_start = time.monotonic()
-    planner = Planner(cfg, policy=args.policy)
-    log.info("planner: %s policy, N = %d, ready in %.2f s", planner.policy.name, planner.N,
-             time.monotonic() - t_start)  # fmt: skip
-    try:
-        bus = open_session(cfg, SERVICE)
-    except BusError as exc:
-        log.error("%s", exc)
-        return 1
-    try:
-        service = PlannerService(cfg, bus, planner, mission_clock(cfg, time.monotonic()), stop)
-        return service.run()
-    finally:
-        bus.close()
+    def make(cfg: Config, bus: Bus, stop: StopEvent, args: argparse.Namespace) -> Callable[[], int]:
+        t_start = time.monotonic()
+        planner = Planner(cfg, policy=args.policy)  # the solver is built before "ready"
+        log.info("planner: %s policy, N = %d, ready in %.2f s", planner.policy.name, planner.N,
+                 time.monotonic() - t_start)  # fmt: skip
+        return PlannerService(cfg, bus, planner, mission_clock(cfg, time.monotonic()), stop).run
+
+    return serve(SERVICE, __doc__, make, argv, add_arguments=add_arguments, log_level="INFO")

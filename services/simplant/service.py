@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+from argparse import Namespace
 from collections.abc import Callable, Sequence
 
 import cv2
@@ -30,7 +31,7 @@ from common.clock import StepClock, now
 from common.config import Config
 from common.messages import Frame, Health, PowerCommand, Truth
 from common.model import current_step, nominal_step
-from common.service_main import serve
+from common.service_main import StopEvent, serve
 from services.simplant.camera import UnderwaterCamera
 from services.simplant.plant import Plant
 from services.simplant.vehicle import ArduSubVehicle
@@ -187,7 +188,7 @@ class SimplantService:
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m services.simplant --config F``: run the simulated world; exit code."""
 
-    def make(cfg: Config, bus: Bus, stop: threading.Event) -> Callable[[], int]:
+    def make(cfg: Config, bus: Bus, stop: StopEvent, _args: Namespace) -> Callable[[], int]:
         service = SimplantService(cfg, bus, stop)
         t0 = cfg.scenario.t0 if cfg.scenario.t0 >= 0 else now()
         return lambda: service.run(StepClock(t0, cfg.scenario.dt))

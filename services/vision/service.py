@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from argparse import Namespace
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -292,7 +293,7 @@ class VisionService:
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m services.vision --config F``: run the vision service; exit code."""
 
-    def make(cfg: Config, bus: Bus, stop: threading.Event) -> Callable[[], int]:
+    def make(cfg: Config, bus: Bus, stop: StopEvent, _args: Namespace) -> Callable[[], int]:
         use_one_opencv_thread()  # docs/performance.md: less CPU per frame, same wall time
         return VisionService(cfg, bus, stop).run  # the estimator is built here
 
