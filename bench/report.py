@@ -464,7 +464,9 @@ def render(results: dict[str, Any]) -> str:
     sections = list(SECTIONS)
     for key in sorted(k for k in results if k.startswith("bench_missions_")):
         over = ", ".join(f"`{k} = {v}`" for k, v in results[key].get("overrides", {}).items())
-        title = f"Per mission, with {over or key}"
+        seeds = results[key].get("seeds") or [0]
+        span = f"seeds {seeds[0]}-{seeds[-1]}"
+        title = f"Per mission, with {over}" if over else f"Per mission, {span}"
         sections.insert(sections.index(SECTIONS[4]) + 1, (key, title, missions_section))
     for key, title, fn in sections:
         res = results.get(key)
