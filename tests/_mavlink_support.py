@@ -66,12 +66,13 @@ class Poller:
                 self.errors.append(exc)
                 return
 
-    def call(self, fn: Callable[[], Any], timeout_s: float = 5.0) -> None:
-        """Run ``fn`` in the polling thread between two polls and wait until it ran (what
-        changes the target's state must not race with its poll)."""
+    def call(self, fn: Callable[[], Any], timeout_s: float = 5.0, wait: bool = True) -> None:
+        """Run ``fn`` in the polling thread between two polls (what changes the target's
+        state must not race with its poll) and, with ``wait``, wait until it ran."""
         done = threading.Event()
         self._calls.put((fn, done))
-        assert done.wait(timeout_s), "the poller did not run the call"
+        if wait:
+            assert done.wait(timeout_s), "the poller did not run the call"
 
     def start(self) -> Poller:
         self._thread.start()

@@ -113,3 +113,21 @@ def test_a_fast_reboot_is_noticed_and_the_vehicle_is_not_re_armed(
     assert not link.vehicle_lost and link.counters["vehicle_lost"] == 0
     _drive_for(link, 2.0)
     assert not vehicle.armed and vehicle.mode == SubMode.MANUAL
+
+
+def test_a_take_over_outlives_a_link_loss() -> None:
+    """Taken over, then silent for longer than vehicle_timeout_s, then heard again still
+    disarmed: the vehicle is still the pilot's (no handshake may re-arm it)."""
+    cfg = make_config(mavlink__vehicle_timeout_s=1.5, vehicle__fs_pilot_input=1)
+    with link_and_vehicle(cfg) as (link, vehicle), polled(vehicle) as poller:
+        link.handshake()
+        _drive_for(link, 0.2)
+        pilot_command(vehicle, "MAV_CMD_COMPONENT_ARM_DISARM", 0.0)
+        assert _noticed(link, taken=True)
+        poller.call(lambda: time.sleep(2.5), wait=False)  # the vehicle is silent 2.5 s
+        assert wait_until(lambda: link.vehicle_lost, 2.5, lambda: _drive_for(link, 0.02))
+        assert wait_until(
+            lambda: not link.vehicle_lost, HEARTBEAT_WAIT_S, lambda: _drive_for(link, 0.02)
+        )
+        assert link.taken_over.startswith("vehicle disarmed") and not link.active
+        assert not vehicle.armed

@@ -162,6 +162,8 @@ class ActuatorService:
                 log.error("actuator: %s; neutral until it is handed back", st.taken_over)
                 self._send_neutral(self._current_step(), "taken_over")
                 self._next_status = self._next_health = t
+            if st.link_ok and self._vehicle_lost and st.taken_over:
+                self._vehicle_lost = False  # heard again, but still the pilot's: no handshake
             lost = self._vehicle_lost or self._taken_over
             if lost and st.link_ok and not st.taken_over and t >= self._next_reconnect:
                 self._reconnect(t)
