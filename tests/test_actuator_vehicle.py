@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from _bus_support import first_match
-from _mavlink_support import Poller, pilot_command
+from _mavlink_support import Poller, pilot_command, wait_until
 
 from common import keys
 from common.bus import Inbox, open_session
@@ -77,12 +77,9 @@ def test_actuator_reports_vehicle_status_and_goes_neutral_when_the_vehicle_is_lo
                 # The vehicle goes silent (its endpoint stops answering and sending).
                 poller.stop()
                 vehicle.close()
-                t_lost = time.monotonic()
-                alarm = None
-                while time.monotonic() - t_lost < 5.0 and alarm is None:
-                    h = health.get(timeout=0.5)
-                    if h is not None and any("vehicle lost" in a for a in h.alarms):
-                        alarm = h
+                alarm = first_match(
+                    health, lambda h: any("vehicle lost" in a for a in h.alarms), timeout=5.0
+                )
                 assert alarm is not None, group.log_tail("actuator")
                 assert alarm.state == "degraded"
                 # Zenoh orders messages per key, not across keys and priorities: the neutral
@@ -126,10 +123,7 @@ def test_actuator_leaves_a_vehicle_a_pilot_disarmed_and_takes_it_back_when_hande
                 [ServiceSpec("actuator")], config=cfg_file, log_dir=tmp_path
             ) as group:
                 group.wait_alive(observer, timeout=20.0)
-                deadline = time.monotonic() + 10.0
-                while not vehicle.armed and time.monotonic() < deadline:
-                    time.sleep(0.05)
-                assert vehicle.armed, group.log_tail("actuator")
+                assert wait_until(lambda: vehicle.armed, 10.0), group.log_tail("actuator")
                 pilot_command(vehicle, "MAV_CMD_COMPONENT_ARM_DISARM", 0.0)
                 alarm = first_match(health, taken, timeout=4.0)
                 assert alarm is not None, group.log_tail("actuator")

@@ -44,12 +44,10 @@ def next_message(inbox: Inbox[M], timeout: float = MSG_TIMEOUT_S) -> M:
 
 def next_power(inbox: Inbox[PowerCommand], state: str) -> PowerCommand:
     """Return the next PowerCommand in ``state``, skipping others."""
-    deadline = time.monotonic() + MSG_TIMEOUT_S
-    while time.monotonic() < deadline:
-        cmd = next_message(inbox)
-        if cmd.state == state:
-            return cmd
-    pytest.fail(f"no {state} command within {MSG_TIMEOUT_S} s")
+    cmd = first_match(inbox, lambda c: c.state == state, MSG_TIMEOUT_S)
+    if cmd is None:
+        pytest.fail(f"no {state} command within {MSG_TIMEOUT_S} s")
+    return cmd
 
 
 def wait_counter(inbox: Inbox[Health], name: str, at_least: int = 1) -> int:

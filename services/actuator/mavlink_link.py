@@ -164,7 +164,7 @@ class MavlinkLink:
         self._have_vfr_depth = False
         self._needs_handshake = False  # set by a vehicle loss, cleared by handshake()
         self._taken_over = ""  # why the vehicle is no longer ours ("" while it is)
-        self._expected_mode = _MODE_GUIDED if self._guided else _MODE_MANUAL
+        self._expected_mode = _MODE_GUIDED if self._guided else _MODE_MANUAL  # ours
         self._acks: deque[tuple[int, int]] = deque(maxlen=50)
         self.counters: dict[str, int] = {
             "commands_sent": 0,
@@ -231,7 +231,7 @@ class MavlinkLink:
         try:
             self.wait_heartbeat(self.cfg.heartbeat_wait_s)
             self.request_telemetry()
-            self.set_mode(_MODE_GUIDED if self._guided else _MODE_MANUAL)
+            self.set_mode(self._expected_mode)
             self._send_neutral_now()
             self.arm()
         finally:

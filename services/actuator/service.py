@@ -196,13 +196,13 @@ class ActuatorService:
         after it was taken from us: handshake again (mode, arm); on
         success forget every buffered control, so that only a plan received from now on
         moves the vehicle; on failure stay neutral and try again RECONNECT_PERIOD_S later."""
-        log.warning("actuator: vehicle heartbeat is back; handshake again")
+        log.warning("actuator: vehicle heard and ours again; handshake again")
         try:
             self.link.reconnect()
         except Exception as exc:
             self.counters["reconnect_failures"] += 1
             self._next_reconnect = now() + RECONNECT_PERIOD_S
-            log.error("actuator: handshake after the vehicle loss failed: %s", exc)
+            log.error("actuator: handshake after a loss or a hand-back failed: %s", exc)
             return
         self._vehicle_lost = False
         self._taken_over = ""
