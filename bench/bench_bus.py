@@ -77,6 +77,7 @@ def sample_messages() -> dict[str, Message]:
             attitude=[0.0, 0.0, 1.0],
             depth=2.0,
             link_ok=True,
+            engaged=True,
         ),
         "health": Health(
             stamp=1.0,

@@ -21,6 +21,8 @@ from typing import Any, Literal
 import msgspec
 
 __all__ = [
+    "COMPANION_COMPID",
+    "GCS_COMPID",
     "Actuator",
     "Bus",
     "BusPorts",
@@ -282,16 +284,22 @@ class Mavlink(_Section):
     ``url``: ``udpin:HOST:PORT`` (listen, the usual topside 14550), ``udpout:HOST:PORT`` or
     ``tcp:HOST:PORT``. ``command_mode``: ``guided_velocity`` (GUIDED + body-frame velocity
     set-points; needs a position estimate on the vehicle) or ``manual_control`` (MANUAL +
-    MANUAL_CONTROL sticks). Times in s, rates in Hz; gains in MANUAL_CONTROL units per m/s
-    (``manual_gain_u``, ``manual_gain_w``) and per rad/s (``manual_gain_r``). An empty
-    ``signing_key_file`` sends unsigned. docs/vehicle.md explains every key.
+    MANUAL_CONTROL sticks). ``identity``: ``companion`` (our system id is the vehicle's
+    ``vehicle_sysid``, component 191 MAV_COMP_ID_ONBOARD_COMPUTER, HEARTBEAT
+    MAV_TYPE_ONBOARD_CONTROLLER) or ``gcs`` (system ``gcs_sysid``, component 190, HEARTBEAT
+    MAV_TYPE_GCS; what ``manual_control`` needs). ``engage``: ``pilot`` (never arm nor change
+    the mode: drive only while the pilot has the vehicle armed in our mode) or ``auto`` (set
+    the mode and arm at the handshake: simulations without a pilot). Times in s, rates in
+    Hz; gains in MANUAL_CONTROL units per m/s (``manual_gain_u``, ``manual_gain_w``) and per
+    rad/s (``manual_gain_r``). An empty ``signing_key_file`` sends unsigned.
+    docs/vehicle.md explains every key.
     """
 
     url: str
     command_mode: Literal["guided_velocity", "manual_control"]
-    sysid: int
-    compid: int
-    heartbeat_type: Literal["gcs", "onboard_controller"]
+    identity: Literal["companion", "gcs"]
+    gcs_sysid: int
+    engage: Literal["pilot", "auto"]
     vehicle_sysid: int
     heartbeat_hz: float
     setpoint_refresh_s: float
@@ -302,9 +310,12 @@ class Mavlink(_Section):
     ack_timeout_s: float
     command_retries: int
     arm_wait_s: float
+    telemetry_wait_s: float
     attitude_hz: float
     depth_hz: float
     sys_status_hz: float
+    statustext_interval_s: float
+    named_value_hz: float
     fluid_density: float
     surface_pressure_pa: float
     manual_gain_u: float
@@ -313,6 +324,19 @@ class Mavlink(_Section):
     signing_key_file: str
     signing_link_id: int
     disarm_on_close: bool
+
+    def identity_ids(self) -> tuple[int, int]:
+        """Return our (system id, component id): (``vehicle_sysid``, 191) as a companion,
+        (``gcs_sysid``, 190) as a GCS."""
+        if self.identity == "companion":
+            return (self.vehicle_sysid, COMPANION_COMPID)
+        return (self.gcs_sysid, GCS_COMPID)
+
+
+#: MAV_COMP_ID_ONBOARD_COMPUTER: the component id of a companion computer
+COMPANION_COMPID = 191
+#: MAV_COMP_ID_MISSIONPLANNER: the component id a ground station uses (QGroundControl too)
+GCS_COMPID = 190
 
 
 class Actuator(_Section):
@@ -380,7 +404,10 @@ class Vehicle(_Section):
     saturated at ``max_u`` / ``max_w`` (m/s) and ``max_r`` (rad/s). MANUAL_CONTROL at full
     stick asks for ``manual_full_u`` / ``manual_full_w`` (m/s) / ``manual_full_r`` (rad/s).
     ``heading_of_chi_deg`` is the NED yaw of G's chi axis, ``target_depth_m`` the depth of
-    the target centre (z = 0 of G).
+    the target centre (z = 0 of G). ``url`` is the autopilot's channel 0 (on a BlueROV2 the
+    link to BlueOS's MAVLink router), where ArduPilot accepts unsigned packets even with a
+    signing key; ``extra_urls`` are further channels (1, 2, ...: ArduPilot's other MAVLink
+    serial ports), where a signing key is enforced.
     """
 
     url: str
@@ -410,6 +437,7 @@ class Vehicle(_Section):
     water_temperature_c: float
     battery_v: float
     signing_key_file: str
+    extra_urls: list[str] = msgspec.field(default_factory=list)
 
 
 RestartPolicy = Literal["always", "on-failure", "never"]
@@ -631,19 +659,27 @@ def _validate_mavlink(cfg: Config) -> None:
         ("mavlink.attitude_hz", mv.attitude_hz),
         ("mavlink.depth_hz", mv.depth_hz),
         ("mavlink.sys_status_hz", mv.sys_status_hz),
+        ("mavlink.telemetry_wait_s", mv.telemetry_wait_s),
+        ("mavlink.statustext_interval_s", mv.statustext_interval_s),
+        ("mavlink.named_value_hz", mv.named_value_hz),
         ("vehicle.thrust_tau_s", vh.thrust_tau_s),
         ("vehicle.target_depth_m", vh.target_depth_m),
         ("vehicle.battery_v", vh.battery_v),
     ):
         _require(math.isfinite(value) and value >= 0, f"'{key}' must be >= 0, got {value}")
     for key, ident in (
-        ("mavlink.sysid", mv.sysid),
+        ("mavlink.gcs_sysid", mv.gcs_sysid),
         ("vehicle.sysid", vh.sysid),
         ("vehicle.sysid_my_gcs", vh.sysid_my_gcs),
     ):
         _require(1 <= ident <= 255, f"'{key}' must be a system id in [1, 255], got {ident}")
     _require(0 <= mv.vehicle_sysid <= 255, "'mavlink.vehicle_sysid' must be in [0, 255]")
-    _require(1 <= mv.compid <= 255, "'mavlink.compid' must be in [1, 255]")
+    _validate_identity(mv)
+    for i, url in enumerate(vh.extra_urls):
+        _require(
+            re.fullmatch(r"(udpin|udpout|tcp|tcpin):[^:]+:\d{1,5}", url) is not None,
+            f"'vehicle.extra_urls[{i}]' = {url!r} must be 'scheme:host:port'",
+        )
     _require(1 <= vh.compid <= 255, "'vehicle.compid' must be in [1, 255]")
     _require(mv.command_retries >= 0, "'mavlink.command_retries' must be >= 0")
     _require(0 <= mv.signing_link_id <= 255, "'mavlink.signing_link_id' must be in [0, 255]")
@@ -677,6 +713,36 @@ def _validate_mavlink(cfg: Config) -> None:
         ("vehicle.max_r", vh.max_r, lim.r_bar),
     ):
         _require(mx >= bar, f"'{key}' = {mx} is below the input bound {bar} of 'limits'")
+
+
+def _validate_identity(mv: Mavlink) -> None:
+    """Check who we are on MAVLink against what ArduSub accepts from whom (docs/vehicle.md
+    "Identity"); raise ConfigError naming the key and saying what to do."""
+    _require(
+        mv.telemetry_wait_s <= 10.0,
+        f"'mavlink.telemetry_wait_s' = {mv.telemetry_wait_s} must be <= 10 s",
+    )
+    if mv.identity == "companion":
+        _require(
+            mv.vehicle_sysid != 0,
+            "'mavlink.vehicle_sysid' = 0 (the first autopilot heard) cannot be used with "
+            "'mavlink.identity' = \"companion\": a companion takes the vehicle's own system id; "
+            "set vehicle_sysid to the vehicle's SYSID_THISMAV (MAV_SYSID), 1 by default",
+        )
+        _require(
+            mv.command_mode != "manual_control",
+            "'mavlink.command_mode' = \"manual_control\" needs 'mavlink.identity' = \"gcs\": "
+            "ArduSub takes MANUAL_CONTROL only from its GCS system id (SYSID_MYGCS, "
+            'MAV_GCS_SYSID in 4.7) and ignores it from a companion; set identity = "gcs" '
+            "with 'mavlink.gcs_sysid' one of the vehicle's GCS ids and not the pilot's GCS's "
+            'own id, or use command_mode = "guided_velocity"',
+        )
+    else:
+        _require(
+            mv.gcs_sysid != mv.vehicle_sysid,
+            f"'mavlink.gcs_sysid' = {mv.gcs_sysid} is the vehicle's own system id: that is "
+            "the companion identity (set 'mavlink.identity' = \"companion\")",
+        )
 
 
 def validate(cfg: Config) -> None:

@@ -182,7 +182,7 @@ def subscribed_keys(vehicle_id: str, service: str) -> list[str]:
     table: dict[str, list[str]] = {
         "simplant": [camera_key(vehicle_id)],
         "vision": [frame_key(vehicle_id), power_key(vehicle_id)],
-        "planner": [estimate_key(vehicle_id)],  # not actuator/status: unused there
+        "planner": [estimate_key(vehicle_id), status_key(vehicle_id)],  # status: engaged
         "actuator": [plan_key(vehicle_id)],
     }
     return table.get(_name("service", service), [])

@@ -327,7 +327,10 @@ class MavlinkEndpoint:
 
     With a signing ``key``, every outgoing message is signed, and incoming messages that
     are unsigned or wrongly signed are dropped (counted in ``rejected_signature``) except
-    those whose ids are in ``unsigned_ok`` (RADIO_STATUS, as ArduPilot allows).
+    those whose ids are in ``unsigned_ok`` (RADIO_STATUS and RADIO, as ArduPilot allows).
+    ``accept_unsigned`` accepts every incoming message however it is signed, as ArduPilot
+    does on its channel 0 (``accept_unsigned_callback`` in GCS_Signing.cpp: "always accept
+    channel 0, assumed to be secure channel"); outgoing messages are still signed.
     """
 
     def __init__(
@@ -339,6 +342,7 @@ class MavlinkEndpoint:
         link_id: int = 0,
         unsigned_ok: Iterable[int] | None = None,
         transport: Transport | None = None,
+        accept_unsigned: bool = False,
     ) -> None:
         self.mavlink = dialect()
         self.transport = transport if transport is not None else open_transport(url)
@@ -356,13 +360,17 @@ class MavlinkEndpoint:
             allowed = frozenset(
                 unsigned_ok
                 if unsigned_ok is not None
-                else (self.mavlink.MAVLINK_MSG_ID_RADIO_STATUS,)
+                else (self.mavlink.MAVLINK_MSG_ID_RADIO_STATUS, self.mavlink.MAVLINK_MSG_ID_RADIO)
             )
             self.mav.signing.secret_key = key
             self.mav.signing.sign_outgoing = True
             self.mav.signing.link_id = link_id
             self.mav.signing.timestamp = signing_timestamp()
-            accept: Callable[[Any, int], bool] = lambda _mav, msgid: msgid in allowed  # noqa: E731
+            accept: Callable[[Any, int], bool] = (
+                (lambda _mav, _msgid: True)
+                if accept_unsigned
+                else (lambda _mav, msgid: msgid in allowed)
+            )
             self.mav.signing.allow_unsigned_callback = accept
             self.mav.check_signature = types.MethodType(_check_signature, self.mav)
 

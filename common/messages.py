@@ -317,9 +317,13 @@ class VehicleStatus(Message, tag="status", kw_only=True):
 
     ``attitude`` = [roll, pitch, yaw] (rad, NED body), ``depth`` (m, positive down),
     ``battery_v`` (V, -1 unknown), ``link_ok`` whether the autopilot's heartbeat is fresh,
-    ``heartbeat_age_s`` the age of its last heartbeat (s).
+    ``heartbeat_age_s`` the age of its last heartbeat (s), ``engaged`` whether the actuator's
+    commands reach the vehicle now (with a pilot: it is armed in our mode; the planner holds
+    its triggers while not). Schema 2: ``engaged`` is new and required, so that a version-1
+    peer's status (which cannot say) is refused by kind "schema", not read as "not engaged".
     """
 
+    schema: int = 2
     armed: bool
     mode: str
     attitude: list[float]
@@ -327,6 +331,7 @@ class VehicleStatus(Message, tag="status", kw_only=True):
     battery_v: float = -1.0
     link_ok: bool
     heartbeat_age_s: float = 0.0
+    engaged: bool
 
     def __post_init__(self) -> None:
         self._check_header()

@@ -58,11 +58,14 @@ def serve(
     *,
     add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
     log_level: str = "WARNING",
+    declare_alive: bool = True,
 ) -> int:
     """Run ``service`` until SIGINT / SIGTERM and return the process exit code.
 
     ``add_arguments`` adds the service's own options to the parser; ``log_level`` is the
-    default of ``--log-level``. Returns what ``run`` returns (0 after a requested stop),
+    default of ``--log-level``; ``declare_alive`` False leaves the liveliness token to the
+    service, which declares it (``bus.declare_alive()``) once it is ready (the actuator:
+    after its vehicle was heard). Returns what ``run`` returns (0 after a requested stop),
     2 for a refused config, 1 when the bus cannot be opened.
     """
     parser = argparse.ArgumentParser(prog=f"python -m services.{service}", description=description)
@@ -91,7 +94,8 @@ def serve(
         return 1
     try:
         run = make(cfg, bus, stop, args)  # built before the liveliness token says "ready"
-        bus.declare_alive()
+        if declare_alive:
+            bus.declare_alive()
         return run()
     finally:
         bus.close()

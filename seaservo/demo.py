@@ -1,7 +1,9 @@
 """The distributed mission: four service processes over Zenoh, observed from outside.
 
 Owns: writing the run's config (one mission clock ``scenario.t0`` for every process,
-free loopback ports for the Zenoh mesh and the MAVLink link), starting simplant, vision,
+free loopback ports for the Zenoh mesh and the MAVLink link where the user's config does
+not set them, a user's key the demo must own refused by name; no pilot, so
+:data:`PILOTLESS`), starting simplant, vision,
 planner and actuator under one :class:`common.procs.ProcessGroup`, recording what they
 publish (truth, plans, commands, estimates, power commands, health) from an observer
 session, stopping them all cleanly (also on Ctrl-C or when one of them dies), and turning
@@ -27,7 +29,7 @@ import numpy as np
 from common import keys
 from common.bus import PeerChange, open_session
 from common.clock import now
-from common.config import Config, build_config
+from common.config import Config, ConfigError, build_config
 from common.messages import Command, Estimate, Health, Plan, PowerCommand, Truth
 from common.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
 from seaservo.report import build_summary
@@ -36,11 +38,13 @@ from services.planner.core import PlanResult
 from services.planner.trigger import TriggerDecision
 
 __all__ = [
+    "PILOTLESS",
     "SERVICES",
     "DistributedRecord",
     "awake_windows",
     "estimates_outside_wake",
     "free_udp_port",
+    "run_config",
     "run_distributed",
     "trigger_latency_ms",
 ]
@@ -49,6 +53,13 @@ log = logging.getLogger("seaservo.demo")
 
 #: start order: the world first (the vehicle must answer the actuator's handshake)
 SERVICES = ("simplant", "vision", "planner", "actuator")
+
+#: What a simulation without a pilot needs (dotted config keys): the actuator sets the mode
+#: and arms by itself (``mavlink.engage = "auto"``), and the simulated vehicle's pilot-input
+#: failsafe is off (``vehicle.fs_pilot_input = 0``: no pilot sends MANUAL_CONTROL, and a
+#: companion's is ignored; ArduSub's SITL compiles this failsafe out, failsafe.cpp). The
+#: demo uses these unless the user's config sets the key (``engage`` must stay "auto").
+PILOTLESS: dict[str, Any] = {"mavlink.engage": "auto", "vehicle.fs_pilot_input": 0}
 
 
 def free_udp_port() -> int:
@@ -105,19 +116,69 @@ class DistributedRecord:
             self.liveliness.append((now(), change.service, change.alive))
 
 
+def _dotted(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Return the leaves of the TOML ``table`` as dotted keys (``{"a": {"b": 1}}`` ->
+    ``{"a.b": 1}``)."""
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        where = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out |= _dotted(value, where + ".")
+        else:
+            out[where] = value
+    return out
+
+
 def run_config(
     cfg_table: dict[str, Any], policy: str, startup_s: float
 ) -> tuple[Config, dict[str, Any]]:
-    """Return the Config of one distributed run and its overrides: the user's table with the
-    policy, free ports and the mission clock ``scenario.t0 = now + startup_s``."""
-    udp = free_udp_port()
-    overrides: dict[str, Any] = peer_port_overrides()
-    overrides |= {
-        "trigger.policy": policy,
-        "scenario.t0": now() + startup_s,
-        "mavlink.url": f"udpin:127.0.0.1:{udp}",
-        "vehicle.url": f"udpout:127.0.0.1:{udp}",
-    }
+    """Return the Config of one distributed run and the keys the demo set: the user's table
+    with the policy, the mission clock ``scenario.t0 = now + startup_s``, and, where the
+    user's table does not set them, free loopback ports (``bus.ports``, ``bus.router``), a
+    free UDP pair for ``mavlink.url`` / ``vehicle.url`` and :data:`PILOTLESS`.
+
+    Raises ConfigError naming the key when the user's table sets one the demo must own:
+    ``scenario.t0`` (the demo's mission clock), ``trigger.policy`` other than ``policy``,
+    ``mavlink.engage`` other than "auto" (the demo has no pilot), or only one of
+    ``mavlink.url`` / ``vehicle.url`` (the demo connects the two ends).
+    """
+    user = _dotted(cfg_table)
+    if "scenario.t0" in user:
+        raise ConfigError(
+            "'scenario.t0' is the demo's own: it starts the mission clock --startup s after "
+            "launch for every process; remove it from the config"
+        )
+    if user.get("trigger.policy", policy) != policy:
+        raise ConfigError(
+            f"'trigger.policy' = {user['trigger.policy']!r} but the demo runs {policy!r}: "
+            "choose the policy with --policy (or leave it out of the config)"
+        )
+    if user.get("mavlink.engage", "auto") != "auto":
+        raise ConfigError(
+            f"'mavlink.engage' = {user['mavlink.engage']!r}: the demo has no pilot to arm the "
+            'simulated vehicle, so it needs "auto" (remove the key or set it so)'
+        )
+    urls = [k for k in ("mavlink.url", "vehicle.url") if k in user]
+    if len(urls) == 1:
+        other = "vehicle.url" if urls[0] == "mavlink.url" else "mavlink.url"
+        raise ConfigError(
+            f"'{urls[0]}' is set but '{other}' is not: the demo connects simplant's vehicle "
+            "to the actuator, so set both ends (or neither: the demo picks a free port)"
+        )
+    overrides: dict[str, Any] = {"trigger.policy": policy, "scenario.t0": now() + startup_s}
+    if not urls:
+        udp = free_udp_port()
+        overrides |= {
+            "mavlink.url": f"udpin:127.0.0.1:{udp}",
+            "vehicle.url": f"udpout:127.0.0.1:{udp}",
+        }
+    ports = peer_port_overrides()
+    if any(k.startswith("bus.ports.") for k in user):
+        ports = {k: v for k, v in ports.items() if not k.startswith("bus.ports.")}
+    if "bus.router.listen" in user:
+        ports.pop("bus.router.listen", None)
+    overrides |= ports
+    overrides |= {k: v for k, v in PILOTLESS.items() if k not in user}
     return build_config(cfg_table, overrides), overrides
 
 

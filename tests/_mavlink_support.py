@@ -86,17 +86,27 @@ class Poller:
 
 
 def make_config(**overrides: Any) -> Config:
-    """Return the default Config with short handshake timeouts and dotted overrides."""
+    """Return the default Config with short handshake timeouts and dotted overrides
+    (``section__key=value``), for a link and a vehicle without a pilot
+    (:data:`seaservo.demo.PILOTLESS`: the link arms it, its pilot-input failsafe is off)
+    unless the overrides say otherwise. ``manual_control`` gets the GCS identity it needs
+    (ArduSub takes MANUAL_CONTROL only from its GCS) unless an identity is given."""
+    from common.config import build_config
+    from seaservo.demo import PILOTLESS
+
     base = {
         "mavlink.url": "udpin:127.0.0.1:0",
         "mavlink.heartbeat_wait_s": 2.0,
         "mavlink.ack_timeout_s": 0.3,
         "mavlink.arm_wait_s": 0.5,
         "mavlink.command_retries": 1,
+        "mavlink.telemetry_wait_s": 0.2,
+        **PILOTLESS,
     }
-    base.update({k.replace("__", "."): v for k, v in overrides.items()})
-    from common.config import build_config
-
+    dotted = {k.replace("__", "."): v for k, v in overrides.items()}
+    if dotted.get("mavlink.command_mode") == "manual_control":
+        dotted.setdefault("mavlink.identity", "gcs")
+    base.update(dotted)
     return build_config(None, base)
 
 

@@ -1,7 +1,8 @@
-"""The actuator process against the ArduSub-like vehicle over MAVLink: it arms, reports
-the vehicle's status on the bus, goes neutral with an alarm when the vehicle is lost,
-leaves a vehicle a pilot took alone until it is handed back, and stops at once when told
-to during a handshake."""
+"""The actuator process against the ArduSub-like vehicle over MAVLink, without a pilot
+(``engage = "auto"``, :data:`seaservo.demo.PILOTLESS`): it arms, reports the vehicle's status
+on the bus, goes neutral with an alarm when the vehicle is lost, leaves a vehicle a pilot
+took alone until it is handed back, and stops at once when told to during a handshake,
+never having said it is ready (tests/test_mavlink_shared_vehicle.py has the pilot)."""
 
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ from common.bus import Inbox, open_session
 from common.config import Config, build_config
 from common.messages import Command, Health, VehicleStatus
 from common.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
-from seaservo.demo import free_udp_port
+from seaservo.demo import PILOTLESS, free_udp_port
 from services.simplant.vehicle import ArduSubVehicle, SubMode
 
 
@@ -28,15 +29,19 @@ def vehicle_for_actuator(
     tmp_path: Path, extra: dict[str, Any]
 ) -> Iterator[tuple[Config, Path, ArduSubVehicle, Poller]]:
     """Yield (config, its TOML file, vehicle, poller): an ArduSub-like vehicle on loopback,
-    polled in the background, and the config an actuator process needs to drive it
-    (mission clock 1 s from now, plus ``extra`` dotted overrides). The vehicle is stopped
-    and closed afterwards, also on failure."""
+    polled in the background, and the config an actuator process needs to drive it without
+    a pilot (mission clock 1 s from now, :data:`PILOTLESS`, plus ``extra`` dotted
+    overrides). The vehicle is stopped and closed afterwards, also on failure."""
     udp = free_udp_port()
-    overrides = peer_port_overrides() | {
-        "scenario.t0": time.monotonic() + 1.0,
-        "mavlink.url": f"udpin:127.0.0.1:{udp}",
-        "vehicle.url": f"udpout:127.0.0.1:{udp}",
-    }
+    overrides = (
+        peer_port_overrides()
+        | PILOTLESS
+        | {
+            "scenario.t0": time.monotonic() + 1.0,
+            "mavlink.url": f"udpin:127.0.0.1:{udp}",
+            "vehicle.url": f"udpout:127.0.0.1:{udp}",
+        }
+    )
     overrides |= extra
     cfg = build_config(None, overrides)
     cfg_file = write_toml(tmp_path / "a.toml", nested(overrides))
@@ -149,8 +154,9 @@ def test_actuator_leaves_a_vehicle_a_pilot_disarmed_and_takes_it_back_when_hande
 def test_sigint_during_the_handshake_with_a_silent_vehicle_stops_at_once(
     tmp_path: Path,
 ) -> None:
-    """No vehicle answers and the handshake would wait 30 s for its HEARTBEAT: SIGINT
-    still stops the actuator within a second or two, with exit code 0."""
+    """No vehicle answers and the handshake would wait 30 s for its HEARTBEAT: the actuator
+    never declares its liveliness token (it means "ready"), and SIGINT still stops it
+    within a second or two, with exit code 0."""
     overrides = peer_port_overrides() | {
         "mavlink.url": f"udpin:127.0.0.1:{free_udp_port()}",
         "mavlink.heartbeat_wait_s": 30.0,
@@ -160,8 +166,15 @@ def test_sigint_during_the_handshake_with_a_silent_vehicle_stops_at_once(
     observer = open_session(cfg, "launcher", alive=False)
     try:
         with ProcessGroup([ServiceSpec("actuator")], config=cfg_file, log_dir=tmp_path) as group:
-            group.wait_alive(observer, timeout=20.0)
-            time.sleep(0.5)  # well into the wait for the vehicle's HEARTBEAT
+            # start-up (imports, the bus) and well into the wait for the HEARTBEAT: neither
+            # a token (not ready without a vehicle) nor an exit
+            changed = wait_until(
+                lambda: (
+                    "actuator" in observer.alive_services() or group.poll("actuator") is not None
+                ),
+                3.0,
+            )
+            assert not changed, group.log_tail("actuator")
             t0 = time.monotonic()
             result = group.stop_one("actuator", sigint_timeout=5.0)
             took = time.monotonic() - t0

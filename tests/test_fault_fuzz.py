@@ -66,7 +66,7 @@ def _valid(cls: type[Message]) -> Message:
         return PowerCommand(stamp=0.0, k=0, target="vision", state="asleep", wake_id=1)
     if cls is VehicleStatus:
         return VehicleStatus(stamp=0.0, k=0, armed=True, mode="GUIDED", attitude=[0.0] * 3,
-                             depth=2.0, link_ok=True)  # fmt: skip
+                             depth=2.0, link_ok=True, engaged=True)  # fmt: skip
     if cls is Plan:
         return Plan(stamp=0.0, k=0, plan_id=1, k_start=0, dt=0.15, controls=[[0.1, 0.0, 0.0]] * 2,
                     d_i=1, solve_ms=1.0, status="optimal", J=1.0)  # fmt: skip

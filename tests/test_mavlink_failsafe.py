@@ -80,7 +80,12 @@ def test_pilot_failsafe_disarms_with_fs_pilot_input_2() -> None:
 def test_gcs_heartbeat_failsafe_counts_only_the_gcs_system() -> None:
     """Set-points keep coming, but no HEARTBEAT from SYSID_MYGCS: disarm after 5 s; a
     foreign system's heartbeats do not keep the vehicle alive."""
-    clock, cfg = _up("guided_velocity", vehicle__fs_gcs_enable=2, vehicle__fs_pilot_input=0)
+    clock, cfg = _up(
+        "guided_velocity",
+        mavlink__identity="gcs",
+        vehicle__fs_gcs_enable=2,
+        vehicle__fs_pilot_input=0,
+    )
     with link_and_vehicle(cfg, clock=clock) as (link, vehicle):
         with polled(vehicle):
             link.handshake()
@@ -109,7 +114,12 @@ def test_gcs_heartbeat_failsafe_counts_only_the_gcs_system() -> None:
 
 
 def test_gcs_failsafe_depth_hold_changes_mode_instead() -> None:
-    clock, cfg = _up("guided_velocity", vehicle__fs_gcs_enable=3, vehicle__fs_pilot_input=0)
+    clock, cfg = _up(
+        "guided_velocity",
+        mavlink__identity="gcs",
+        vehicle__fs_gcs_enable=3,
+        vehicle__fs_pilot_input=0,
+    )
     with link_and_vehicle(cfg, clock=clock) as (link, vehicle):
         with polled(vehicle):
             link.handshake()
@@ -120,6 +130,33 @@ def test_gcs_failsafe_depth_hold_changes_mode_instead() -> None:
             vehicle.poll(now=t)
         assert vehicle.armed and vehicle.mode == SubMode.ALT_HOLD
         assert vehicle.commanded_velocity(t) == (0.0, 0.0, 0.0)
+
+
+def test_a_companions_heartbeat_does_not_keep_the_gcs_failsafe_quiet() -> None:
+    """The pilot's GCS (system 255) goes silent while the companion link (the vehicle's own
+    system id, component 191) heartbeats and streams set-points: ArduSub counts only its
+    GCS's traffic, so its GCS failsafe disarms 5 s after the GCS's last HEARTBEAT."""
+    clock, cfg = _up("guided_velocity", vehicle__fs_gcs_enable=2, vehicle__fs_pilot_input=0)
+    assert cfg.mavlink.identity == "companion" and cfg.mavlink.identity_ids() == (1, 191)
+    with link_and_vehicle(cfg, clock=clock) as (link, vehicle):
+        with polled(vehicle):
+            link.handshake()
+        t0 = clock.freeze()
+        gcs = raw_endpoint(vehicle.local_address[1], sysid=255)
+        m = gcs.mavlink
+        try:
+            gcs.send(m.MAVLink_heartbeat_message(m.MAV_TYPE_GCS, 8, 0, 0, 4, 3))  # then silent
+            vehicle.poll(now=t0, timeout_s=0.01)
+            t, trace = t0, []
+            while t < t0 + 6.0:
+                t += DT
+                _step_both(link, vehicle, clock, t, (0.1, 0.0, 0.0))
+                trace.append((t, vehicle.armed))
+        finally:
+            gcs.close()
+        assert link.counters["commands_sent"] > 100  # the companion kept driving
+        assert _first_time(trace, lambda armed: not armed) - t0 == pytest.approx(5.0, abs=DT)
+        assert any(e.kind == "gcs_failsafe" for e in vehicle.events)
 
 
 @pytest.mark.parametrize("command_mode", ["guided_velocity", "manual_control"])

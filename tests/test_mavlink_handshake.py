@@ -91,9 +91,10 @@ class _FakeAutopilot:
             for msg in self.ep.recv(0.01):
                 if msg.get_type() == "COMMAND_LONG":
                     self.commands.append(int(msg.command))
+                    src = (msg.get_srcSystem(), msg.get_srcComponent())
                     self.ep.send(
                         m.MAVLink_command_ack_message(
-                            msg.command, m.MAV_RESULT_ACCEPTED, 0, 0, 255, 190
+                            msg.command, m.MAV_RESULT_ACCEPTED, 0, 0, *src
                         )
                     )
 

@@ -78,6 +78,7 @@ def samples() -> list[Message]:
             attitude=[0.0, 0.01, 1.5],
             depth=2.0,
             link_ok=True,
+            engaged=True,
         ),
         Health(stamp=1.5, k=-1, service="vision", state="asleep", counters={"frames": 3}),
         Command(stamp=1.6, k=4, u=0.2, w=-0.1, r=0.05, mode="guided", neutral=False, plan_id=1),
@@ -325,7 +326,8 @@ def _mutated(draw: st.DrawFn) -> tuple[bytes, type[Message], set[str]]:
     if fault == "truncated":
         return enc[: draw(st.integers(1, len(enc) - 1))], cls, {"truncated"}
     if fault == "schema":
-        table["schema"] = draw(st.integers(-(2**63), 2**64 - 1).filter(lambda s: s != 1))
+        version = next(f.default for f in msgspec.structs.fields(cls) if f.name == "schema")
+        table["schema"] = draw(st.integers(-(2**63), 2**64 - 1).filter(lambda s: s != version))
         return msgspec.msgpack.encode(table), cls, {"schema"}
     if fault == "vector" and vectors:
         f, i, j = draw(st.sampled_from(vectors))
@@ -348,3 +350,10 @@ def test_every_fault_of_a_valid_payload_is_rejected_with_its_kind(
 ) -> None:
     data, cls, expected = case
     assert kind_of(data, cls) in expected
+
+
+def test_a_version_1_vehicle_status_without_engaged_is_refused_as_schema() -> None:
+    """An actuator of before ``engaged`` (schema 1) cannot say whether the vehicle is
+    engaged: its status is refused by kind "schema", not read as "not engaged"."""
+    status = next(m for m in samples() if isinstance(m, VehicleStatus))
+    assert kind_of(payload(status, engaged=..., schema=1), VehicleStatus) == "schema"

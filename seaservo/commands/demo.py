@@ -1,4 +1,9 @@
-"""``seaservo demo``: the paper's experiment as the distributed system (four processes)."""
+"""``seaservo demo``: the paper's experiment as the distributed system (four processes).
+
+The demo has no pilot: the actuator arms the simulated vehicle and sets its mode by itself
+(``mavlink.engage = "auto"``, :data:`seaservo.demo.PILOTLESS`). A ``--config`` is honoured
+key by key; a key the demo must own is refused by name (exit 2, :func:`seaservo.demo.run_config`).
+"""
 
 from __future__ import annotations
 
@@ -45,13 +50,19 @@ def _table(path: str | None) -> dict[str, Any]:
 def run(args: argparse.Namespace) -> int:
     """Run the mission(s); return 0 only when every run converged without a violation."""
     from common.config import build_config
-    from seaservo.demo import run_distributed
+    from seaservo.demo import PILOTLESS, run_config, run_distributed
     from seaservo.report import _jsonable, print_table
 
     table = _table(args.config)
     build_config(table)  # refuse a broken or unsafe config before anything starts
+    configured = table.get("trigger", {}).get("policy")
+    policies = [args.policy or configured] if (args.policy or configured) else list(POLICIES)
+    for policy in policies:
+        run_config(table, policy, args.startup)  # refuse a key the demo must own, by name
     out = Path(args.out)
-    policies = [args.policy] if args.policy else list(POLICIES)
+    engage = ", ".join(f"{k} = {v!r}" for k, v in PILOTLESS.items())
+    print(f"seaservo demo: no pilot: the actuator arms the simulated vehicle itself ({engage},"
+          " unless the config sets them)")  # fmt: skip
     from seaservo.viewer import viewer_url
 
     url = viewer_url(args.viewer)

@@ -1,9 +1,10 @@
 """``python -m services.actuator --config F``: run the actuator service alone.
 
 Loads the config once, opens the actuator's Zenoh session, opens the vehicle link named
-by ``[actuator] link``, declares its liveliness and runs
-:class:`services.actuator.service.ActuatorService` until SIGINT or SIGTERM (a handshake
-in progress ends at once), then sends neutral, disarms and closes. Exit codes: 0 after a
+by ``[actuator] link`` and runs :class:`services.actuator.service.ActuatorService`, which
+declares the liveliness token only once the vehicle was heard and the link set up (the
+token means "ready"), until SIGINT or SIGTERM (a handshake in progress ends at once), then
+sends neutral, disarms what it armed and closes. Exit codes: 0 after a
 requested stop, 2 for a refused config, 1 for an unusable bus, 3 when the vehicle link
 failed to start.
 """
@@ -31,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
         stop.on_set(service.request_stop)
         return service.run
 
-    return serve("actuator", __doc__, make, argv, log_level="INFO")
+    return serve("actuator", __doc__, make, argv, log_level="INFO", declare_alive=False)
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ import logging
 import math
 import time
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -28,14 +29,18 @@ log = logging.getLogger("seaservo.actuator.link")
 class VehicleLink(Protocol):
     """What the actuator service needs of the vehicle.
 
-    ``start`` brings the vehicle up for control (handshake, arm); ``send_velocity`` commands
-    (u m/s surge, w m/s heave down, r rad/s yaw rate) and returns what actually left (after
-    the link's own clamping); ``send_neutral`` commands zero; ``poll`` does the link's
-    housekeeping (heartbeat, telemetry) without blocking; ``close`` disarms (best effort)
-    and releases the link; ``reconnect`` re-does the handshake after the vehicle was lost
-    and heard again (raises if it fails); ``interrupt`` makes a ``start`` or ``reconnect``
-    in progress (and any later one) raise at once: a stop request does not wait for a
-    silent vehicle (safe from a signal handler).
+    ``start`` brings the link up (handshake: the vehicle heard, its telemetry set up, and
+    engaged if it can be: with ``mavlink.engage = "auto"`` by arming it, with "pilot" only
+    when the pilot armed it in our mode); ``send_velocity`` commands (u m/s surge, w m/s
+    heave down, r rad/s yaw rate) and returns what actually left (after the link's own
+    clamping); ``send_neutral`` commands zero; ``poll`` does the link's housekeeping
+    (heartbeat, telemetry) without blocking; ``close`` releases the link (disarming what it
+    armed, best effort); ``reconnect`` re-does the handshake after the vehicle was lost and
+    heard again, or handed over (raises if it fails); ``interrupt`` makes a ``start`` or
+    ``reconnect`` in progress (and any later one) raise at once: a stop request does not
+    wait for a silent vehicle (safe from a signal handler); ``notify`` tells the pilot's
+    GCS a change of state (STATUSTEXT, rate-limited); ``send_named_values`` sends figures
+    for the pilot's GCS (NAMED_VALUE_FLOAT).
     """
 
     mode: str  # "guided" or "manual": how commands go out (Command.mode)
@@ -56,6 +61,10 @@ class VehicleLink(Protocol):
 
     def status(self) -> LinkStatus | None: ...
 
+    def notify(self, text: str, severity: int) -> None: ...
+
+    def send_named_values(self, values: Mapping[str, float]) -> None: ...
+
 
 @dataclass(frozen=True, slots=True)
 class LinkStatus:
@@ -63,8 +72,9 @@ class LinkStatus:
     ``attitude`` [roll, pitch, yaw] (rad, NED body; None before telemetry), ``depth`` (m,
     positive down; None before telemetry), ``battery_v`` (V, -1 unknown), ``link_ok``
     (the vehicle's heartbeat is fresh), ``heartbeat_age_s`` (s), ``taken_over`` why the
-    vehicle left our control with its heartbeat fresh ("" while it is ours: see
-    :attr:`services.actuator.mavlink_link.MavlinkLink.taken_over`)."""
+    vehicle is not under our control with its heartbeat fresh ("" while it is ours: see
+    :attr:`services.actuator.mavlink_link.MavlinkLink.taken_over`), ``engaged`` whether
+    commands reach the vehicle now."""
 
     armed: bool
     mode: str
@@ -74,6 +84,7 @@ class LinkStatus:
     link_ok: bool
     heartbeat_age_s: float
     taken_over: str
+    engaged: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -102,6 +113,7 @@ class LoggingLink:
     def __init__(self, limits: Limits, maxlen: int = 10_000) -> None:
         self.limits = limits
         self.sent: deque[SentCommand] = deque(maxlen=maxlen)
+        self.texts: deque[str] = deque(maxlen=100)
         self.armed = False
         self.closed = False
 
@@ -143,6 +155,14 @@ class LoggingLink:
         """A LoggingLink has no vehicle: no status."""
         return None
 
+    def notify(self, text: str, severity: int) -> None:
+        """Record and log ``text`` (what the pilot would be told)."""
+        self.texts.append(text)
+        log.info("logging link: to the pilot (severity %d): %s", severity, text)
+
+    def send_named_values(self, values: Mapping[str, float]) -> None:
+        """Nothing to send them to."""
+
 
 class MavlinkVehicleLink:
     """:class:`VehicleLink` over :class:`services.actuator.mavlink_link.MavlinkLink`."""
@@ -154,7 +174,8 @@ class MavlinkVehicleLink:
         self.mode = "guided" if cfg.mavlink.command_mode == "guided_velocity" else "manual"
 
     def start(self) -> None:
-        """Handshake: wait for the vehicle, set the mode, arm (raises HandshakeError)."""
+        """Handshake: wait for the vehicle, set up telemetry, engage (``engage = "auto"``:
+        set the mode and arm; "pilot": only if the pilot armed it); raises HandshakeError."""
         self.link.handshake()
 
     def reconnect(self) -> None:
@@ -198,7 +219,16 @@ class MavlinkVehicleLink:
             link_ok=not self.link.vehicle_lost,
             heartbeat_age_s=max(0.0, time.monotonic() - tel.last_heartbeat),
             taken_over=self.link.taken_over,
+            engaged=self.link.active,
         )
+
+    def notify(self, text: str, severity: int) -> None:
+        """Queue STATUSTEXT ``text`` for the pilot's GCS (rate-limited by the link)."""
+        self.link.notify(text, severity)
+
+    def send_named_values(self, values: Mapping[str, float]) -> None:
+        """Send NAMED_VALUE_FLOAT figures for the pilot's GCS."""
+        self.link.send_named_values(values)
 
 
 def open_link(cfg: Config) -> VehicleLink:

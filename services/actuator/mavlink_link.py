@@ -1,16 +1,23 @@
-"""The actuator's MAVLink link: the companion / GCS end that drives an ArduSub vehicle.
+"""The actuator's MAVLink link: the companion (or GCS) end that drives an ArduSub vehicle
+it shares with a pilot.
 
-Owns: the start-up handshake (wait for the autopilot's HEARTBEAT from component 1, request
-telemetry rates, set the mode, arm, and confirm by COMMAND_ACK and the armed flag), our
-HEARTBEAT at the configured rate, turning the paper's control (u, w, r) into exactly one
-MAVLink command per step (GUIDED: SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_BODY_NED with
-a velocity + yaw-rate type mask; MANUAL: MANUAL_CONTROL with calibrated gains, y held 0),
-clamping it to the input box so that no out-of-range or non-finite value ever leaves,
-refreshing it well inside ArduSub's 3 s guided timeout, the link-side failsafes (a stale
-command becomes neutral; no vehicle HEARTBEAT for ``vehicle_timeout_s`` = vehicle lost),
-noticing that someone else took the vehicle (disarmed by a pilot, a failsafe or a reboot;
-switched out of our mode) and then sending nothing but our HEARTBEAT, disarming, and
-parsing telemetry into :class:`VehicleTelemetry`.
+Owns: our identity (``mavlink.identity``: the vehicle's own system id with component 191 as
+a companion computer, or a GCS id), the start-up handshake (wait for the autopilot's
+HEARTBEAT from component 1, ask only for the telemetry that does not arrive by itself, and
+with ``engage = "auto"`` set the mode and arm, confirmed by COMMAND_ACKs addressed to us
+and the armed flag), engagement (with ``engage = "pilot"``, the default, commands leave
+only while the pilot has the vehicle armed in our mode: the link never arms it and never
+changes its mode), our HEARTBEAT at the configured rate, turning the paper's control
+(u, w, r) into exactly one MAVLink command per step (GUIDED: SET_POSITION_TARGET_LOCAL_NED
+in MAV_FRAME_BODY_NED with a velocity + yaw-rate type mask; MANUAL: MANUAL_CONTROL with
+calibrated gains, y held 0), clamping it to the input box so that no out-of-range or
+non-finite value ever leaves, refreshing it well inside ArduSub's 3 s guided timeout, the
+link-side failsafes (a stale command becomes neutral; no vehicle HEARTBEAT for
+``vehicle_timeout_s`` = vehicle lost), noticing that the pilot took the vehicle (disarmed,
+by a pilot, a failsafe or a reboot; switched out of our mode) and then sending nothing but
+our HEARTBEAT, what the pilot's GCS shows (STATUSTEXT on every change of state,
+rate-limited; NAMED_VALUE_FLOAT figures), disarming (``engage = "auto"`` only), and parsing
+telemetry into :class:`VehicleTelemetry`.
 
 Mapping between the paper and MAVLink: common/vehicle_frame.py and docs/vehicle.md.
 Not thread-safe by itself beyond one lock: :meth:`MavlinkLink.send_velocity` and
@@ -24,9 +31,9 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Final
 
 from common.config import Limits, Mavlink
 from common.mavlink_io import MavlinkEndpoint, load_signing_key
@@ -56,6 +63,13 @@ _MODE_MANUAL = 19
 _MODE_NAMES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 7: "CIRCLE"}
 _MODE_NAMES |= {9: "SURFACE", 16: "POSHOLD", 19: "MANUAL", 20: "MOTOR_DETECT", 21: "SURFTRAK"}
 _GRAVITY = 9.80665
+#: MAV_SEVERITY of the STATUSTEXTs the link sends
+SEVERITY_WARNING: Final = 4
+SEVERITY_NOTICE: Final = 5
+SEVERITY_INFO: Final = 6
+#: STATUSTEXT text and NAMED_VALUE_FLOAT name lengths (MAVLink char[50], char[10])
+_TEXT_LEN = 50
+_NAME_LEN = 10
 
 
 class HandshakeError(RuntimeError):
@@ -101,11 +115,16 @@ class VehicleTelemetry:
     @property
     def mode_name(self) -> str:
         """Return the ArduSub name of ``mode`` ("?" before the first HEARTBEAT)."""
-        return "?" if self.mode is None else _MODE_NAMES.get(self.mode, str(self.mode))
+        return mode_name(self.mode)
 
     def heartbeat_age(self, now: float) -> float:
         """Return the age (s) of the last vehicle HEARTBEAT at ``now``; inf if none yet."""
         return math.inf if self.last_heartbeat is None else now - self.last_heartbeat
+
+
+def mode_name(mode: int | None) -> str:
+    """Return the ArduSub name of custom_mode ``mode`` ("?" for None)."""
+    return "?" if mode is None else _MODE_NAMES.get(mode, str(mode))
 
 
 def _finite(*values: float) -> bool:
@@ -117,7 +136,8 @@ class MavlinkLink:
 
     ``cfg`` is the ``[mavlink]`` section, ``limits`` the input box (9) every command is
     clamped to; ``clock`` returns monotonic time in s; ``endpoint`` replaces the one
-    opened from ``cfg.url`` (tests, benchmarks).
+    opened from ``cfg.url`` (tests, benchmarks). Our (system, component) ids are
+    ``cfg.identity_ids()``: ``sysid`` and ``compid``.
     """
 
     def __init__(
@@ -130,12 +150,13 @@ class MavlinkLink:
         self.cfg = cfg
         self.limits = limits
         self.clock = clock
+        self.sysid, self.compid = cfg.identity_ids()
         key = load_signing_key(cfg.signing_key_file) if cfg.signing_key_file else None
         self.endpoint = (
             endpoint
             if endpoint is not None
             else MavlinkEndpoint(
-                cfg.url, cfg.sysid, cfg.compid, key=key, link_id=cfg.signing_link_id
+                cfg.url, self.sysid, self.compid, key=key, link_id=cfg.signing_link_id
             )
         )
         m = self.mavlink = self.endpoint.mavlink
@@ -146,14 +167,15 @@ class MavlinkLink:
         self.telemetry = VehicleTelemetry()
         self._target_sysid = cfg.vehicle_sysid
         self._guided = cfg.command_mode == "guided_velocity"
+        self._pilot = cfg.engage == "pilot"  # never arm, never change the mode
+        companion = cfg.identity == "companion"
         self._gains = ManualGains(cfg.manual_gain_u, cfg.manual_gain_w, cfg.manual_gain_r)
-        self._hb_type = (
-            m.MAV_TYPE_GCS if cfg.heartbeat_type == "gcs" else m.MAV_TYPE_ONBOARD_CONTROLLER
-        )
+        self._hb_type = m.MAV_TYPE_ONBOARD_CONTROLLER if companion else m.MAV_TYPE_GCS
         self._hb_period = 1.0 / cfg.heartbeat_hz
-        self._keepalive_period = (
-            1.0 / cfg.pilot_keepalive_hz if cfg.pilot_keepalive_hz > 0 else math.inf
-        )
+        # The neutral MANUAL_CONTROL keep-alive only as a GCS in GUIDED: ArduSub ignores
+        # MANUAL_CONTROL from a companion, and it would compete with the pilot's sticks.
+        keepalive = self._guided and not companion and cfg.pilot_keepalive_hz > 0
+        self._keepalive_period = 1.0 / cfg.pilot_keepalive_hz if keepalive else math.inf
         self._next_heartbeat = -math.inf
         self._next_keepalive = -math.inf
         self._boot = clock()
@@ -165,7 +187,11 @@ class MavlinkLink:
         self._needs_handshake = False  # set by a vehicle loss, cleared by handshake()
         self._taken_over = ""  # why the vehicle is no longer ours ("" while it is)
         self._expected_mode = _MODE_GUIDED if self._guided else _MODE_MANUAL  # ours
+        self._ready = False  # the vehicle was heard and the telemetry set up
+        self._seen: dict[int, float] = {}  # message id -> when it last came from the vehicle
         self._acks: deque[tuple[int, int]] = deque(maxlen=50)
+        self._texts: deque[tuple[int, str]] = deque(maxlen=16)  # STATUSTEXTs waiting
+        self._next_text = -math.inf
         self.counters: dict[str, int] = {
             "commands_sent": 0,
             "clamped": 0,
@@ -174,6 +200,11 @@ class MavlinkLink:
             "vehicle_lost": 0,
             "taken_over": 0,
             "foreign_ignored": 0,
+            "acks_not_ours": 0,
+            "telemetry_requested": 0,
+            "statustexts": 0,
+            "statustexts_dropped": 0,
+            "named_values": 0,
         }
         self._prebuilt_msg = self._build_prebuilt()
 
@@ -190,20 +221,29 @@ class MavlinkLink:
 
     @property
     def taken_over(self) -> str:
-        """Return why the vehicle is no longer under our control although its heartbeat is
-        fresh ("" while it is): it was disarmed (by a pilot, its own failsafe or a reboot)
-        or switched out of our mode. From then on nothing but our HEARTBEAT is sent, and
-        the link never re-arms the vehicle or changes its mode by itself: once the vehicle's
-        HEARTBEAT shows it armed in our mode again (the pilot handed it back) this is
-        cleared and :meth:`handshake` is needed before commands leave again."""
+        """Return why the vehicle is not under our control although its heartbeat is fresh
+        ("" while it is, and before the first handshake): it was disarmed (by a pilot, its
+        own failsafe or a reboot) or switched out of our mode, or (``engage = "pilot"``)
+        the pilot has not armed it in our mode yet. Meanwhile nothing but our HEARTBEAT (and
+        STATUSTEXT / NAMED_VALUE_FLOAT for the pilot) is sent, and the link never arms the
+        vehicle or changes its mode by itself: once the vehicle's HEARTBEAT shows it armed
+        in our mode (the pilot handed it over) this is cleared and :meth:`handshake` is
+        needed before commands leave."""
         return self._taken_over
 
     @property
     def active(self) -> bool:
-        """Return True while commands from :meth:`send_velocity` reach the vehicle: after
-        a successful handshake, until disarm, close or a vehicle loss (after a loss only
-        neutral is sent until :meth:`handshake` succeeds again)."""
+        """Return True while commands from :meth:`send_velocity` reach the vehicle (it is
+        engaged): after a successful handshake that found (``engage = "pilot"``) or made
+        (``"auto"``) the vehicle armed in our mode, until it is disarmed, switched, closed
+        or lost (after a loss only neutral is sent until :meth:`handshake` succeeds again)."""
         return self._active and not self._needs_handshake
+
+    @property
+    def ready(self) -> bool:
+        """Return True once a handshake heard the vehicle and set up its telemetry (what the
+        actuator's liveliness token announces), engaged or not."""
+        return self._ready
 
     @property
     def last_command(self) -> tuple[float, float, float]:
@@ -213,35 +253,64 @@ class MavlinkLink:
 
     # ------------------------------------------------------------------ handshake
     def handshake(self) -> VehicleTelemetry:
-        """Bring the vehicle up for control and return its telemetry.
+        """Bring the link up for control and return the vehicle's telemetry.
 
-        Waits for the autopilot's HEARTBEAT (component 1, ``vehicle_sysid``), requests the
-        telemetry rates, sets GUIDED (``guided_velocity``) or MANUAL (``manual_control``),
-        sends neutral, arms with MAV_CMD_COMPONENT_ARM_DISARM and waits for its COMMAND_ACK
-        and for the armed flag in HEARTBEAT. Raises HandshakeError saying which step failed
-        (with the vehicle's last STATUSTEXT, if any), HandshakeInterruptedError at once after
-        :meth:`interrupt`. May be called again after a loss.
+        Waits for the autopilot's HEARTBEAT (component 1, ``vehicle_sysid``; at once when a
+        fresh one was heard), asks for the telemetry that does not arrive by itself
+        (:meth:`request_telemetry`), then:
+
+        - ``engage = "pilot"``: engages if the vehicle is armed in our mode (GUIDED for
+          ``guided_velocity``, MANUAL for ``manual_control``); otherwise :attr:`taken_over`
+          says that it waits for the pilot. It never arms and never changes the mode.
+        - ``engage = "auto"``: sets our mode, sends neutral, arms with
+          MAV_CMD_COMPONENT_ARM_DISARM and waits for its COMMAND_ACK and for the armed flag.
+
+        The first successful handshake tells the pilot that seaservo is ready (STATUSTEXT).
+        Raises HandshakeError saying which step failed (with the vehicle's last STATUSTEXT,
+        if any), HandshakeInterruptedError at once after :meth:`interrupt`. May be called
+        again after a loss or a hand-over.
         """
         self._active = False
-        self.telemetry.lost = False
         self._taken_over = ""
         self._command = (0.0, 0.0, 0.0)
         self._command_time = None
         self._in_handshake = True
         try:
-            self.wait_heartbeat(self.cfg.heartbeat_wait_s)
+            fresh = min(1.5 * self._hb_period, self.cfg.vehicle_timeout_s)
+            if self.telemetry.lost or self.telemetry.heartbeat_age(self.clock()) > fresh:
+                self.telemetry.lost = False
+                self.wait_heartbeat(self.cfg.heartbeat_wait_s)
             self.request_telemetry()
-            self.set_mode(self._expected_mode)
-            self._send_neutral_now()
-            self.arm()
+            if not self._ready:
+                self._ready = True
+                self.notify(
+                    f"seaservo ready: arm in {mode_name(self._expected_mode)} to engage"
+                    if self._pilot
+                    else "seaservo ready: arming (engage = auto)",
+                    SEVERITY_INFO,
+                )
+            if not self._pilot:
+                self.set_mode(self._expected_mode)
+                self._send_neutral_now()
+                self.arm()
         finally:
             self._in_handshake = False
+        tel = self.telemetry
+        if self._pilot and not (tel.armed and tel.mode == self._expected_mode):
+            self._needs_handshake = True
+            self._taken_over = (
+                f"waiting for the pilot to arm in {mode_name(self._expected_mode)} "
+                f"(vehicle {'armed' if tel.armed else 'disarmed'} in {tel.mode_name})"
+            )
+            log.info("mavlink: vehicle %s heard; %s", self._target_sysid, self._taken_over)
+            return tel
         self._active = True
         self._needs_handshake = False
         self._command_time = self.clock()
         self._send_command(self.clock())
-        log.info("mavlink: vehicle %s armed in %s", self._target_sysid, self.telemetry.mode_name)
-        return self.telemetry
+        self.notify(f"seaservo engaged: driving in {tel.mode_name}", SEVERITY_INFO)
+        log.info("mavlink: vehicle %s armed in %s: engaged", self._target_sysid, tel.mode_name)
+        return tel
 
     def interrupt(self) -> None:
         """End a handshake in progress, and any later one, at once with
@@ -274,25 +343,55 @@ class MavlinkLink:
                     f"component 1) within {timeout_s:g} s on {self.cfg.url}"
                 )
 
-    def request_telemetry(self) -> None:
-        """Ask for ATTITUDE, VFR_HUD, SCALED_PRESSURE2 and SYS_STATUS at the configured
-        rates with MAV_CMD_SET_MESSAGE_INTERVAL; where that is not accepted, fall back to
-        REQUEST_DATA_STREAM. Never raises: telemetry is not needed to arm."""
+    def request_telemetry(self) -> list[int]:
+        """Ask for the telemetry that does not arrive by itself; return the message ids
+        asked for.
+
+        Listens up to ``telemetry_wait_s`` (s) for ATTITUDE, VFR_HUD, SCALED_PRESSURE2 and
+        SYS_STATUS (those with a rate > 0), then asks for each one that did not come in that
+        window at its configured rate with MAV_CMD_SET_MESSAGE_INTERVAL (where that is not
+        accepted: REQUEST_DATA_STREAM). What already arrives is left at the rate it has: a
+        pilot's GCS on the same autopilot channel asked for it, and ArduPilot keeps one rate
+        per channel for everyone on it. Never raises: telemetry is not needed to drive.
+        """
         m = self.mavlink
-        wanted = (
-            (m.MAVLINK_MSG_ID_ATTITUDE, self.cfg.attitude_hz, m.MAV_DATA_STREAM_EXTRA1),
-            (m.MAVLINK_MSG_ID_VFR_HUD, self.cfg.depth_hz, m.MAV_DATA_STREAM_EXTRA2),
-            (m.MAVLINK_MSG_ID_SCALED_PRESSURE2, self.cfg.depth_hz, m.MAV_DATA_STREAM_RAW_SENSORS),
-            (
-                m.MAVLINK_MSG_ID_SYS_STATUS,
-                self.cfg.sys_status_hz,
-                m.MAV_DATA_STREAM_EXTENDED_STATUS,
-            ),
-        )
-        for msgid, hz, stream in wanted:
-            interval = 1e6 / hz if hz > 0 else -1.0
+        wanted = [
+            (msgid, hz, stream)
+            for msgid, hz, stream in (
+                (m.MAVLINK_MSG_ID_ATTITUDE, self.cfg.attitude_hz, m.MAV_DATA_STREAM_EXTRA1),
+                (m.MAVLINK_MSG_ID_VFR_HUD, self.cfg.depth_hz, m.MAV_DATA_STREAM_EXTRA2),
+                (
+                    m.MAVLINK_MSG_ID_SCALED_PRESSURE2,
+                    self.cfg.depth_hz,
+                    m.MAV_DATA_STREAM_RAW_SENSORS,
+                ),
+                (
+                    m.MAVLINK_MSG_ID_SYS_STATUS,
+                    self.cfg.sys_status_hz,
+                    m.MAV_DATA_STREAM_EXTENDED_STATUS,
+                ),
+            )
+            if hz > 0
+        ]
+        window = self.cfg.telemetry_wait_s
+        start = self.clock()
+
+        def missing() -> list[tuple[int, float, int]]:
+            t = self.clock()
+            return [w for w in wanted if t - self._seen.get(w[0], -math.inf) > window]
+
+        while missing() and self.clock() - start < window:
+            self._wait_poll(0.02)
+        asked = missing()
+        if len(asked) < len(wanted):
+            log.info(
+                "mavlink: telemetry arriving by itself (left as it is): %s",
+                [self._msg_name(w[0]) for w in wanted if w not in asked],
+            )
+        for msgid, hz, stream in asked:
+            self.counters["telemetry_requested"] += 1
             result = self._command_long(
-                m.MAV_CMD_SET_MESSAGE_INTERVAL, [float(msgid), interval], retries=0
+                m.MAV_CMD_SET_MESSAGE_INTERVAL, [float(msgid), 1e6 / hz], retries=0
             )
             if result != m.MAV_RESULT_ACCEPTED:
                 log.info(
@@ -301,9 +400,14 @@ class MavlinkLink:
                 with self._lock:
                     self.endpoint.send(
                         m.MAVLink_request_data_stream_message(
-                            self._target_sysid, 1, stream, max(1, round(hz)), 1 if hz > 0 else 0
+                            self._target_sysid, 1, stream, max(1, round(hz)), 1
                         )
                     )
+        return [w[0] for w in asked]
+
+    def _msg_name(self, msgid: int) -> str:
+        cls = self.mavlink.mavlink_map.get(msgid)
+        return str(cls.msgname) if cls is not None else str(msgid)
 
     def set_mode(self, mode: int) -> None:
         """Switch the vehicle to ArduSub mode number ``mode`` with MAV_CMD_DO_SET_MODE and
@@ -339,6 +443,37 @@ class MavlinkLink:
                 f"vehicle refused to arm ({self._result_name(result)}){self._last_text()}"
             )
         self._wait_for(lambda: self.telemetry.armed, "the armed flag in HEARTBEAT")
+
+    def notify(self, text: str, severity: int = SEVERITY_INFO) -> None:
+        """Queue STATUSTEXT ``text`` (at most 50 ASCII characters are sent) of MAV_SEVERITY
+        ``severity`` for the pilot's GCS. At most one leaves per ``statustext_interval_s``
+        (the others wait, the oldest is dropped beyond 16); a text equal to the last one
+        queued is not repeated. Safe from any thread."""
+        text = text.encode("ascii", "replace")[:_TEXT_LEN].decode("ascii")
+        with self._lock:
+            if self._texts and self._texts[-1][1] == text:
+                return
+            if len(self._texts) == self._texts.maxlen:
+                self.counters["statustexts_dropped"] += 1
+            self._texts.append((severity, text))
+        log.info("mavlink: to the pilot: %s", text)
+
+    def send_named_values(self, values: Mapping[str, float], now: float | None = None) -> None:
+        """Send each finite value of ``values`` as NAMED_VALUE_FLOAT (names cut to 10
+        characters), for the pilot's GCS; time_boot_ms is the link's clock since start."""
+        t = self.clock() if now is None else now
+        boot_ms = int((t - self._boot) * 1000.0) & 0xFFFFFFFF
+        m = self.mavlink
+        with self._lock:
+            for name, value in values.items():
+                if not _finite(value):
+                    continue
+                self._mav.send(
+                    m.MAVLink_named_value_float_message(
+                        boot_ms, name.encode("ascii", "replace")[:_NAME_LEN], float(value)
+                    )
+                )
+                self.counters["named_values"] += 1
 
     def disarm(self, timeout_s: float | None = None) -> bool:
         """Send neutral, then MAV_CMD_COMPONENT_ARM_DISARM(0); return True once the vehicle
@@ -411,13 +546,19 @@ class MavlinkLink:
         return len(msgs)
 
     def close(self) -> None:
-        """Disarm if armed and ``disarm_on_close`` (best effort; not a vehicle that was
-        :attr:`taken_over`), then close the socket."""
+        """With ``engage = "auto"`` and ``disarm_on_close``, disarm the vehicle it armed
+        (best effort; not a vehicle that was :attr:`taken_over`); with ``engage =
+        "pilot"`` leave the vehicle as it is (the pilot armed it) and tell the pilot. Then
+        close the socket."""
         try:
             # a vehicle someone else took (a pilot driving it) is left as it is
             mine = self._active or (self.telemetry.armed and not self._taken_over)
-            if self.cfg.disarm_on_close and mine:
+            if self.cfg.disarm_on_close and mine and not self._pilot:
                 self.disarm(timeout_s=min(self.cfg.ack_timeout_s, 1.0))
+            elif self._ready:
+                with self._lock:
+                    self._texts.clear()
+                    self._send_text_locked(SEVERITY_NOTICE, "seaservo stopped: vehicle is yours")
         finally:
             self._active = False
             self.endpoint.close()
@@ -429,11 +570,20 @@ class MavlinkLink:
         self.close()
 
     # ------------------------------------------------------------------ internals
+    def _send_text_locked(self, severity: int, text: str) -> None:
+        self._mav.send(
+            self.mavlink.MAVLink_statustext_message(severity, text.encode("ascii")[:_TEXT_LEN])
+        )
+        self.counters["statustexts"] += 1
+
     def _periodic_locked(self, t: float) -> None:
         tel = self.telemetry
         if t >= self._next_heartbeat:
             self._send_heartbeat()
             self._next_heartbeat = t + self._hb_period
+        if self._texts and t >= self._next_text:
+            self._send_text_locked(*self._texts.popleft())
+            self._next_text = t + self.cfg.statustext_interval_s
         if (
             tel.last_heartbeat is not None
             and not tel.lost
@@ -445,6 +595,7 @@ class MavlinkLink:
             self._command = (0.0, 0.0, 0.0)
             if self._active:
                 self._send_command_locked(t)  # the uplink may still work
+            self._texts.append((SEVERITY_WARNING, "seaservo: vehicle link lost, neutral"))
             log.error("mavlink: vehicle lost (no HEARTBEAT for %.1f s)", t - tel.last_heartbeat)
         if not self._active:
             return
@@ -459,7 +610,7 @@ class MavlinkLink:
             self._send_command_locked(t)
         elif t - self._last_sent >= self.cfg.setpoint_refresh_s:
             self._send_command_locked(t)
-        if self._guided and t >= self._next_keepalive:
+        if self._keepalive_period < math.inf and t >= self._next_keepalive:  # GCS in GUIDED
             self._send_manual(0, MANUAL_Z_NEUTRAL, 0)
             self._next_keepalive = t + self._keepalive_period
 
@@ -496,13 +647,16 @@ class MavlinkLink:
         )
 
     def _send_neutral_now(self) -> None:
+        """Send neutral at once: a zero set-point in GUIDED (and, as a GCS with the
+        keep-alive, neutral sticks), neutral MANUAL_CONTROL in MANUAL."""
         with self._lock:
             if self._guided:
                 saved = self._command
                 self._command = (0.0, 0.0, 0.0)
                 self._send_command_locked(self.clock())
                 self._command = saved
-                self._send_manual(0, MANUAL_Z_NEUTRAL, 0)
+                if self._keepalive_period < math.inf:
+                    self._send_manual(0, MANUAL_Z_NEUTRAL, 0)
             else:
                 self._send_manual(0, MANUAL_Z_NEUTRAL, 0)
 
@@ -524,6 +678,8 @@ class MavlinkLink:
         m = self.mavlink
         mtype = msg.get_type()
         tel = self.telemetry
+        if self._from_vehicle(msg):
+            self._seen[msg.get_msgId()] = t
         if mtype == "HEARTBEAT":
             if msg.autopilot == m.MAV_AUTOPILOT_INVALID or msg.get_srcComponent() != 1:
                 return  # a GCS, a companion computer or a camera: not the autopilot
@@ -542,6 +698,7 @@ class MavlinkLink:
             tel.system_status = int(msg.system_status)
             if tel.lost:
                 log.info("mavlink: vehicle heard again after loss")
+                self._texts.append((SEVERITY_INFO, "seaservo: vehicle link restored"))
             tel.last_heartbeat = t
             tel.lost = False
             self._check_control_locked()
@@ -551,9 +708,13 @@ class MavlinkLink:
                 self.counters["foreign_ignored"] += 1
             return
         if mtype == "COMMAND_ACK":
-            tgt = getattr(msg, "target_system", 0)
-            if tgt in (0, self.cfg.sysid):
+            # ArduPilot addresses an ACK to the command's sender: with a pilot's GCS on
+            # the same channel, an ACK for another (system, component) is not ours
+            ours = (msg.target_system, msg.target_component) == (self.sysid, self.compid)
+            if ours:
                 self._acks.append((int(msg.command), int(msg.result)))
+            else:
+                self.counters["acks_not_ours"] += 1
         elif mtype == "ATTITUDE":
             if _finite(msg.roll, msg.pitch, msg.yaw, msg.yawspeed):
                 tel.roll, tel.pitch, tel.yaw = msg.roll, msg.pitch, msg.yaw
@@ -585,23 +746,24 @@ class MavlinkLink:
     def _check_control_locked(self) -> None:
         """After a vehicle HEARTBEAT (lock held): notice that the vehicle left our control
         (disarmed, or in another mode than ours) while we drove it, and stop sending
-        anything but our HEARTBEAT; notice it handed back (armed in our mode again)."""
+        anything but our HEARTBEAT; notice it was handed (back) to us: armed in our mode."""
         tel = self.telemetry
         ours = tel.armed and tel.mode == self._expected_mode
         if self._active and not self._needs_handshake and not ours:
             if not tel.armed:
-                why = "vehicle disarmed (by a pilot, its failsafe or a reboot)"
+                why, short = "vehicle disarmed (by a pilot, its failsafe or a reboot)", "disarmed"
             else:
-                why = f"vehicle switched to {tel.mode_name}"
+                why, short = f"vehicle switched to {tel.mode_name}", tel.mode_name
             last = self._last_text()
             self._taken_over = why + last
             self._active = False
             self._needs_handshake = True
             self._command = (0.0, 0.0, 0.0)
             self.counters["taken_over"] += 1
+            self._texts.append((SEVERITY_NOTICE, f"seaservo disengaged ({short}): yours"))
             log.error("mavlink: %s: sending nothing but HEARTBEAT until handed back", why + last)
         elif self._taken_over and ours:
-            log.warning("mavlink: vehicle armed in %s again: handed back", tel.mode_name)
+            log.warning("mavlink: vehicle armed in %s: handed to us", tel.mode_name)
             self._taken_over = ""
 
     def _command_long(

@@ -9,13 +9,20 @@ publishes a :class:`common.messages.Command` for every command it sent. The plan
 loss wakes the loop at once: neutral leaves within milliseconds, and every following step
 is neutral until a new plan comes from a planner that is alive again. A vehicle lost
 (no HEARTBEAT for ``mavlink.vehicle_timeout_s``) means neutral and an alarm; when its
-heartbeat returns the handshake is done again (mode, arm) and the buffer emptied: only a
-plan received after that moves the vehicle. A vehicle taken from us with its heartbeat
-fresh (disarmed by a pilot, its failsafe or a reboot; switched to another mode) means
-neutral, an alarm and nothing more sent: the actuator never re-arms it by itself; once
-the pilot hands it back (armed in our mode again) the handshake is done again and, as
-after a loss, only a fresh plan moves it. On stop (SIGINT / SIGTERM): neutral, then the
-link disarms (not a vehicle taken from us) and closes.
+heartbeat returns the handshake is done again and the buffer emptied: only a plan received
+after that moves the vehicle. With ``mavlink.engage = "pilot"`` (the default) the vehicle is
+driven only while the pilot has it armed in our mode: the actuator never arms it and never
+changes its mode, also not after a restart, a loss or a reboot. A vehicle taken from us
+with its heartbeat fresh (disarmed by a pilot, its failsafe or a reboot; switched to
+another mode) means neutral and nothing more sent (with ``engage = "auto"`` also an
+alarm); once the pilot hands it over (armed in our mode) the handshake is done again and,
+as after a loss, only a fresh plan moves it. VehicleStatus says whether it is ``engaged``
+(the planner holds its triggers while it is not). The pilot's GCS is told every change of
+state (STATUSTEXT: ready, engaged, disengaged, link lost / restored, no plan, planner lost,
+solver fallback) and sees the figures of :meth:`ActuatorService.named_values`. The
+liveliness token is declared once the link is up (the vehicle heard): it means "ready".
+On stop (SIGINT / SIGTERM): neutral, then the link disarms what it armed (``engage =
+"auto"``, not a vehicle taken from us) and closes.
 
 Timing (docs/messages.md "Actuator timing"): step k starts at ``t0 + k dt`` on the host's
 monotonic clock, ``t0`` from ``[scenario] t0``, or, when that is < 0, from the first
@@ -25,6 +32,7 @@ accepted plan (its ``k_start`` starts when it arrives).
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from collections import Counter
 from typing import Final
@@ -35,7 +43,7 @@ from common.clock import StepClock, now
 from common.config import Config
 from common.messages import Command, Health, Plan, VehicleStatus
 from services.actuator.buffer import PlanBuffer
-from services.actuator.link import VehicleLink
+from services.actuator.link import LinkStatus, VehicleLink
 
 __all__ = ["ActuatorService"]
 
@@ -50,6 +58,19 @@ STATUS_PERIOD_S: Final = 0.5
 EXIT_LINK_FAILED: Final = 3
 #: After a failed re-handshake, the next try comes no sooner than this, s.
 RECONNECT_PERIOD_S: Final = 1.0
+#: MAV_SEVERITY of the service's STATUSTEXTs (warning, info)
+_WARNING: Final = 4
+_INFO: Final = 6
+#: What the pilot is told when the flow of plans changes while engaged (STATUSTEXT <= 50
+#: characters): the actuator's own view (a plan's status, running out of plan, the
+#: planner's liveliness), not a guess at the cause
+_FLOW_TEXTS: Final = {
+    "ok": (_INFO, "seaservo: planning again"),
+    "fallback": (_WARNING, "seaservo: solver fallback (shifted plan)"),
+    "hold": (_WARNING, "seaservo: solver failing, holding still"),
+    "no_plan": (_WARNING, "seaservo: no plan, holding (target lost?)"),
+    "planner_lost": (_WARNING, "seaservo: planner lost, holding"),
+}
 
 
 class _Stop:
@@ -92,8 +113,16 @@ class ActuatorService:
         self._next_health = 0.0
         self._vehicle_lost = False
         self._taken_over = ""  # why the vehicle left our control ("" while it is ours)
+        self._engaged = False  # commands reach the vehicle
+        self._pilot = cfg.actuator.link == "mavlink" and cfg.mavlink.engage == "pilot"
         self._next_reconnect = 0.0
         self._fresh_after = -1.0  # plans stamped before this (monotonic s) are stale
+        self._plan_status: dict[int, str] = {}  # plan id -> Plan.status, recent plans
+        self._last_plan: Plan | None = None
+        self._flow = "ok"  # what the pilot was last told of the plans (_FLOW_TEXTS)
+        hz = cfg.mavlink.named_value_hz
+        self._named_period = 1.0 / hz if hz > 0 else None
+        self._next_named = 0.0
 
     # -- control from outside --------------------------------------------------------
 
@@ -124,6 +153,8 @@ class ActuatorService:
                 return 0
             log.exception("actuator: the vehicle link failed to start")
             return EXIT_LINK_FAILED
+        self.bus.declare_alive()  # ready: the vehicle was heard, the link is up
+        log.info("actuator: ready (link up)")
         try:
             self._send_neutral(self._current_step(), "start")
             self._k_next = max(self._current_step() + 1, 0)
@@ -143,11 +174,11 @@ class ActuatorService:
         return 0
 
     def _report(self) -> None:
-        """Publish VehicleStatus (every STATUS_PERIOD_S) and Health (every
-        planner.health_period_s); raise the alarm and go neutral when the vehicle is lost or
-        taken from us; handshake again when it is back (and, if it was taken, handed back)."""
+        """Publish VehicleStatus (every STATUS_PERIOD_S, and at once when the engagement
+        changes) and Health (every planner.health_period_s); go neutral (and raise the alarm)
+        when the vehicle is lost or taken from us; handshake again when it is back (and, if
+        it was taken, handed over); send the pilot's figures (``mavlink.named_value_hz``)."""
         t = now()
-        vid = self.cfg.bus.vehicle_id
         st = self.link.status()
         if st is not None:
             if not st.link_ok and not self._vehicle_lost:
@@ -158,45 +189,99 @@ class ActuatorService:
                 self._next_status = self._next_health = t  # report the loss at once
             if st.taken_over and not self._taken_over:
                 self._taken_over = st.taken_over
-                self.counters["taken_over"] += 1
-                log.error("actuator: %s; neutral until it is handed back", st.taken_over)
-                self._send_neutral(self._current_step(), "taken_over")
+                if self._engaged:  # it was ours: the pilot (or a failsafe) took it
+                    self.counters["taken_over"] += 1
+                    log_at = logging.WARNING if self._pilot else logging.ERROR
+                    log.log(log_at, "actuator: %s; neutral until it is handed over", st.taken_over)
+                else:
+                    log.info("actuator: not engaged: %s", st.taken_over)
+                self._send_neutral(self._current_step(), self._idle_reason())
                 self._next_status = self._next_health = t
             if st.link_ok and self._vehicle_lost and st.taken_over:
                 self._vehicle_lost = False  # heard again, but still the pilot's: no handshake
             lost = self._vehicle_lost or self._taken_over
             if lost and st.link_ok and not st.taken_over and t >= self._next_reconnect:
                 self._reconnect(t)
+                st = self.link.status() or st
+            if st.engaged != self._engaged:
+                self._engaged = st.engaged
+                self.counters["engagements" if st.engaged else "disengagements"] += 1
+                self._next_status = t  # the planner learns it at once
             if t >= self._next_status:
                 self._next_status = t + STATUS_PERIOD_S
-                try:
-                    self.bus.publish(
-                        keys.status_key(vid),
-                        VehicleStatus(
-                            stamp=t,
-                            k=max(-1, self._current_step()),
-                            armed=st.armed,
-                            mode=st.mode,
-                            attitude=list(st.attitude) if st.attitude else [0.0, 0.0, 0.0],
-                            depth=st.depth if st.depth is not None else 0.0,
-                            battery_v=st.battery_v,
-                            link_ok=st.link_ok,
-                            heartbeat_age_s=st.heartbeat_age_s,
-                        ),
-                    )
-                except (BusError, ValueError) as exc:
-                    self._log_once("status", f"actuator: cannot publish VehicleStatus: {exc}")
+                self._publish_status(t, st)
+            if self._named_period is not None and t >= self._next_named:
+                self._next_named = t + self._named_period
+                self.link.send_named_values(self.named_values())
         if t >= self._next_health:
             self._next_health = t + self.cfg.planner.health_period_s
-            bad = self._vehicle_lost or self._planner_lost or self._taken_over
-            self._publish_health("degraded" if bad else "ok")
+            taken = self._taken_over and not self._pilot  # with a pilot, not an alarm
+            if self._vehicle_lost or self._planner_lost or taken:
+                state = "degraded"
+            elif self._taken_over:
+                state = "standby"  # the pilot has the vehicle
+            else:
+                state = "ok"
+            self._publish_health(state)
+
+    def _publish_status(self, t: float, st: LinkStatus) -> None:
+        """Publish the VehicleStatus of ``st`` at ``t`` (a bus failure is logged once)."""
+        try:
+            self.bus.publish(
+                keys.status_key(self.cfg.bus.vehicle_id),
+                VehicleStatus(
+                    stamp=t,
+                    k=max(-1, self._current_step()),
+                    armed=st.armed,
+                    mode=st.mode,
+                    attitude=list(st.attitude) if st.attitude else [0.0, 0.0, 0.0],
+                    depth=st.depth if st.depth is not None else 0.0,
+                    battery_v=st.battery_v,
+                    link_ok=st.link_ok,
+                    heartbeat_age_s=st.heartbeat_age_s,
+                    engaged=st.engaged,
+                ),
+            )
+        except (BusError, ValueError) as exc:
+            self._log_once("status", f"actuator: cannot publish VehicleStatus: {exc}")
+
+    def named_values(self) -> dict[str, float]:
+        """Return the figures for the pilot's GCS (NAMED_VALUE_FLOAT, names <= 10
+        characters): ``SS_Engaged`` 1 / 0; from the last accepted plan ``SS_PosErr`` (m,
+        the distance of its predicted position at the running step from x_d, in G) and
+        ``SS_NextTrg`` (steps until the step the planner triggers next; < 0 = overdue);
+        ``SS_OLLeft`` the open-loop steps left in the buffer from the running step."""
+        k = self._current_step()
+        out = {"SS_Engaged": 1.0 if self._engaged else 0.0}
+        last = self.buffer.last_step()
+        out["SS_OLLeft"] = float(max(0, last - k + 1)) if last is not None else 0.0
+        plan = self._last_plan
+        if plan is not None:
+            if plan.states:
+                x = plan.states[min(max(0, k - plan.k_start), len(plan.states) - 1)]
+                out["SS_PosErr"] = math.dist(x[:3], self.cfg.scenario.x_d[:3])
+            out["SS_NextTrg"] = float(plan.k_start + plan.d_i - k)
+        return out
+
+    def _idle_reason(self) -> str:
+        """Return the Command reason of a neutral step while the vehicle is not ours."""
+        return "not_engaged" if self._pilot else "taken_over"
+
+    def _set_flow(self, flow: str) -> None:
+        """Tell the pilot (STATUSTEXT, while engaged) that the flow of plans changed to
+        ``flow`` (a key of _FLOW_TEXTS)."""
+        if flow == self._flow:
+            return
+        self._flow = flow
+        if self._engaged:
+            self.link.notify(_FLOW_TEXTS[flow][1], _FLOW_TEXTS[flow][0])
 
     def _reconnect(self, t: float) -> None:
         """The vehicle's heartbeat is back after a loss, or the vehicle was handed back
         after it was taken from us: handshake again (mode, arm); on
         success forget every buffered control, so that only a plan received from now on
         moves the vehicle; on failure stay neutral and try again RECONNECT_PERIOD_S later."""
-        log.warning("actuator: vehicle heard and ours again; handshake again")
+        log.warning("actuator: vehicle heard and handed to us; handshake again")
         try:
             self.link.reconnect()
         except Exception as exc:
@@ -208,6 +293,8 @@ class ActuatorService:
         self._taken_over = ""
         self.buffer.clear()
         self._had_plan = False
+        self._last_plan = None
+        self._flow = "ok"
         self._fresh_after = now()
         self.counters["reconnects"] += 1
         log.warning("actuator: vehicle back under control; waiting for a fresh plan")
@@ -220,7 +307,7 @@ class ActuatorService:
         alarms = []
         if self._vehicle_lost:
             alarms.append("vehicle lost: no HEARTBEAT")
-        if self._taken_over:
+        if self._taken_over and not self._pilot:
             alarms.append(
                 f"vehicle taken over: {self._taken_over}; hand it back armed in "
                 f"{'GUIDED' if self.link.mode == 'guided' else 'MANUAL'}"
@@ -277,17 +364,23 @@ class ActuatorService:
             if self._vehicle_lost:
                 reason = "vehicle_lost"
             elif self._taken_over:
-                reason = "taken_over"
+                reason = self._idle_reason()
             elif self._planner_lost:
                 reason = "planner_lost"
+                self._set_flow("planner_lost")
             else:
                 reason = "underrun" if self._had_plan else "no_plan"
+                if self._had_plan:
+                    self._set_flow("no_plan")
             self._send_neutral(k, reason)
             return
         sent = self.link.send_velocity(*control)
         self._sent_k = k
         self.counters["commands"] += 1
-        self._publish(k, sent, neutral=False, plan_id=self.buffer.plan_id_at(k), reason="plan")
+        plan_id = self.buffer.plan_id_at(k)
+        status = self._plan_status.get(plan_id, "optimal")
+        self._set_flow(status if status in ("fallback", "hold") else "ok")
+        self._publish(k, sent, neutral=False, plan_id=plan_id, reason="plan")
 
     def _send_neutral(self, k: int, reason: str) -> None:
         """Send neutral now for step ``k`` and publish it with ``reason``."""
@@ -341,6 +434,10 @@ class ActuatorService:
             self._reject(rej.kind, f"plan {plan.plan_id}: {rej.detail}")
             return
         self._had_plan = True
+        self._last_plan = plan
+        self._plan_status[plan.plan_id] = plan.status
+        if len(self._plan_status) > 64:  # the buffer spans a few plans at most
+            del self._plan_status[next(iter(self._plan_status))]
         self.counters["plans"] += 1
         if plan.k_start == k_now and self._sent_k >= k_now:
             self.counters["late_plans"] += 1

@@ -19,6 +19,13 @@ after its first step has passed is trimmed to the steps still ahead. A Health me
 the counters goes out every ``planner.health_period_s``. SIGINT / SIGTERM: vision is sent to
 sleep, the liveliness token undeclared and the session closed; exit code 0.
 
+While the actuator reports the vehicle not engaged (``VehicleStatus.engaged`` False: the
+pilot has it, or has not armed it in our mode yet) the planner holds: no wakes, vision
+asleep. When it is engaged again the planner triggers at once from a fresh estimate, with
+the last plan's prediction void (the jump gate does not judge the first estimate against
+it). A planner that never heard a VehicleStatus (no actuator on a MAVLink link) triggers
+as it always did.
+
 The mission clock (docs/messages.md "Mission clock"): step 0 starts at ``scenario.t0``
 (monotonic s, written by the launcher), or when the planner is ready if ``t0 < 0``.
 """
@@ -40,7 +47,7 @@ from common import keys
 from common.bus import Bus, Inbox
 from common.clock import StepClock, now, sleep_until
 from common.config import Config
-from common.messages import Estimate, Health, Plan, PowerCommand
+from common.messages import Estimate, Health, Plan, PowerCommand, VehicleStatus
 from common.model import constants_from_config, deviation_bounds, nominal_step
 from common.service_main import StopEvent, serve
 from services.planner.core import Planner, PlanResult
@@ -89,6 +96,16 @@ class PlannerService:
         self._counts: Counter[str] = Counter()
         self.estimates: Inbox[Estimate] = Inbox(maxsize=16)
         bus.subscribe(keys.estimate_key(self.vid), Estimate, self.estimates.put)
+        #: the actuator's last word on the engagement (None: never heard, as with no actuator)
+        self.engaged: bool | None = None
+        self._engaged_changed = threading.Event()
+        bus.subscribe(keys.status_key(self.vid), VehicleStatus, self._on_status)
+
+    def _on_status(self, status: VehicleStatus) -> None:
+        """Note the actuator's engagement (Zenoh's thread: no blocking)."""
+        if status.engaged != self.engaged:
+            self.engaged = status.engaged
+            self._engaged_changed.set()
 
     # -- counters and health ---------------------------------------------------------
 
@@ -167,6 +184,10 @@ class PlannerService:
         log.info("planner: t0 = %.3f s (monotonic), first trigger at step %d", self.clock.t0, k)
         try:
             while not self.stop.is_set():
+                if self.engaged is False:
+                    if not self.hold():
+                        break
+                    k = max(k, self.clock.step_at(now() + lead))  # trigger at once
                 if not sleep_until(self.clock.time_of(k) - lead, self.stop):
                     break
                 behind = self.clock.step_at(now() + lead) - k
@@ -184,6 +205,28 @@ class PlannerService:
             self.shutdown()
             health.join(timeout=2.0)
         return 0
+
+    def hold(self) -> bool:
+        """Hold the triggers while the vehicle is not engaged: vision asleep, no wakes.
+        Return True once it is engaged again (the last plan and its prediction are then
+        void: reset), False on stop."""
+        log.info("planner: vehicle not engaged; holding (vision asleep)")
+        self.count("holds_not_engaged")
+        with contextlib.suppress(Exception):
+            self.publish_power("asleep", self.clock.step_now(), self.wake_id)
+        while not self.stop.is_set():
+            self._engaged_changed.clear()
+            if self.engaged is not False:
+                break
+            self._engaged_changed.wait(_WAIT_SLICE_S)
+        if self.stop.is_set():
+            return False
+        log.info("planner: vehicle engaged; triggering now from a fresh estimate")
+        self.planner.reset()
+        self.last = None
+        self.jump_rejects = 0
+        self.failed_wakes = 0
+        return True
 
     def trigger(self, k: int) -> int:
         """Run the trigger of step ``k``: wake, estimate, plan, sleep; return the next

@@ -1,14 +1,20 @@
 """simplant's vehicle: an ArduSub-like MAVLink 2 autopilot endpoint.
 
 Owns: what the simulated vehicle says and accepts on MAVLink, modelled on ArduSub's
-source (GCS_MAVLink_Sub.cpp, failsafe.cpp, mode_guided.cpp): HEARTBEAT at 1 Hz as
-MAV_TYPE_SUBMARINE / MAV_AUTOPILOT_ARDUPILOTMEGA from component 1, ArduSub's mode numbers,
-arming by MAV_CMD_COMPONENT_ARM_DISARM, modes by MAV_CMD_DO_SET_MODE or SET_MODE,
-body- and local-frame velocity set-points (SET_POSITION_TARGET_LOCAL_NED) in GUIDED,
-MANUAL_CONTROL in the pilot modes, the guided set-point timeout (3 s), the pilot-input
+source (GCS_MAVLink_Sub.cpp, GCS_Common.cpp, GCS_Signing.cpp, failsafe.cpp,
+mode_guided.cpp; docs/vehicle.md cites the lines): HEARTBEAT at 1 Hz as
+MAV_TYPE_SUBMARINE / MAV_AUTOPILOT_ARDUPILOTMEGA from component 1 on every channel,
+ArduSub's mode numbers, which packets it accepts from whom (``accept_packet``: its own
+system's components, its GCS, and anyone unless SYSID_ENFORCE), arming by
+MAV_CMD_COMPONENT_ARM_DISARM, modes by MAV_CMD_DO_SET_MODE or SET_MODE, body- and
+local-frame velocity set-points (SET_POSITION_TARGET_LOCAL_NED) in GUIDED, MANUAL_CONTROL
+(from its GCS only) in the pilot modes, the guided set-point timeout (3 s), the pilot-input
 failsafe (FS_PILOT_INPUT / FS_PILOT_TIMEOUT), the GCS heartbeat failsafe (FS_GCS_ENABLE /
-FS_GCS_TIMEOUT, counting only traffic from SYSID_MYGCS), message signing, telemetry at
-requested rates, and a first-order, saturated thrust response.
+FS_GCS_TIMEOUT, counting only traffic from SYSID_MYGCS), message signing per channel
+(channel 0 accepts unsigned packets, as ArduPilot does; further channels refuse them),
+telemetry at the rates each channel asked for (ATTITUDE, VFR_HUD with the heading,
+GLOBAL_POSITION_INT, SCALED_PRESSURE2, SYS_STATUS, BATTERY_STATUS), REQUEST_MESSAGE, unknown
+commands answered UNSUPPORTED, and a first-order, saturated thrust response.
 
 The plant polls it from its simulation loop: :meth:`ArduSubVehicle.poll` handles what
 arrived and sends what is due, :meth:`ArduSubVehicle.body_velocity` returns the velocity
@@ -17,7 +23,10 @@ feeds the plant's state back for telemetry. Time comes from an injectable clock.
 
 Deliberate simplifications (docs/vehicle.md): no position controller (position set-points
 are logged and dropped), no sway actuator (vy is logged and dropped), every pilot mode maps
-the sticks to velocities the same way, POSHOLD / AUTO / CIRCLE hold still.
+the sticks to velocities the same way, POSHOLD / AUTO / CIRCLE hold still, no geographic
+position (GLOBAL_POSITION_INT has lat = lon = 0), no forwarding between channels (a router
+in front of channel 0 does that), messages it does not simulate are answered as ArduPilot
+answers an id it has no message for.
 """
 
 from __future__ import annotations
@@ -27,7 +36,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from common.config import Vehicle as VehicleConfig
@@ -93,11 +102,24 @@ class VehicleEvent:
     text: str
 
 
+@dataclass
+class _Channel:
+    """One MAVLink channel of the autopilot (ArduPilot's MAVLINK_COMM_n): its endpoint and
+    its own message intervals (s; ArduPilot keeps the rates per channel), next due times."""
+
+    index: int
+    endpoint: MavlinkEndpoint
+    intervals: dict[int, float] = field(default_factory=dict)
+    next_due: dict[int, float] = field(default_factory=dict)
+
+
 class ArduSubVehicle:
-    """The simulated ArduSub autopilot on one MAVLink 2 endpoint (see module docstring).
+    """The simulated ArduSub autopilot on one or more MAVLink 2 channels (see the module
+    docstring).
 
     ``cfg`` is the ``[vehicle]`` config section; ``clock`` returns the simulation time in
-    s (monotonic); ``endpoint`` replaces the one opened from ``cfg.url`` (tests).
+    s (monotonic); ``endpoint`` replaces channel 0's, opened from ``cfg.url`` (tests).
+    Channels 1.. are opened from ``cfg.extra_urls``.
     """
 
     def __init__(
@@ -109,13 +131,21 @@ class ArduSubVehicle:
         self.cfg = cfg
         self.clock = clock
         key = load_signing_key(cfg.signing_key_file) if cfg.signing_key_file else None
+        # channel 0 accepts unsigned packets even with a key (GCS_Signing.cpp)
         self.endpoint = (
             endpoint
             if endpoint is not None
-            else MavlinkEndpoint(cfg.url, cfg.sysid, cfg.compid, key=key)
+            else MavlinkEndpoint(cfg.url, cfg.sysid, cfg.compid, key=key, accept_unsigned=True)
         )
+        self.channels: list[_Channel] = [_Channel(0, self.endpoint)]
+        try:
+            for i, url in enumerate(cfg.extra_urls, start=1):
+                ep = MavlinkEndpoint(url, cfg.sysid, cfg.compid, key=key, link_id=i)
+                self.channels.append(_Channel(i, ep))
+        except BaseException:
+            self.close()
+            raise
         self.mavlink = self.endpoint.mavlink
-        self._mav: Any = self.endpoint.mav
         now = clock()
         self.boot_time = now
         self.armed = False
@@ -141,9 +171,6 @@ class ArduSubVehicle:
         self._roll = 0.0
         self._pitch = 0.0
         self._depth = cfg.target_depth_m
-        # telemetry intervals (s); 0 = not streamed
-        self._intervals: dict[int, float] = {}
-        self._next_due: dict[int, float] = {}
         self._next_heartbeat = now
         self.events: deque[VehicleEvent] = deque(maxlen=500)
         self.received: deque[tuple[float, str, tuple[float, ...]]] = deque(maxlen=2000)
@@ -171,21 +198,25 @@ class ArduSubVehicle:
         return MODE_NAMES.get(self.mode, str(self.mode))
 
     def poll(self, now: float | None = None, timeout_s: float = 0.0) -> int:
-        """Handle every message that arrived (waiting up to ``timeout_s`` s of real time
-        for the first), run the failsafes and send the telemetry due at ``now`` (vehicle
-        clock, s; the clock's time if None). Returns the number of messages handled."""
+        """Handle every message that arrived on any channel (waiting up to ``timeout_s`` s of
+        real time for the first on channel 0), run the failsafes and send the telemetry due
+        at ``now`` (vehicle clock, s; the clock's time if None). Returns the number of
+        messages handled."""
         t = self.clock() if now is None else now
         self._advance(t)
-        msgs = self.endpoint.recv(timeout_s)
-        for msg in msgs:
-            try:
-                self._handle(msg, t)
-            except Exception:  # a malformed message must never stop the vehicle
-                log.exception("vehicle: error handling %s; dropped", msg.get_type())
+        n = 0
+        for ch in self.channels:
+            msgs = ch.endpoint.recv(timeout_s if ch.index == 0 else 0.0)
+            n += len(msgs)
+            for msg in msgs:
+                try:
+                    self._handle(msg, t, ch)
+                except Exception:  # a malformed message must never stop the vehicle
+                    log.exception("vehicle: error handling %s; dropped", msg.get_type())
         self._check_failsafes(t)
         self._update_target(t)
         self._send_telemetry(t)
-        return len(msgs)
+        return n
 
     def body_velocity(self, now: float | None = None) -> tuple[float, float, float]:
         """Return the velocity the thrusters actually apply at ``now`` (vehicle clock, s),
@@ -232,8 +263,9 @@ class ArduSubVehicle:
         self._guided_time = None
         self.failsafe_gcs = False
         self.mode = SubMode.MANUAL
-        self._intervals.clear()
-        self._next_due.clear()
+        for ch in self.channels:
+            ch.intervals.clear()
+            ch.next_due.clear()
         self.boot_time = t
         self._last_pilot_input = t
         self._last_gcs_seen = None
@@ -244,8 +276,9 @@ class ArduSubVehicle:
         self._update_target(t)
 
     def close(self) -> None:
-        """Close the vehicle's socket (idempotent)."""
-        self.endpoint.close()
+        """Close the vehicle's sockets, every channel's (idempotent)."""
+        for ch in self.channels:
+            ch.endpoint.close()
 
     def __enter__(self) -> ArduSubVehicle:
         return self
@@ -357,41 +390,54 @@ class ArduSubVehicle:
             self._set_mode(SubMode.SURFACE, t, "GCS failsafe")
 
     # ------------------------------------------------------------------ messages
-    def _handle(self, msg: Any, t: float) -> None:
+    def _accept_packet(self, msg: Any) -> bool:
+        """Return whether ArduPilot looks at ``msg`` at all (GCS_MAVLINK::accept_packet):
+        from its own system's components (companion computers), from its GCS, RADIO /
+        RADIO_STATUS, and from anyone else only without SYSID_ENFORCE (MAV_OPTIONS bit 0)."""
+        src = msg.get_srcSystem()
+        if src == self.cfg.sysid or src == self.cfg.sysid_my_gcs:
+            return True
+        m = self.mavlink
+        if msg.get_msgId() in (m.MAVLINK_MSG_ID_RADIO, m.MAVLINK_MSG_ID_RADIO_STATUS):
+            return True
+        return not self.cfg.sysid_enforce
+
+    def _handle(self, msg: Any, t: float, ch: _Channel) -> None:
         self.counters["messages"] += 1
         mtype = msg.get_type()
         src = msg.get_srcSystem()
+        if not self._accept_packet(msg):
+            self._ignored_foreign(src, mtype)
+            return
         from_gcs = src == self.cfg.sysid_my_gcs
         if mtype == "HEARTBEAT":
-            if from_gcs:
+            if from_gcs:  # GCS_MAVLINK::handle_heartbeat: only the GCS's count
                 self._last_gcs_seen = t
             return
         if mtype == "MANUAL_CONTROL":
-            if not from_gcs:  # ArduSub: only accept control from our gcs
+            if not from_gcs:  # ArduSub: "Only accept control from our gcs"
                 self._ignored_foreign(src, mtype)
                 return
             self._handle_manual_control(msg, t)
             return
-        if not from_gcs and self.cfg.sysid_enforce and mtype in _COMMAND_TYPES:
-            self._ignored_foreign(src, mtype)
-            return
         if mtype in ("COMMAND_LONG", "COMMAND_INT"):
-            self._handle_command(msg, t, msg.command, msg.target_system, msg.target_component)
+            self._handle_command(msg, t, ch)
         elif mtype == "SET_MODE":
             if msg.target_system != self.cfg.sysid:
                 return
             result = self._set_mode_common(msg.base_mode, msg.custom_mode, t)
-            self._ack(msg, self.mavlink.MAVLINK_MSG_ID_SET_MODE, result)
+            self._ack(msg, self.mavlink.MAVLINK_MSG_ID_SET_MODE, result, ch)
         elif mtype == "SET_POSITION_TARGET_LOCAL_NED":
             self._handle_set_position_target(msg, t)
         elif mtype == "REQUEST_DATA_STREAM":
-            self._handle_request_data_stream(msg)
+            self._handle_request_data_stream(msg, ch)
 
     def _ignored_foreign(self, src: int, mtype: str) -> None:
         self.counters["ignored_foreign"] += 1
         self._log_once(
             f"foreign{src}{mtype}",
-            f"vehicle: {mtype} from system {src} ignored (SYSID_MYGCS is {self.cfg.sysid_my_gcs})",
+            f"vehicle: {mtype} from system {src} ignored (SYSID_MYGCS is "
+            f"{self.cfg.sysid_my_gcs}, SYSID_ENFORCE {int(self.cfg.sysid_enforce)})",
         )
 
     def _handle_manual_control(self, msg: Any, t: float) -> None:
@@ -474,7 +520,8 @@ class ArduSubVehicle:
         self.counters["ignored_unsupported"] += 1
         self._log_once(what, f"vehicle: unsupported {what}")
 
-    def _handle_command(self, msg: Any, t: float, command: int, tsys: int, tcomp: int) -> None:
+    def _handle_command(self, msg: Any, t: float, ch: _Channel) -> None:
+        command, tsys, tcomp = int(msg.command), msg.target_system, msg.target_component
         if tsys not in (0, self.cfg.sysid) or tcomp not in (0, self.cfg.compid):
             return  # not for us (a router would forward it)
         self.counters["commands"] += 1
@@ -491,22 +538,27 @@ class ArduSubVehicle:
         elif command == m.MAV_CMD_DO_SET_MODE:
             result = self._set_mode_common(int(p1) if math.isfinite(p1) else 0, p2, t)
         elif command == m.MAV_CMD_SET_MESSAGE_INTERVAL:
-            result = self._set_interval(p1, p2)
+            # GCS_MAVLINK::handle_command_set_message_interval: param3 must be 0
+            p3 = float(msg.param3)
+            result = m.MAV_RESULT_DENIED if p3 != 0.0 else self._set_interval(p1, p2, ch)
         elif command == m.MAV_CMD_REQUEST_MESSAGE:
+            # handle_command_request_message: FAILED for an id it has no message for
             result = m.MAV_RESULT_FAILED
             if math.isfinite(p1) and int(p1) == m.MAVLINK_MSG_ID_HEARTBEAT:
-                self._send_heartbeat()
+                self._send_heartbeat((ch,))
                 result = m.MAV_RESULT_ACCEPTED
             elif math.isfinite(p1) and int(p1) in _STREAMABLE:
-                self._send_message(int(p1), t)
+                self._send_message(int(p1), t, ch)
                 result = m.MAV_RESULT_ACCEPTED
         else:
             result = m.MAV_RESULT_UNSUPPORTED
             self._log_once(f"cmd{command}", f"vehicle: command {command} unsupported")
-        self._ack(msg, command, result)
+        self._ack(msg, command, result, ch)
 
-    def _ack(self, msg: Any, command: int, result: int) -> None:
-        self.endpoint.send(
+    def _ack(self, msg: Any, command: int, result: int, ch: _Channel) -> None:
+        """COMMAND_ACK on the channel the command came in on, addressed to its sender
+        (target_system / target_component = the sender's ids, as ArduPilot does)."""
+        ch.endpoint.send(
             self.mavlink.MAVLink_command_ack_message(
                 command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
             )
@@ -570,7 +622,15 @@ class ArduSubVehicle:
         return True
 
     # ------------------------------------------------------------------ telemetry
-    def _set_interval(self, msgid: float, interval_us: float) -> int:
+    def intervals(self, channel: int = 0) -> dict[int, float]:
+        """Return the message intervals (s, by message id; 0 = not streamed) that channel
+        ``channel`` was asked for."""
+        return dict(self.channels[channel].intervals)
+
+    def _set_interval(self, msgid: float, interval_us: float, ch: _Channel) -> int:
+        """Set ``ch``'s interval of message ``msgid`` as GCS_MAVLINK::set_message_interval
+        does: -1 stops it, 0 is the default rate (here: not streamed), below 1 ms is 1 ms,
+        above 60 s is 60 s, other negatives and ids without a simulated message DENIED."""
         m = self.mavlink
         if not (math.isfinite(msgid) and math.isfinite(interval_us)):
             return int(m.MAV_RESULT_FAILED)
@@ -578,47 +638,51 @@ class ArduSubVehicle:
         if mid == m.MAVLINK_MSG_ID_HEARTBEAT:
             return int(m.MAV_RESULT_ACCEPTED if interval_us <= 0 else m.MAV_RESULT_DENIED)
         if mid not in _STREAMABLE:
-            return int(m.MAV_RESULT_FAILED)
-        if interval_us < 0:
-            self._intervals[mid] = 0.0
-        elif interval_us == 0:
-            self._intervals[mid] = 0.0  # "default rate": this vehicle streams nothing by default
+            return int(m.MAV_RESULT_DENIED)
+        if interval_us == -1 or interval_us == 0:
+            ch.intervals[mid] = 0.0  # stop; "default rate": nothing is streamed by default
+        elif interval_us < 0:
+            return int(m.MAV_RESULT_DENIED)
         else:
-            self._intervals[mid] = max(interval_us * 1e-6, 0.005)
-            self._next_due[mid] = self._t
+            ch.intervals[mid] = min(max(interval_us * 1e-6, 0.001), 60.0)
+            ch.next_due[mid] = self._t
         return int(m.MAV_RESULT_ACCEPTED)
 
-    def _handle_request_data_stream(self, msg: Any) -> None:
+    def _handle_request_data_stream(self, msg: Any, ch: _Channel) -> None:
         if msg.target_system != self.cfg.sysid:
             return
         m = self.mavlink
         streams = {
             m.MAV_DATA_STREAM_RAW_SENSORS: (m.MAVLINK_MSG_ID_SCALED_PRESSURE2,),
             m.MAV_DATA_STREAM_EXTENDED_STATUS: (m.MAVLINK_MSG_ID_SYS_STATUS,),
+            m.MAV_DATA_STREAM_POSITION: (m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,),
             m.MAV_DATA_STREAM_EXTRA1: (m.MAVLINK_MSG_ID_ATTITUDE,),
             m.MAV_DATA_STREAM_EXTRA2: (m.MAVLINK_MSG_ID_VFR_HUD,),
+            m.MAV_DATA_STREAM_EXTRA3: (m.MAVLINK_MSG_ID_BATTERY_STATUS,),
         }
         sid = int(msg.req_stream_id)
         ids = tuple(i for v in streams.values() for i in v) if sid == 0 else streams.get(sid, ())
         rate = float(msg.req_message_rate)
         for mid in ids:
             on = msg.start_stop != 0 and rate > 0
-            self._set_interval(mid, 1e6 / rate if on else -1)
+            self._set_interval(mid, 1e6 / rate if on else -1, ch)
 
     def _send_telemetry(self, t: float) -> None:
         if t >= self._next_heartbeat:
-            self._send_heartbeat()
+            self._send_heartbeat(self.channels)
             self._next_heartbeat = max(self._next_heartbeat + _HEARTBEAT_PERIOD_S, t)
-        for mid, interval in self._intervals.items():
-            if interval <= 0:
-                continue
-            due = self._next_due.get(mid, t)
-            if t >= due:
-                self._send_message(mid, t)
-                nxt = due + interval
-                self._next_due[mid] = nxt if nxt > t else t + interval
+        for ch in self.channels:
+            for mid, interval in ch.intervals.items():
+                if interval <= 0:
+                    continue
+                due = ch.next_due.get(mid, t)
+                if t >= due:
+                    self._send_message(mid, t, ch)
+                    nxt = due + interval
+                    ch.next_due[mid] = nxt if nxt > t else t + interval
 
-    def _send_heartbeat(self) -> None:
+    def _send_heartbeat(self, channels: Sequence[_Channel] | None = None) -> None:
+        """Send HEARTBEAT on ``channels`` (all if None)."""
         m = self.mavlink
         base = (
             m.MAV_MODE_FLAG_STABILIZE_ENABLED
@@ -633,16 +697,22 @@ class ArduSubVehicle:
             status = m.MAV_STATE_CRITICAL
         else:
             status = m.MAV_STATE_ACTIVE if self.armed else m.MAV_STATE_STANDBY
-        self.endpoint.send(
-            m.MAVLink_heartbeat_message(
-                m.MAV_TYPE_SUBMARINE, m.MAV_AUTOPILOT_ARDUPILOTMEGA, base, self.mode, status, 3
-            )
+        msg = m.MAVLink_heartbeat_message(
+            m.MAV_TYPE_SUBMARINE, m.MAV_AUTOPILOT_ARDUPILOTMEGA, base, self.mode, status, 3
         )
+        for ch in self.channels if channels is None else channels:
+            ch.endpoint.send(msg)
 
     def _boot_ms(self, t: float) -> int:
         return int((t - self.boot_time) * 1000.0) & 0xFFFFFFFF
 
-    def _send_message(self, mid: int, t: float) -> None:
+    def _heading_cdeg(self) -> int:
+        """Return the heading as ArduPilot's ``ahrs.yaw_sensor``: NED yaw in centidegrees,
+        0..35999."""
+        return int(math.degrees(self._yaw_ned) * 100.0) % 36000
+
+    def _send_message(self, mid: int, t: float, ch: _Channel) -> None:
+        """Send message ``mid`` (one of _STREAMABLE) on channel ``ch`` at time ``t``."""
         m = self.mavlink
         c = self.cfg
         u, w, r = self._v
@@ -651,9 +721,26 @@ class ArduSubVehicle:
                 self._boot_ms(t), self._roll, self._pitch, wrap_pi(self._yaw_ned), 0.0, 0.0, -r
             )
         elif mid == m.MAVLINK_MSG_ID_VFR_HUD:
-            heading = round(math.degrees(self._yaw_ned)) % 360
+            heading = self._heading_cdeg() // 100  # (ahrs.yaw_sensor / 100) % 360
             throttle = round(50 - 50 * clamp(w / c.max_w, -1.0, 1.0))
             msg = m.MAVLink_vfr_hud_message(abs(u), abs(u), heading, throttle, -self._depth, -w)
+        elif mid == m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            # GCS_MAVLINK::send_global_position_int with ArduSub's altitudes (mm, up):
+            # velocity NED in cm/s, hdg = ahrs.yaw_sensor; no geographic position here
+            alt_mm = round(-self._depth * 1000.0)
+            vn, ve = u * math.cos(self._yaw_ned), u * math.sin(self._yaw_ned)
+            msg = m.MAVLink_global_position_int_message(
+                self._boot_ms(t), 0, 0, alt_mm, alt_mm, round(vn * 100), round(ve * 100),
+                round(w * 100), self._heading_cdeg(),
+            )  # fmt: skip
+        elif mid == m.MAVLINK_MSG_ID_BATTERY_STATUS:
+            # GCS_MAVLINK::send_battery_status without cell voltages: the pack voltage in
+            # the first cell, the others "no cell" (UINT16_MAX); unknown temperature
+            cells = [min(int(c.battery_v * 1000), 0xFFFE)] + [0xFFFF] * 9
+            msg = m.MAVLink_battery_status_message(
+                0, m.MAV_BATTERY_FUNCTION_UNKNOWN, m.MAV_BATTERY_TYPE_UNKNOWN, 0x7FFF, cells,
+                -1, -1, -1, _BATTERY_REMAINING_PCT,
+            )  # fmt: skip
         elif mid == m.MAVLINK_MSG_ID_SCALED_PRESSURE2:
             press = c.surface_pressure_pa + c.fluid_density * _GRAVITY * max(self._depth, 0.0)
             msg = m.MAVLink_scaled_pressure2_message(
@@ -668,16 +755,18 @@ class ArduSubVehicle:
                 | m.MAV_SYS_STATUS_SENSOR_BATTERY
             )
             msg = m.MAVLink_sys_status_message(
-                sensors, sensors, sensors, 100, int(c.battery_v * 1000), 100, 90, 0, 0, 0, 0, 0, 0
-            )
+                sensors, sensors, sensors, 100, int(c.battery_v * 1000), -1,
+                _BATTERY_REMAINING_PCT, 0, 0, 0, 0, 0, 0,
+            )  # fmt: skip
         else:
             return
-        self.endpoint.send(msg)
+        ch.endpoint.send(msg)
 
     def _statustext(self, severity: int, text: str) -> None:
-        self.endpoint.send(
-            self.mavlink.MAVLink_statustext_message(severity, text.encode("ascii")[:50], 0, 0)
-        )
+        """Send STATUSTEXT on every channel (ArduPilot's send_text goes to all)."""
+        msg = self.mavlink.MAVLink_statustext_message(severity, text.encode("ascii")[:50], 0, 0)
+        for ch in self.channels:
+            ch.endpoint.send(msg)
 
     # ------------------------------------------------------------------ logging
     def _event(self, t: float, kind: str, text: str) -> None:
@@ -691,14 +780,7 @@ class ArduSubVehicle:
             log.warning(text)
 
 
-_COMMAND_TYPES = frozenset(
-    {
-        "COMMAND_LONG",
-        "COMMAND_INT",
-        "SET_MODE",
-        "SET_POSITION_TARGET_LOCAL_NED",
-        "REQUEST_DATA_STREAM",
-    }
-)
-
-_STREAMABLE = frozenset({30, 74, 137, 1})  # ATTITUDE, VFR_HUD, SCALED_PRESSURE2, SYS_STATUS
+#: the messages it simulates (streamed on request, sent on REQUEST_MESSAGE): ATTITUDE,
+#: VFR_HUD, SCALED_PRESSURE2, SYS_STATUS, GLOBAL_POSITION_INT, BATTERY_STATUS
+_STREAMABLE = frozenset({30, 74, 137, 1, 33, 147})
+_BATTERY_REMAINING_PCT = 90
