@@ -142,8 +142,9 @@ def _role_config(t: Tether, role: str, out: Path, t0: float, **extra: Any) -> Pa
     if role == "vehicle":
         over["deploy"]["roles"] = {"vehicle": ["simplant", "vision", "actuator"]}
         over["vision"] = {"source": "sim"}
-        over["mavlink"] = {"url": "udpin:127.0.0.1:14551"}
-        over["vehicle"] = {"url": "udpout:127.0.0.1:14551"}
+        # the simulated vehicle has no pilot: the actuator arms it (PILOTLESS)
+        over["mavlink"] = {"url": "udpin:127.0.0.1:14551", "engage": "auto"}
+        over["vehicle"] = {"url": "udpout:127.0.0.1:14551", "fs_pilot_input": 0}
     table = _merge(_merge(table, over), extra)
     out.mkdir(parents=True, exist_ok=True)
     return write_toml(out / f"{role}.toml", table)

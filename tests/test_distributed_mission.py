@@ -59,8 +59,9 @@ def test_distributed_run_agrees_with_the_one_process_loop(mission: dict) -> None
 
 
 def test_manual_control_mode_flies_the_reference_mission(tmp_path: Path) -> None:
-    """MANUAL mode with MANUAL_CONTROL sticks (the mode a vehicle without DVL needs)."""
-    table = {"mavlink": {"command_mode": "manual_control"}}
+    """MANUAL mode with MANUAL_CONTROL sticks (the mode a vehicle without DVL needs), as
+    the vehicle's GCS: ArduSub takes MANUAL_CONTROL only from its GCS ids."""
+    table = {"mavlink": {"command_mode": "manual_control", "identity": "gcs"}}
     s = run_distributed(table, tmp_path, "selftriggered", duration_s=30.0, startup_s=8.0)
     assert s["max_state_violation"] == 0.0 and s["max_input_violation"] == 0.0
     assert s["settled_error"] <= 0.1, s["settled_error"]

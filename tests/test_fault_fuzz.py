@@ -46,7 +46,7 @@ from common.messages import (
     decode,
 )
 from common.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
-from seaservo.demo import DistributedRecord, free_udp_port
+from seaservo.demo import PILOTLESS, DistributedRecord, free_udp_port
 
 PER_KEY = 10_000
 BIG = 3 * 1024 * 1024
@@ -147,12 +147,16 @@ def test_every_service_survives_10000_bad_payloads_per_key(tmp_path: Path) -> No
     pre = build_config(None, peer_port_overrides())
     sniffer = _Sniffer(pre.limits.u_bar, pre.limits.w_bar, pre.limits.r_bar)
     relay = UdpRelay(udp, tap=sniffer)
-    overrides = peer_port_overrides() | {
-        "scenario.t0": now() + 8.0,
-        "mavlink.url": f"udpin:127.0.0.1:{udp}",
-        "vehicle.url": f"udpout:127.0.0.1:{relay.master_port}",
-        "planner.health_period_s": 0.3,
-    }
+    overrides = (
+        peer_port_overrides()
+        | PILOTLESS
+        | {
+            "scenario.t0": now() + 8.0,
+            "mavlink.url": f"udpin:127.0.0.1:{udp}",
+            "vehicle.url": f"udpout:127.0.0.1:{relay.master_port}",
+            "planner.health_period_s": 0.3,
+        }
+    )
     cfg = build_config(None, overrides)
     cfg_file = write_toml(tmp_path / "f.toml", nested(overrides))
     vid = cfg.bus.vehicle_id
@@ -167,7 +171,7 @@ def test_every_service_survives_10000_bad_payloads_per_key(tmp_path: Path) -> No
             owner[key] = service
     plan_key = keys.plan_key(vid)
     plans = bad_plans(2000, cfg.limits.u_bar)
-    assert len(payloads) == 5 and all(len(v) >= PER_KEY for v in payloads.values())
+    assert len(payloads) == 6 and all(len(v) >= PER_KEY for v in payloads.values())
     payloads[plan_key] += plans  # 12,000 on the plan key
     print(f"generated {sum(map(len, payloads.values()))} payloads on {len(payloads)} keys in "
           f"{time.perf_counter() - t_gen:.1f} s")  # fmt: skip

@@ -5,7 +5,8 @@ For each of planner, vision, actuator and simplant: the others see its livelines
 (measured from the observer, reported), the actuator goes neutral (planner gone: at once;
 vision gone: when the plan in flight runs out; vehicle gone: after
 ``mavlink.vehicle_timeout_s``), the vehicle's own failsafes stop it when the actuator is
-gone, and after the restart (what the supervisor does, here ``ProcessGroup.start_one``)
+gone (as ArduSub has them for a companion and no GCS: the guided set-point timeout), and
+after the restart (what the supervisor does, here ``ProcessGroup.start_one``)
 the mission resumes from a fresh measurement and a fresh plan, never from old state.
 """
 
@@ -24,8 +25,8 @@ from seaservo.demo import DistributedRecord, run_distributed
 T_KILL = 5.0  # mission time of the kill, s
 DURATION = 22.0
 #: how long each service stays down before its restart, s: the supervisor's 1 s, longer
-#: for the actuator (so that the vehicle's GCS failsafe fires) and for simplant (so that
-#: the actuator's vehicle timeout fires)
+#: for the actuator (longer than FS_GCS_TIMEOUT, to show which failsafes do and do not
+#: fire) and for simplant (so that the actuator's vehicle timeout fires)
 DOWN_S = {"planner": 1.0, "vision": 1.0, "actuator": 6.5, "simplant": 4.0}
 
 
@@ -124,8 +125,10 @@ def test_actuator_killed(tmp_path: Path) -> None:
     sim = [h for h in rec.health_log if h.service == "simplant"]
     before = [h for h in sim if h.stamp <= hook.killed_at][-1].counters
     during = [h for h in sim if hook.killed_at < h.stamp <= hook.restarted_at]
-    # The vehicle's own failsafes (ArduSub: guided set-point timeout, FS_PILOT_INPUT, FS_GCS):
-    # with the defaults the pilot-input failsafe (3 s, disarm) fires first.
+    # The vehicle's own failsafes as ArduSub has them for the demo's companion without a GCS
+    # (seaservo.demo.PILOTLESS): the guided set-point timeout (3 s) stops it; FS_GCS never
+    # fires ("we've never seen a GCS", failsafe.cpp), nor FS_PILOT_INPUT (off: no pilot);
+    # the vehicle stays armed in GUIDED, stopped.
     kinds = ("guided_timeout", "pilot_failsafe", "gcs_failsafe")
 
     def fired(h: Health) -> list[str]:
@@ -136,16 +139,15 @@ def test_actuator_killed(tmp_path: Path) -> None:
 
     stopped = [h for h in during if fired(h)]
     assert stopped, "no vehicle failsafe fired without the actuator"
-    first_s = min(v.guided_timeout_s, v.fs_pilot_timeout_s, v.fs_gcs_timeout_s)
-    assert stopped[0].stamp - hook.killed_at <= first_s + 1.5
-    disarmed = [h for h in during if h.counters.get("vehicle.armed", 1) == 0]
-    assert disarmed, "the vehicle's failsafe did not disarm it"
-    assert disarmed[0].stamp - hook.killed_at <= v.fs_gcs_timeout_s + 1.5
+    assert fired(stopped[0]) == ["guided_timeout"]
+    assert stopped[0].stamp - hook.killed_at <= v.guided_timeout_s + 1.5
+    assert all(set(fired(h)) <= {"guided_timeout"} for h in during), [fired(h) for h in during]
+    assert all(h.counters.get("vehicle.armed", 0) == 1 for h in during)  # stopped, armed
     print(f"actuator: vehicle failsafe {fired(stopped[0])} within "
-          f"{stopped[0].stamp - hook.killed_at:.2f} s, disarmed within "
-          f"{disarmed[0].stamp - hook.killed_at:.2f} s (1 Hz Health resolution)")  # fmt: skip
+          f"{stopped[0].stamp - hook.killed_at:.2f} s (1 Hz Health resolution); still armed "
+          f"{hook.restarted_at - hook.killed_at:.1f} s after the kill")  # fmt: skip
     after = [h for h in sim if h.stamp > hook.restarted_at]
-    assert any(h.counters.get("vehicle.armed", 0) == 1 for h in after)  # new handshake
+    assert any(h.counters.get("vehicle.armed", 0) == 1 for h in after)  # handshake again
     # the new actuator moves the vehicle only with plans made after it started
     new_ids = {p.plan_id for p in rec.plans if p.stamp > hook.restarted_at}
     moved = [c for c in rec.command_log if c.stamp > hook.restarted_at and c.reason == "plan"]

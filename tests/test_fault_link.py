@@ -47,6 +47,11 @@ def test_link_dropped_for_5_s_then_restored(tmp_path: Path) -> None:
         "scenario.t0": now() + 3.0,
         "mavlink.url": f"udpin:127.0.0.1:{udp}",
         "planner.health_period_s": 0.2,
+        # no pilot: the actuator arms (auto) as the vehicle's GCS, whose neutral sticks
+        # keep FS_PILOT_INPUT quiet until the outage (the companion identity with a pilot:
+        # tests/test_mavlink_shared_vehicle.py)
+        "mavlink.engage": "auto",
+        "mavlink.identity": "gcs",
     }
     cfg = build_config(None, overrides)
     cfg_file = write_toml(tmp_path / "l.toml", nested(overrides))
