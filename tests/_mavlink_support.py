@@ -1,6 +1,7 @@
 """Test helpers for the MAVLink tests: a switchable clock, a link + simulated vehicle pair
-on free loopback ports that always cleans up, a background poller, a raw MAVLink sender
-and a tiny UDP relay standing in for a MAVLink router (mavproxy / mavlink-router)."""
+on free loopback ports that always cleans up, a background poller, a raw MAVLink sender,
+a UDP router standing in for BlueOS's mavlink-router (or mavproxy) and a scripted
+QGroundControl-like GCS."""
 
 from __future__ import annotations
 
@@ -180,20 +181,34 @@ def wait_until(
     return cond()
 
 
-class UdpRelay:
-    """A MAVLink router stand-in: listens for the vehicle on a free port (like mavproxy's
-    ``--master=udp:...``) and forwards to ``out_port`` (like ``--out=udpout:...``), both
-    ways. ``tap`` sees every datagram going to the vehicle. While ``paused`` is set,
-    datagrams are dropped both ways (a link outage)."""
+class UdpRouter:
+    """A MAVLink router on loopback standing in for BlueOS's mavlink-router (or mavproxy):
+    the vehicle sends to :attr:`master_port` (the router is on the vehicle's channel 0, as
+    BlueOS's is), and the router sends to each of ``out_ports`` from a socket of its own
+    (UDP client endpoints, like mavproxy's ``--out=udpout:...``). Every datagram is forwarded
+    to every other endpoint, the vehicle's and the clients': stricter than mavlink-router,
+    which sends a targeted message only where its target was seen, so every peer hears every
+    COMMAND_ACK. ``tap`` sees every datagram going to the vehicle; ``drop(source, data)``
+    (source 0 = the vehicle, i = the client of ``out_ports[i - 1]``) drops what it returns
+    True for; while ``paused`` is set, datagrams are dropped both ways (a link outage)."""
 
-    def __init__(self, out_port: int, tap: Callable[[bytes], None] | None = None) -> None:
+    def __init__(
+        self,
+        out_ports: list[int],
+        tap: Callable[[bytes], None] | None = None,
+        drop: Callable[[int, bytes], bool] | None = None,
+    ) -> None:
         self.master = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.master.bind(("127.0.0.1", 0))
-        self.out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.out.bind(("127.0.0.1", 0))
-        self.out_addr = ("127.0.0.1", out_port)
+        self.outs: list[socket.socket] = []
+        for _ in out_ports:
+            out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            out.bind(("127.0.0.1", 0))
+            self.outs.append(out)
+        self.out_addrs = [("127.0.0.1", port) for port in out_ports]
         self.vehicle_addr: tuple[str, int] | None = None
         self.tap = tap
+        self.drop = drop
         self.forwarded = 0
         self.dropped = 0
         self.paused = threading.Event()
@@ -204,27 +219,36 @@ class UdpRelay:
     def master_port(self) -> int:
         return int(self.master.getsockname()[1])
 
+    def _to_vehicle(self, data: bytes) -> None:
+        if self.vehicle_addr is not None:
+            if self.tap is not None:
+                self.tap(data)
+            self.master.sendto(data, self.vehicle_addr)
+
     def _run(self) -> None:
+        socks = [self.master, *self.outs]
         while not self._stop.is_set():
-            ready, _, _ = select.select([self.master, self.out], [], [], 0.01)
+            ready, _, _ = select.select(socks, [], [], 0.01)
             for s in ready:
                 try:
                     data, addr = s.recvfrom(65536)
                 except OSError:
                     continue
-                if self.paused.is_set():
+                source = socks.index(s)
+                if self.paused.is_set() or (self.drop is not None and self.drop(source, data)):
                     self.dropped += 1
                     continue
                 if s is self.master:
                     self.vehicle_addr = addr
-                    self.out.sendto(data, self.out_addr)
-                elif self.vehicle_addr is not None:
-                    if self.tap is not None:
-                        self.tap(data)
-                    self.master.sendto(data, self.vehicle_addr)
+                else:
+                    self._to_vehicle(data)
+                for i, out in enumerate(self.outs):
+                    if out is not s:
+                        with contextlib.suppress(OSError):  # a client not up yet
+                            out.sendto(data, self.out_addrs[i])
                 self.forwarded += 1
 
-    def __enter__(self) -> UdpRelay:
+    def __enter__(self) -> UdpRouter:
         self._thread.start()
         return self
 
@@ -232,13 +256,142 @@ class UdpRelay:
         self._stop.set()
         self._thread.join(timeout=5)
         self.master.close()
-        self.out.close()
+        for out in self.outs:
+            out.close()
+
+
+class UdpRelay(UdpRouter):
+    """A router with one client: the vehicle on :attr:`master_port`, the link on
+    ``out_port`` (both ways)."""
+
+    def __init__(self, out_port: int, tap: Callable[[bytes], None] | None = None) -> None:
+        super().__init__([out_port], tap=tap)
+
+
+class ScriptedGcs:
+    """A QGroundControl-like ground station for tests: system 255, component 190 (QGC's
+    identity) on ``udpin:127.0.0.1:PORT`` (it listens, as QGC does on 14550), sending
+    HEARTBEAT (MAV_TYPE_GCS) at 1 Hz and MANUAL_CONTROL at ``sticks_hz`` (neutral, or what
+    :meth:`set_sticks` says: a joystick at rest or moved), arming and switching modes with
+    COMMAND_LONG and waiting for its own COMMAND_ACK (addressed to 255 / 190). It keeps what
+    it hears: STATUSTEXTs and NAMED_VALUE_FLOATs with their senders, the ACKs addressed to
+    it and to others. Run it with ``with``; :meth:`silence` stops its sending."""
+
+    def __init__(self, sysid: int = 255, compid: int = 190, sticks_hz: float = 4.0) -> None:
+        self.ep = MavlinkEndpoint("udpin:127.0.0.1:0", sysid, compid)
+        self.m = self.ep.mavlink
+        self.sysid, self.compid = sysid, compid
+        self.sticks_period = 1.0 / sticks_hz
+        self.sticks = (0, 0, 500, 0)
+        self.texts: list[tuple[float, int, int, str]] = []  # (time, system, component, text)
+        self.named: dict[str, float] = {}
+        self.acks_ours: list[tuple[int, int]] = []  # (command, result)
+        self.acks_others: list[tuple[int, int, int]] = []  # (command, target sys, target comp)
+        self.heartbeats: dict[tuple[int, int], int] = {}  # (system, component) -> count
+        self.sent_commands: list[int] = []
+        self.silent = threading.Event()
+        self._lock = threading.Lock()
+        self._acked = threading.Condition(self._lock)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    @property
+    def port(self) -> int:
+        """Return the UDP port it listens on."""
+        return self.ep.local_address[1]
+
+    def _send(self, msg: Any) -> None:
+        with self._lock:
+            self.ep.send(msg)
+
+    def _run(self) -> None:
+        m = self.m
+        next_hb = next_sticks = 0.0
+        while not self._stop.is_set():
+            t = time.monotonic()
+            if not self.silent.is_set():
+                if t >= next_hb:
+                    self._send(m.MAVLink_heartbeat_message(m.MAV_TYPE_GCS, 8, 0, 0, 4, 3))
+                    next_hb = t + 1.0
+                if t >= next_sticks:
+                    x, y, z, r = self.sticks
+                    self._send(m.MAVLink_manual_control_message(1, x, y, z, r, 0))
+                    next_sticks = t + self.sticks_period
+            for msg in self.ep.recv(0.005):
+                self._heard(msg, time.monotonic())
+
+    def _heard(self, msg: Any, t: float) -> None:
+        mtype = msg.get_type()
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        with self._lock:
+            if mtype == "HEARTBEAT":
+                self.heartbeats[src] = self.heartbeats.get(src, 0) + 1
+            elif mtype == "STATUSTEXT":
+                text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode()
+                self.texts.append((t, *src, text.rstrip("\x00")))
+            elif mtype == "NAMED_VALUE_FLOAT":
+                name = msg.name if isinstance(msg.name, str) else bytes(msg.name).decode()
+                self.named[name.rstrip("\x00")] = float(msg.value)
+            elif mtype == "COMMAND_ACK":
+                target = (msg.target_system, msg.target_component)
+                if target == (self.sysid, self.compid):
+                    self.acks_ours.append((int(msg.command), int(msg.result)))
+                    self._acked.notify_all()
+                else:
+                    self.acks_others.append((int(msg.command), *target))
+
+    def set_sticks(self, x: int = 0, z: int = 500, r: int = 0) -> None:
+        """Hold the joystick at MANUAL_CONTROL x, z, r (y 0) from now on."""
+        self.sticks = (x, 0, z, r)
+
+    def command(self, name: str, *params: float, timeout_s: float = 3.0) -> int | None:
+        """Send COMMAND_LONG ``name`` (a MAV_CMD name) with ``params`` to vehicle 1 /
+        component 1 and return the MAV_RESULT of its COMMAND_ACK addressed to this GCS
+        (None if none came within ``timeout_s``)."""
+        m = self.m
+        cmd = int(getattr(m, name))
+        p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
+        with self._lock:
+            start = len(self.acks_ours)
+            self.sent_commands.append(cmd)
+            self.ep.send(m.MAVLink_command_long_message(1, 1, cmd, 0, *p))
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                for c, result in self.acks_ours[start:]:
+                    if c == cmd:
+                        return result
+                self._acked.wait(max(0.0, deadline - time.monotonic()))
+        return None
+
+    def set_mode(self, mode: int) -> int | None:
+        """Switch the vehicle to ArduSub mode ``mode`` (MAV_CMD_DO_SET_MODE); the result."""
+        return self.command("MAV_CMD_DO_SET_MODE", 1.0, float(mode))
+
+    def arm(self, on: bool = True) -> int | None:
+        """Arm (or disarm) the vehicle (MAV_CMD_COMPONENT_ARM_DISARM); the result."""
+        return self.command("MAV_CMD_COMPONENT_ARM_DISARM", 1.0 if on else 0.0)
+
+    def texts_from(self, system: int, component: int) -> list[str]:
+        """Return the STATUSTEXTs heard from (``system``, ``component``), in order."""
+        with self._lock:
+            return [x for _, s_, c, x in self.texts if (s_, c) == (system, component)]
+
+    def __enter__(self) -> ScriptedGcs:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self.ep.close()
 
 
 __all__ = [
     "Poller",
+    "ScriptedGcs",
     "SwitchableClock",
     "UdpRelay",
+    "UdpRouter",
     "default_config",
     "link_and_vehicle",
     "make_config",

@@ -390,7 +390,7 @@ class MavlinkLink:
             )
         for msgid, hz, stream in asked:
             self.counters["telemetry_requested"] += 1
-            result = self._command_long(
+            result = self.command_long(
                 m.MAV_CMD_SET_MESSAGE_INTERVAL, [float(msgid), 1e6 / hz], retries=0
             )
             if result != m.MAV_RESULT_ACCEPTED:
@@ -414,7 +414,7 @@ class MavlinkLink:
         wait until HEARTBEAT reports it. Raises HandshakeError if refused or not seen."""
         m = self.mavlink
         name = _MODE_NAMES.get(mode, str(mode))
-        result = self._command_long(
+        result = self.command_long(
             m.MAV_CMD_DO_SET_MODE, [float(m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(mode)]
         )
         if result is None:
@@ -435,7 +435,7 @@ class MavlinkLink:
         """Arm with MAV_CMD_COMPONENT_ARM_DISARM and wait for the armed flag in HEARTBEAT.
         Raises HandshakeError on refusal, a missing COMMAND_ACK or no armed flag in time."""
         m = self.mavlink
-        result = self._command_long(m.MAV_CMD_COMPONENT_ARM_DISARM, [1.0])
+        result = self.command_long(m.MAV_CMD_COMPONENT_ARM_DISARM, [1.0])
         if result is None:
             raise HandshakeError(f"no COMMAND_ACK for arming{self._last_text()}")
         if result != m.MAV_RESULT_ACCEPTED:
@@ -482,7 +482,7 @@ class MavlinkLink:
         self._active = False
         self._command = (0.0, 0.0, 0.0)
         self._send_neutral_now()
-        result = self._command_long(
+        result = self.command_long(
             m.MAV_CMD_COMPONENT_ARM_DISARM,
             [0.0],
             timeout_s=timeout_s if timeout_s is not None else self.cfg.ack_timeout_s,
@@ -766,15 +766,17 @@ class MavlinkLink:
             log.warning("mavlink: vehicle armed in %s: handed to us", tel.mode_name)
             self._taken_over = ""
 
-    def _command_long(
+    def command_long(
         self,
         command: int,
         params: list[float],
         retries: int | None = None,
         timeout_s: float | None = None,
     ) -> int | None:
-        """Send COMMAND_LONG (with re-sends) and return the vehicle's MAV_RESULT, or None
-        if no COMMAND_ACK for ``command`` came."""
+        """Send COMMAND_LONG ``command`` with ``params`` to the autopilot (``retries``
+        re-sends, each waiting ``timeout_s``; the config's by default) and return the
+        MAV_RESULT of its COMMAND_ACK addressed to us (our system and component), or None if
+        none came. ACKs for another peer on the same channel (a pilot's GCS) never count."""
         p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
         tries = 1 + (self.cfg.command_retries if retries is None else retries)
         wait = self.cfg.ack_timeout_s if timeout_s is None else timeout_s
