@@ -19,7 +19,7 @@ from common import keys
 from common.bus import Bus, Inbox, open_session
 from common.clock import now
 from common.config import Config, build_config
-from common.messages import Estimate, Health, Message, Plan, PowerCommand
+from common.messages import Estimate, Health, Message, Plan, PowerCommand, VehicleStatus
 from common.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
 
 M = TypeVar("M", bound=Message)
@@ -154,4 +154,51 @@ def test_planner_wakes_plans_sleeps_and_stops_cleanly(
             assert tail is not None, "no final sleep command"
     finally:
         group.stop()
+        bus.close()
+
+
+def test_planner_holds_while_the_vehicle_is_not_engaged_and_plans_afresh_when_it_is(
+    setup: tuple[Config, Path], tmp_path: Path
+) -> None:
+    """The actuator reports the vehicle not engaged (the pilot has it): the planner stops
+    waking vision and sends it to sleep; engaged again, it wakes at once and plans from the
+    fresh estimate even far from the last plan's prediction (void after the pause)."""
+    cfg, cfg_file = setup
+    vid = cfg.bus.vehicle_id
+    bus: Bus = open_session(cfg, "vision")
+    actuator: Bus = open_session(cfg, "actuator", alive=False)
+    power: Inbox[PowerCommand] = Inbox(maxsize=256)
+    plans: Inbox[Plan] = Inbox(maxsize=256)
+    bus.subscribe(keys.power_key(vid), PowerCommand, power.put)
+    bus.subscribe(keys.plan_key(vid), Plan, plans.put)
+
+    def status(engaged: bool) -> None:
+        actuator.publish(keys.status_key(vid), VehicleStatus(
+            stamp=now(), k=0, armed=engaged, mode="GUIDED", attitude=[0.0] * 3, depth=3.0,
+            link_ok=True, engaged=engaged,
+        ))  # fmt: skip
+
+    group = ProcessGroup([ServiceSpec("planner")], config=cfg_file, log_dir=tmp_path)
+    try:
+        with group:
+            group.wait_alive(bus, timeout=START_TIMEOUT_S)
+            wake1 = next_power(power, "awake")  # no status heard yet: it triggers as always
+            bus.publish(keys.estimate_key(vid), estimate_for(wake1, list(cfg.scenario.x_in)))
+            assert next_message(plans).k_start == wake1.k
+            status(False)
+            held = first_match(power, lambda c: c.state == "asleep" and c.until_k == -1, 6.0)
+            assert held is not None, group.log_tail("planner")
+            assert first_match(power, lambda c: c.state == "awake", 1.5) is None  # holding
+            assert plans.drain() == []
+            status(True)
+            t_engaged = now()
+            wake = next_power(power, "awake")
+            assert now() - t_engaged < 1.0
+            far = [-2.0, -0.3, 0.2, -0.2]  # the jump gate would refuse it against plan 1
+            bus.publish(keys.estimate_key(vid), estimate_for(wake, far))
+            plan = next_message(plans)
+            assert plan.k_start == wake.k and plan.states[0] == pytest.approx(far)
+    finally:
+        group.stop()
+        actuator.close()
         bus.close()
