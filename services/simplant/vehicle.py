@@ -527,6 +527,7 @@ class ArduSubVehicle:
         self.counters["commands"] += 1
         m = self.mavlink
         p1, p2 = float(msg.param1), float(msg.param2)
+        requested: int | None = None  # a message asked for by REQUEST_MESSAGE
         if command == m.MAV_CMD_COMPONENT_ARM_DISARM:
             if p1 == 1.0:
                 result = self._arm(t)
@@ -542,18 +543,20 @@ class ArduSubVehicle:
             p3 = float(msg.param3)
             result = m.MAV_RESULT_DENIED if p3 != 0.0 else self._set_interval(p1, p2, ch)
         elif command == m.MAV_CMD_REQUEST_MESSAGE:
-            # handle_command_request_message: FAILED for an id it has no message for
+            # handle_command_request_message: FAILED for an id it has no message for; the
+            # message is queued (send_message) and so leaves after the ACK
             result = m.MAV_RESULT_FAILED
-            if math.isfinite(p1) and int(p1) == m.MAVLINK_MSG_ID_HEARTBEAT:
-                self._send_heartbeat((ch,))
-                result = m.MAV_RESULT_ACCEPTED
-            elif math.isfinite(p1) and int(p1) in _STREAMABLE:
-                self._send_message(int(p1), t, ch)
+            if math.isfinite(p1) and (int(p1) in _STREAMABLE or int(p1) == 0):
+                requested = int(p1)
                 result = m.MAV_RESULT_ACCEPTED
         else:
             result = m.MAV_RESULT_UNSUPPORTED
             self._log_once(f"cmd{command}", f"vehicle: command {command} unsupported")
         self._ack(msg, command, result, ch)
+        if requested == m.MAVLINK_MSG_ID_HEARTBEAT:
+            self._send_heartbeat((ch,))
+        elif requested is not None:
+            self._send_message(requested, t, ch)
 
     def _ack(self, msg: Any, command: int, result: int, ch: _Channel) -> None:
         """COMMAND_ACK on the channel the command came in on, addressed to its sender
@@ -709,7 +712,7 @@ class ArduSubVehicle:
     def _heading_cdeg(self) -> int:
         """Return the heading as ArduPilot's ``ahrs.yaw_sensor``: NED yaw in centidegrees,
         0..35999."""
-        return int(math.degrees(self._yaw_ned) * 100.0) % 36000
+        return int((math.degrees(self._yaw_ned) % 360.0) * 100.0) % 36000
 
     def _send_message(self, mid: int, t: float, ch: _Channel) -> None:
         """Send message ``mid`` (one of _STREAMABLE) on channel ``ch`` at time ``t``."""
