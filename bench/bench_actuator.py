@@ -17,6 +17,7 @@ from typing import Any
 import msgspec
 
 from common.config import build_config
+from seaservo.demo import PILOTLESS
 from services.actuator.mavlink_link import MavlinkLink
 from services.simplant.vehicle import ArduSubVehicle
 
@@ -24,9 +25,12 @@ from services.simplant.vehicle import ArduSubVehicle
 def _pair(command_mode: str, key_file: str) -> tuple[MavlinkLink, ArduSubVehicle]:
     cfg = build_config(
         None,
-        {
+        PILOTLESS  # no pilot: the link arms the vehicle (engage = "auto")
+        | {
             "mavlink.url": "udpin:127.0.0.1:0",
             "mavlink.command_mode": command_mode,
+            # ArduSub takes MANUAL_CONTROL only from its GCS ids
+            "mavlink.identity": "gcs" if command_mode == "manual_control" else "companion",
             "mavlink.signing_key_file": key_file,
             "vehicle.signing_key_file": key_file,
         },
