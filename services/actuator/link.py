@@ -21,9 +21,23 @@ from typing import Protocol
 
 from common.config import Config, Limits
 
-__all__ = ["LoggingLink", "MavlinkVehicleLink", "SentCommand", "VehicleLink", "open_link"]
+__all__ = [
+    "SEVERITY_INFO",
+    "SEVERITY_NOTICE",
+    "SEVERITY_WARNING",
+    "LoggingLink",
+    "MavlinkVehicleLink",
+    "SentCommand",
+    "VehicleLink",
+    "open_link",
+]
 
 log = logging.getLogger("seaservo.actuator.link")
+
+#: MAV_SEVERITY of what the actuator tells the pilot (VehicleLink.notify)
+SEVERITY_WARNING = 4
+SEVERITY_NOTICE = 5
+SEVERITY_INFO = 6
 
 
 class VehicleLink(Protocol):

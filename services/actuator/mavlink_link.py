@@ -33,7 +33,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Final
+from typing import Any
 
 from common.config import Limits, Mavlink
 from common.mavlink_io import MavlinkEndpoint, load_signing_key
@@ -43,6 +43,7 @@ from common.vehicle_frame import (
     paper_to_body,
     paper_to_manual_control,
 )
+from services.actuator.link import SEVERITY_INFO, SEVERITY_NOTICE, SEVERITY_WARNING
 
 __all__ = [
     "GUIDED_VELOCITY_TYPE_MASK",
@@ -63,10 +64,6 @@ _MODE_MANUAL = 19
 _MODE_NAMES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 7: "CIRCLE"}
 _MODE_NAMES |= {9: "SURFACE", 16: "POSHOLD", 19: "MANUAL", 20: "MOTOR_DETECT", 21: "SURFTRAK"}
 _GRAVITY = 9.80665
-#: MAV_SEVERITY of the STATUSTEXTs the link sends
-SEVERITY_WARNING: Final = 4
-SEVERITY_NOTICE: Final = 5
-SEVERITY_INFO: Final = 6
 #: STATUSTEXT text and NAMED_VALUE_FLOAT name lengths (MAVLink char[50], char[10])
 _TEXT_LEN = 50
 _NAME_LEN = 10

@@ -43,7 +43,7 @@ from common.clock import StepClock, now
 from common.config import Config
 from common.messages import Command, Health, Plan, VehicleStatus
 from services.actuator.buffer import PlanBuffer
-from services.actuator.link import LinkStatus, VehicleLink
+from services.actuator.link import SEVERITY_INFO, SEVERITY_WARNING, LinkStatus, VehicleLink
 
 __all__ = ["ActuatorService"]
 
@@ -58,18 +58,15 @@ STATUS_PERIOD_S: Final = 0.5
 EXIT_LINK_FAILED: Final = 3
 #: After a failed re-handshake, the next try comes no sooner than this, s.
 RECONNECT_PERIOD_S: Final = 1.0
-#: MAV_SEVERITY of the service's STATUSTEXTs (warning, info)
-_WARNING: Final = 4
-_INFO: Final = 6
 #: What the pilot is told when the flow of plans changes while engaged (STATUSTEXT <= 50
 #: characters): the actuator's own view (a plan's status, running out of plan, the
 #: planner's liveliness), not a guess at the cause
 _FLOW_TEXTS: Final = {
-    "ok": (_INFO, "seaservo: planning again"),
-    "fallback": (_WARNING, "seaservo: solver fallback (shifted plan)"),
-    "hold": (_WARNING, "seaservo: solver failing, holding still"),
-    "no_plan": (_WARNING, "seaservo: no plan, holding (target lost?)"),
-    "planner_lost": (_WARNING, "seaservo: planner lost, holding"),
+    "ok": (SEVERITY_INFO, "seaservo: planning again"),
+    "fallback": (SEVERITY_WARNING, "seaservo: solver fallback (shifted plan)"),
+    "hold": (SEVERITY_WARNING, "seaservo: solver failing, holding still"),
+    "no_plan": (SEVERITY_WARNING, "seaservo: no plan, holding (target lost?)"),
+    "planner_lost": (SEVERITY_WARNING, "seaservo: planner lost, holding"),
 }
 
 
