@@ -37,6 +37,7 @@ __all__ = [
     "Mavlink",
     "Mpc",
     "PlannerService",
+    "Recorder",
     "Scenario",
     "Target",
     "Trigger",
@@ -88,13 +89,17 @@ class Cost(_Section):
 
 
 class Camera(_Section):
-    """Pinhole camera: angles of view a (horizontal), b (vertical) in degrees, image size."""
+    """The camera: angles of view a (horizontal), b (vertical) in degrees as constraints
+    (8a)-(8b) use them, image size, mounting, and ``calibration_file``: OpenCV's camera
+    calibration (``camera_matrix``, ``distortion_coefficients``, as ``seaservo calibrate``
+    and OpenCV's calibration tools write it); "" = the ideal pinhole of a and b."""
 
     a_deg: float
     b_deg: float
     width: int
     height: int
     mount_xyz_m: list[float]
+    calibration_file: str
 
 
 class Target(_Section):
@@ -138,10 +143,20 @@ class Water(_Section):
 
 
 class Vision(_Section):
-    """Frame source of the vision service (``source``: "sim", "device:N" or "file:PATH")
-    and the pose estimator settings (services/vision/estimator.py, docs/vision.md)."""
+    """Frame source of the vision service (``source``: "sim", "device:N", "file:PATH",
+    "rtsp://...", "rtp://HOST:PORT" or "sdp:PATH"), how a network stream is read
+    (``stream_*`` and ``rtsp_transport``, services/vision/stream.py), the frames it shows the
+    pilot (``wake_frames``), and the pose estimator settings (services/vision/estimator.py,
+    docs/vision.md)."""
 
     source: str
+    stream_timeout_s: float
+    stream_reconnect_min_s: float
+    stream_reconnect_max_s: float
+    stream_latency_s: float
+    rtsp_transport: Literal["tcp", "udp"]
+    wake_frames: bool
+    wake_frame_quality: int
     refine: Literal["edges", "subpix", "contour", "none"]
     pose: Literal["4dof", "6dof"]
     max_reproj_px: float
@@ -153,32 +168,85 @@ class Vision(_Section):
     roi_min_px: int
 
     def __post_init__(self) -> None:
+        rtp = re.fullmatch(r"rtp://[^:/\s]+:(\d{1,5})/?", self.source)
         if not (
             self.source == "sim"
             or (self.source.startswith("device:") and len(self.source) > 7)
             or (self.source.startswith("file:") and len(self.source) > 5)
+            or (self.source.startswith("sdp:") and len(self.source) > 4)
+            or re.fullmatch(r"rtsps?://[^/\s]+(/\S*)?", self.source) is not None
+            or (rtp is not None and 0 < int(rtp.group(1)) < 65536)
         ):
             raise ValueError(
-                f"vision.source = {self.source!r}: use 'sim', 'device:N' or 'file:PATH'"
+                f"vision.source = {self.source!r}: use 'sim', 'device:N', 'file:PATH', "
+                "'rtsp://HOST[:PORT]/PATH', 'rtp://HOST:PORT' or 'sdp:PATH'"
+            )
+        for name in ("stream_timeout_s", "stream_reconnect_min_s", "stream_reconnect_max_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.05 <= value <= 600.0):
+                raise ValueError(f"vision.{name} = {value} outside [0.05, 600] s")
+        if self.stream_reconnect_min_s > self.stream_reconnect_max_s:
+            raise ValueError("vision.stream_reconnect_min_s exceeds vision.stream_reconnect_max_s")
+        if not (math.isfinite(self.stream_latency_s) and 0.0 <= self.stream_latency_s <= 5.0):
+            raise ValueError(f"vision.stream_latency_s = {self.stream_latency_s} outside [0, 5] s")
+        if not 1 <= self.wake_frame_quality <= 100:
+            raise ValueError(
+                f"vision.wake_frame_quality = {self.wake_frame_quality} outside 1..100"
             )
 
 
 class Simplant(_Section):
     """The simulated world's process (services/simplant/service.py): ``substeps`` samples
     of the vehicle's applied velocity per control step, and ``camera_fps`` (Hz), the frame
-    rate of the simulated camera while vision asks for frames. ``occlusions``: mission-time
-    windows [t_start, t_end] (s after step 0) in which the target is hidden from the camera
-    (frames show only water): fault injection for the lost-target tests.
-    ``frame_encoding``: the pixel format of the frames it publishes, "gray8" (what the
-    pose estimator uses; a third of the bytes on the bus) or "bgr8" (colour, e.g. to see
-    the water's colour in the viewer)."""
+    rate of the simulated camera. ``camera_output``: "stream", H.264 over RTP all the time
+    as a BlueROV2's camera sends it (to the UDP destinations ``stream_rtp`` and / or the
+    RTSP server ``stream_rtsp`` = "HOST:PORT/PATH"; encoder ``stream_preset`` /
+    ``stream_crf``, a keyframe every ``stream_gop`` frames; services/simplant/stream.py),
+    or "zenoh", raw frames on ``simplant/frame`` only while vision asks (unit tests), in
+    the pixel format ``frame_encoding``: "gray8" (what the estimator uses) or "bgr8".
+    ``pitch_per_surge`` (rad per m/s) and ``roll_per_yaw_rate`` (rad per rad/s): the
+    attitude the vehicle takes when it moves, as the camera sees it (0: the paper's level
+    vehicle). ``occlusions``: mission-time windows [t_start, t_end] (s after step 0) in
+    which the target is hidden from the camera (frames show only water): fault injection
+    for the lost-target tests."""
 
     substeps: int
     camera_fps: float
     frame_encoding: Literal["gray8", "bgr8"]
+    camera_output: Literal["stream", "zenoh"]
+    stream_rtp: list[str]
+    stream_rtsp: str
+    stream_gop: int
+    stream_crf: int
+    stream_preset: Literal["ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow"]
+    pitch_per_surge: float
+    roll_per_yaw_rate: float
     occlusions: list[list[float]] = msgspec.field(default_factory=list)
 
     def __post_init__(self) -> None:
+        for entry in self.stream_rtp:
+            host, sep, port = entry.rpartition(":")
+            if not (sep and host and port.isdigit() and 0 < int(port) < 65536):
+                raise ValueError(f"simplant.stream_rtp entry {entry!r} must be HOST:PORT")
+        if self.stream_rtsp:
+            hostport = self.stream_rtsp.partition("/")[0]
+            host, sep, port = hostport.rpartition(":")
+            if not (sep and host and port.isdigit() and 0 < int(port) < 65536):
+                raise ValueError(
+                    f"simplant.stream_rtsp = {self.stream_rtsp!r} must be HOST:PORT/PATH"
+                )
+        if self.camera_output == "stream" and not (self.stream_rtp or self.stream_rtsp):
+            raise ValueError(
+                "simplant.camera_output = 'stream' needs simplant.stream_rtp or stream_rtsp"
+            )
+        if not 1 <= self.stream_gop <= 600:
+            raise ValueError(f"simplant.stream_gop = {self.stream_gop} outside 1..600 frames")
+        if not 0 <= self.stream_crf <= 51:
+            raise ValueError(f"simplant.stream_crf = {self.stream_crf} outside 0..51")
+        for name in ("pitch_per_surge", "roll_per_yaw_rate"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and abs(value) <= 5.0):
+                raise ValueError(f"simplant.{name} = {value} outside [-5, 5]")
         if not 1 <= self.substeps <= 100:
             raise ValueError(f"simplant.substeps = {self.substeps} outside [1, 100]")
         if not (math.isfinite(self.camera_fps) and 0.5 <= self.camera_fps <= 120.0):
@@ -482,6 +550,26 @@ class Deploy(_Section):
             raise ValueError(f"deploy.max_restarts = {self.max_restarts} outside [0, 1000]")
 
 
+class Recorder(_Section):
+    """The topside recorder (services/recorder): ``camera_stream``, a camera stream to
+    show the pilot besides the frames of each wake (an RTSP URL or ``rtp://HOST:PORT``;
+    "" = none), of which only keyframes are decoded, at most ``camera_hz`` per second."""
+
+    camera_stream: str
+    camera_hz: float
+
+    def __post_init__(self) -> None:
+        if self.camera_stream and not self.camera_stream.startswith(
+            ("rtsp://", "rtsps://", "rtp://", "sdp:")
+        ):
+            raise ValueError(
+                f"recorder.camera_stream = {self.camera_stream!r}: use rtsp://..., "
+                "rtp://HOST:PORT or sdp:PATH"
+            )
+        if not (math.isfinite(self.camera_hz) and 0.01 <= self.camera_hz <= 30.0):
+            raise ValueError(f"recorder.camera_hz = {self.camera_hz} outside [0.01, 30]")
+
+
 class Config(_Section):
     """The whole configuration, one Struct per TOML section."""
 
@@ -501,6 +589,7 @@ class Config(_Section):
     actuator: Actuator
     planner: PlannerService
     simplant: Simplant
+    recorder: Recorder
     deploy: Deploy
 
     @property
@@ -872,3 +961,25 @@ def _validate_vision(cfg: Config) -> None:
     _require(vis.edge_margin_px >= 0.0, "'vision.edge_margin_px' must be >= 0")
     _require(vis.roi_margin >= 0.0, "'vision.roi_margin' must be >= 0")
     _require(vis.roi_min_px >= 16, "'vision.roi_min_px' must be >= 16")
+    if cam.calibration_file:
+        _validate_calibration(cfg)
+
+
+def _validate_calibration(cfg: Config) -> None:
+    """Check ``camera.calibration_file``: readable, of the configured image size, and
+    seeing at least the angles of view a, b that constraints (8a)-(8b) are built with."""
+    from common.optics import CalibrationError, Intrinsics, calibrated_fov_deg
+
+    cam = cfg.camera
+    try:
+        intr = Intrinsics.from_config(cfg)
+    except CalibrationError as exc:
+        raise ConfigError(f"'camera.calibration_file': {exc}") from exc
+    a, b = calibrated_fov_deg(intr)
+    for key, claimed, seen in (("camera.a_deg", cam.a_deg, a), ("camera.b_deg", cam.b_deg, b)):
+        _require(
+            claimed <= seen + 0.05,
+            f"'{key}' = {claimed:g} deg, but the calibrated lens ({cam.calibration_file}) sees "
+            f"only {seen:.2f} deg whole: set '{key}' <= {math.floor(seen * 100) / 100:g}, or "
+            "constraint (8a)-(8b) would keep the target in a view the camera does not have",
+        )

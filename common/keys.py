@@ -11,6 +11,7 @@ simplant/frame              Frame           simplant   vision
 simplant/truth              Truth           simplant   tests, telemetry (never control)
 vision/estimate             Estimate        vision     planner
 vision/camera               PowerCommand    vision     simplant (the camera source)
+vision/frame                Frame (jpeg)    vision     recorder (the frame of each wake)
 planner/plan                Plan            planner    actuator
 planner/power               PowerCommand    planner    vision
 actuator/command            Command         actuator   tests, telemetry
@@ -58,6 +59,7 @@ __all__ = [
     "status_key",
     "subscribed_keys",
     "truth_key",
+    "wake_frame_key",
 ]
 
 ROOT: Final = "seaservo"
@@ -92,6 +94,12 @@ def truth_key(vehicle_id: str) -> str:
 def estimate_key(vehicle_id: str) -> str:
     """Return the key of pose estimates: vision -> planner; :class:`Estimate`."""
     return _key(vehicle_id, "vision", "estimate")
+
+
+def wake_frame_key(vehicle_id: str) -> str:
+    """Return the key of the frame vision processed at a wake (JPEG, for the pilot and the
+    recorder): vision -> recorder; :class:`Frame`."""
+    return _key(vehicle_id, "vision", "frame")
 
 
 def camera_key(vehicle_id: str) -> str:
@@ -155,6 +163,7 @@ _TOPIC_TYPES: Final[dict[tuple[str, str], type[Message]]] = {
     ("simplant", "truth"): Truth,
     ("vision", "estimate"): Estimate,
     ("vision", "camera"): PowerCommand,
+    ("vision", "frame"): Frame,
     ("planner", "plan"): Plan,
     ("planner", "power"): PowerCommand,
     ("actuator", "command"): Command,

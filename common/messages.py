@@ -23,11 +23,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from typing import Any, ClassVar, Literal, TypeVar
+from typing import Any, ClassVar, Final, Literal, TypeVar
 
 import msgspec
 
 __all__ = [
+    "CAMERA_UNAVAILABLE",
     "MESSAGE_TYPES",
     "Command",
     "DecodeError",
@@ -180,6 +181,11 @@ class Frame(Message, tag="frame", kw_only=True):
             )
         if channels is None and not self.data:
             _fail("shape", f"empty {self.encoding} image")
+
+
+#: ``Estimate.reason`` when the frame source cannot give a frame now (a camera stream that
+#: is lost and reconnecting, a device that failed): no other estimate comes for that wake.
+CAMERA_UNAVAILABLE: Final = "camera_unavailable"
 
 
 class Estimate(Message, tag="estimate", kw_only=True):

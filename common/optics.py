@@ -29,7 +29,19 @@ Pixels follow OpenCV: integer coordinates are pixel centres, the image spans
 fy = (H/2) / tan(b/2) and the principal point is the image centre, which in this
 convention is cx = W/2 - 0.5, cy = H/2 - 0.5 (W/2, H/2 in the convention where pixel i
 covers [i, i+1)). The image borders are then exactly the rays at +-a/2, +-b/2 of (8a)-(8b).
-There is no lens distortion in the model.
+
+A real lens comes from OpenCV's calibration (``camera.calibration_file``:
+``camera_matrix`` and ``distortion_coefficients``, :func:`load_calibration`): then the
+intrinsics are those of the file and ``Intrinsics.dist`` holds OpenCV's radial-tangential
+coefficients (k1, k2, p1, p2[, k3[, k4, k5, k6]]). Every projection here gives *ideal*
+pixels (the pinhole of K); :meth:`Intrinsics.distort` maps them to where the lens puts
+them in the image and :meth:`Intrinsics.undistort` back, with OpenCV's model, so that the
+renderer (which distorts) and the estimator (which undistorts) share one lens.
+
+Attitude: the paper's vehicle is level. :func:`camera_pose` and the projections take an
+optional ``attitude`` = (roll, pitch) (rad, FRD: roll positive starboard down, pitch
+positive nose up), composed as R_GB = Rz(-psi) Ry(pitch) Rx(roll) (psi positive to port
+is a negative rotation about G's downward z).
 """
 
 from __future__ import annotations
@@ -37,6 +49,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -48,9 +61,12 @@ if TYPE_CHECKING:
 __all__ = [
     "R_BC",
     "R_GM",
+    "CalibrationError",
     "Intrinsics",
     "Vector",
+    "calibrated_fov_deg",
     "camera_pose",
+    "load_calibration",
     "project_points",
     "project_points_with_jacobian",
     "rotation_G_from_body",
@@ -62,6 +78,17 @@ __all__ = [
 FloatArray = npt.NDArray[np.float64]
 #: A state [chi, y, z, psi] (m, rad) or a mount offset [x, y, z] (m): a sequence or an array.
 Vector = Sequence[float] | npt.NDArray[np.float64]
+#: Roll and pitch (rad, FRD) of the vehicle; (0, 0) is the paper's level vehicle.
+Attitude = tuple[float, float]
+LEVEL: Attitude = (0.0, 0.0)
+#: Numbers of OpenCV distortion coefficients this model evaluates (radial-tangential and
+#: rational); the thin-prism and tilted models (12, 14) are refused.
+_DIST_SIZES = (0, 4, 5, 8)
+
+
+class CalibrationError(ValueError):
+    """A camera calibration file that cannot be used; the message names the file."""
+
 
 #: Columns are the camera axes (x_C, y_C, z_C) in the body frame: x_C = y_B, y_C = z_B,
 #: z_C = x_B.
@@ -79,7 +106,8 @@ def wrap_angle(angle: float) -> float:
 
 @dataclass(frozen=True)
 class Intrinsics:
-    """Pinhole intrinsics in pixels (OpenCV convention, see the module docstring)."""
+    """Pinhole intrinsics in pixels (OpenCV convention, see the module docstring) and the
+    lens distortion ``dist`` (OpenCV's coefficients; () = none)."""
 
     fx: float
     fy: float
@@ -87,6 +115,7 @@ class Intrinsics:
     cy: float
     width: int
     height: int
+    dist: tuple[float, ...] = ()
 
     @classmethod
     def from_angles(cls, a: float, b: float, width: int, height: int) -> Intrinsics:
@@ -102,13 +131,62 @@ class Intrinsics:
 
     @classmethod
     def from_config(cls, cfg: Config) -> Intrinsics:
-        """Return the intrinsics of ``cfg.camera`` (angles a, b and image size)."""
-        return cls.from_angles(cfg.a, cfg.b, cfg.camera.width, cfg.camera.height)
+        """Return the intrinsics of ``cfg.camera``: those of ``calibration_file`` (read
+        here; raises CalibrationError), or the pinhole of the angles a, b and image size."""
+        cam = cfg.camera
+        if cam.calibration_file:
+            return load_calibration(cam.calibration_file, cam.width, cam.height)
+        return cls.from_angles(cfg.a, cfg.b, cam.width, cam.height)
 
     @property
     def K(self) -> FloatArray:
         """The 3x3 camera matrix, px."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def distorted(self) -> bool:
+        """Return whether the lens has a non-zero distortion."""
+        return any(v != 0.0 for v in self.dist)
+
+    @property
+    def dist_array(self) -> FloatArray | None:
+        """The distortion coefficients as OpenCV takes them (None when there are none)."""
+        return np.array(self.dist, dtype=np.float64) if self.distorted else None
+
+    def distort(self, uv: npt.ArrayLike) -> FloatArray:
+        """Return where the lens images the ideal pixels ``uv`` (n, 2): OpenCV's
+        radial-tangential (and rational) model applied to the normalised coordinates."""
+        pts = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        if not self.distorted:
+            return pts.copy()
+        d = np.zeros(8)
+        d[: len(self.dist)] = self.dist
+        k1, k2, p1, p2, k3, k4, k5, k6 = d
+        x = (pts[:, 0] - self.cx) / self.fx
+        y = (pts[:, 1] - self.cy) / self.fy
+        r2 = x * x + y * y
+        radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        return np.column_stack((self.fx * xd + self.cx, self.fy * yd + self.cy))
+
+    def undistort(self, uv: npt.ArrayLike) -> FloatArray:
+        """Return the ideal pixels (n, 2) of image pixels ``uv`` (the inverse of
+        :meth:`distort`, by ``cv2.undistortPoints`` with P = K)."""
+        pts = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        if not self.distorted:
+            return pts.copy()
+        import cv2
+
+        out = cv2.undistortPoints(
+            pts.reshape(-1, 1, 2),
+            self.K,
+            self.dist_array,
+            R=None,
+            P=self.K,
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10),
+        )
+        return np.asarray(out, dtype=np.float64).reshape(-1, 2)
 
     def contains(self, uv: npt.ArrayLike, margin_px: float = 0.0) -> bool:
         """Return True if every point of ``uv`` (n, 2) lies inside the image by ``margin_px``."""
@@ -122,19 +200,117 @@ class Intrinsics:
         )
 
 
-def rotation_G_from_body(psi: float) -> FloatArray:
-    """Return R_GB (columns: body axes in G) for heading ``psi`` (rad, positive to port)."""
+def load_calibration(path: str | Path, width: int, height: int) -> Intrinsics:
+    """Return the intrinsics and distortion of an OpenCV calibration file (YAML, XML or
+    JSON as ``cv2.FileStorage`` writes: ``camera_matrix`` 3x3, ``distortion_coefficients``
+    of 4, 5 or 8 values, and ``image_width`` / ``image_height`` when present).
+
+    Raises CalibrationError naming the file when it is missing, unreadable, incomplete,
+    not finite, of another image size than ``width`` x ``height``, or of a distortion
+    model this code does not evaluate.
+    """
+    import cv2
+
+    p = Path(path)
+    if not p.is_file():
+        raise CalibrationError(f"camera calibration file not found: {p}")
+    try:
+        fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
+    except cv2.error as exc:
+        raise CalibrationError(f"{p}: not an OpenCV calibration file ({exc.err})") from exc
+    try:
+        if not fs.isOpened():
+            raise CalibrationError(f"{p}: cannot be read as an OpenCV calibration file")
+        K = fs.getNode("camera_matrix").mat()
+        dist_node = fs.getNode("distortion_coefficients")
+        dist = dist_node.mat() if not dist_node.empty() else np.zeros((1, 5))
+        w_node, h_node = fs.getNode("image_width"), fs.getNode("image_height")
+        size = (
+            (int(w_node.real()), int(h_node.real()))
+            if not w_node.empty() and not h_node.empty()
+            else None
+        )
+    finally:
+        fs.release()
+    if K is None or np.asarray(K).shape != (3, 3):
+        raise CalibrationError(f"{p}: needs a 3x3 camera_matrix")
+    K = np.asarray(K, dtype=np.float64)
+    d = np.asarray(dist if dist is not None else np.zeros(5), dtype=np.float64).reshape(-1)
+    if not (np.all(np.isfinite(K)) and np.all(np.isfinite(d))):
+        raise CalibrationError(f"{p}: camera_matrix and distortion_coefficients must be finite")
+    if d.size not in _DIST_SIZES:
+        raise CalibrationError(
+            f"{p}: {d.size} distortion coefficients; this model takes 4, 5 or 8 "
+            "(radial-tangential, rational), not the thin-prism or tilted ones"
+        )
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or K[0, 1] != 0.0 or K[2].tolist() != [0.0, 0.0, 1.0]:
+        raise CalibrationError(f"{p}: camera_matrix must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
+    if size is not None and size != (width, height):
+        raise CalibrationError(
+            f"{p}: calibrated at {size[0]}x{size[1]}, the camera is configured "
+            f"{width}x{height} (camera.width / camera.height)"
+        )
+    return Intrinsics(
+        fx=float(K[0, 0]),
+        fy=float(K[1, 1]),
+        cx=float(K[0, 2]),
+        cy=float(K[1, 2]),
+        width=width,
+        height=height,
+        dist=tuple(float(v) for v in d),
+    )
+
+
+def calibrated_fov_deg(intr: Intrinsics) -> tuple[float, float]:
+    """Return the angles of view (a, b) in degrees that the camera sees whole: twice the
+    smallest half-angle from the optical axis to the image border, horizontally and
+    vertically, with the lens distortion undone (what constraints (8a)-(8b) may use)."""
+    W, H = intr.width, intr.height
+    n = 64
+    xs, ys = np.linspace(-0.5, W - 0.5, n), np.linspace(-0.5, H - 0.5, n)
+    left = np.column_stack((np.full(n, -0.5), ys))
+    right = np.column_stack((np.full(n, W - 0.5), ys))
+    top = np.column_stack((xs, np.full(n, -0.5)))
+    bottom = np.column_stack((xs, np.full(n, H - 0.5)))
+    half_a = min(
+        abs(float(np.max(intr.undistort(left)[:, 0])) - intr.cx),
+        abs(float(np.min(intr.undistort(right)[:, 0])) - intr.cx),
+    )
+    half_b = min(
+        abs(float(np.max(intr.undistort(top)[:, 1])) - intr.cy),
+        abs(float(np.min(intr.undistort(bottom)[:, 1])) - intr.cy),
+    )
+    return (
+        2.0 * math.degrees(math.atan(half_a / intr.fx)),
+        2.0 * math.degrees(math.atan(half_b / intr.fy)),
+    )
+
+
+def rotation_G_from_body(psi: float, attitude: Attitude = LEVEL) -> FloatArray:
+    """Return R_GB (columns: body axes in G) for heading ``psi`` (rad, positive to port)
+    and ``attitude`` = (roll, pitch) (rad, FRD): Rz(-psi) Ry(pitch) Rx(roll)."""
     c, s = math.cos(psi), math.sin(psi)
-    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    R = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    roll, pitch = attitude
+    if roll == 0.0 and pitch == 0.0:
+        return R
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cr, sr = math.cos(roll), math.sin(roll)
+    Ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    Rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    return R @ Ry @ Rx
 
 
-def camera_pose(x: Vector, mount_xyz_m: Vector = (0.0, 0.0, 0.0)) -> tuple[FloatArray, FloatArray]:
+def camera_pose(
+    x: Vector, mount_xyz_m: Vector = (0.0, 0.0, 0.0), attitude: Attitude = LEVEL
+) -> tuple[FloatArray, FloatArray]:
     """Return ``(R_CG, t)`` with X_C = R_CG X_G + t for the vehicle at state ``x``.
 
     ``x`` = [chi, y, z, psi] in G (m, rad); ``mount_xyz_m`` is the optical centre in the
-    body frame (m). ``t`` (m) is OpenCV's ``tvec`` of an object given in G.
+    body frame (m); ``attitude`` (roll, pitch) in rad. ``t`` (m) is OpenCV's ``tvec`` of
+    an object given in G.
     """
-    R_GB = rotation_G_from_body(float(x[3]))
+    R_GB = rotation_G_from_body(float(x[3]), attitude)
     R_GC = R_GB @ R_BC
     p_G = np.array([float(x[0]), float(x[1]), float(x[2])]) + R_GB @ np.asarray(
         mount_xyz_m, dtype=float
@@ -168,13 +344,15 @@ def project_points(
     points_G: npt.ArrayLike,
     intr: Intrinsics,
     mount_xyz_m: Vector = (0.0, 0.0, 0.0),
+    attitude: Attitude = LEVEL,
 ) -> tuple[FloatArray, FloatArray]:
-    """Return ``(uv, depth)``: pixels (n, 2) and camera depths z_C (n,, m) of points of G.
+    """Return ``(uv, depth)``: ideal pixels (n, 2) and camera depths z_C (n,, m) of points
+    of G (``intr.distort`` gives where a real lens images them).
 
     ``points_G`` is (n, 3) in G (m). Points behind the camera get a depth <= 0 and a
     meaningless ``uv``; check ``depth`` before using them.
     """
-    R_CG, t = camera_pose(x, mount_xyz_m)
+    R_CG, t = camera_pose(x, mount_xyz_m, attitude)
     P = np.asarray(points_G, dtype=float).reshape(-1, 3) @ R_CG.T + t
     depth = P[:, 2]
     safe = np.where(np.abs(depth) < 1e-12, 1e-12, depth)
@@ -227,13 +405,14 @@ def target_plane_homography(
     intr: Intrinsics,
     plane_to_yz: npt.ArrayLike,
     mount_xyz_m: Vector = (0.0, 0.0, 0.0),
+    attitude: Attitude = LEVEL,
 ) -> FloatArray:
-    """Return the 3x3 homography from texture pixels of the plane chi = 0 to image pixels.
+    """Return the 3x3 homography from texture pixels of the plane chi = 0 to ideal pixels.
 
     ``plane_to_yz`` (3x3) maps homogeneous texture pixel coordinates (col, row, 1) to
-    (y, z, 1) in G (m). The result maps (col, row, 1) to homogeneous image pixels.
+    (y, z, 1) in G (m). The result maps (col, row, 1) to homogeneous ideal pixels.
     """
-    R_CG, t = camera_pose(x, mount_xyz_m)
+    R_CG, t = camera_pose(x, mount_xyz_m, attitude)
     M = np.column_stack((R_CG[:, 1], R_CG[:, 2], t))
     H: FloatArray = intr.K @ M @ np.asarray(plane_to_yz, dtype=float)
     return H / H[2, 2] if abs(H[2, 2]) > 1e-12 else H

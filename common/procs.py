@@ -5,8 +5,9 @@ process (by default ``python -m services.<name> --config F``) in its own session
 its output in a log file, waits for the services' liveliness tokens, and always stops
 them (SIGINT, then SIGTERM, then SIGKILL to the whole process group), also when the
 caller fails: it is a context manager. It reaps each child with ``wait4`` and so
-reports its exit code and its user + sys CPU seconds. Also: free TCP port picking and a
-small TOML writer for the config files handed to the processes.
+reports its exit code and its user + sys CPU seconds. Also: free TCP / UDP port picking
+(the bus mesh, the camera stream) and a small TOML writer for the config files handed to
+the processes.
 
 Nothing here does I/O at import time.
 """
@@ -32,11 +33,14 @@ import psutil
 from common.bus import Bus
 
 __all__ = [
+    "ZENOH_CAMERA",
     "ProcessGroup",
     "ProcessResult",
     "ServiceSpec",
     "free_tcp_ports",
+    "free_udp_port",
     "peer_port_overrides",
+    "stream_port_overrides",
     "toml_text",
     "write_toml",
 ]
@@ -75,6 +79,29 @@ def peer_port_overrides() -> dict[str, Any]:
     }
     out["bus.router.listen"] = [f"tcp/127.0.0.1:{ports[4]}"]
     return out
+
+
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    """Return a UDP port on ``host`` that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def stream_port_overrides() -> dict[str, Any]:
+    """Return config overrides that move simplant's camera stream (RTP over UDP, the
+    default camera path) and vision's source to a free loopback port, so that runs beside
+    each other do not share port 5600."""
+    port = free_udp_port()
+    return {
+        "vision.source": f"rtp://127.0.0.1:{port}",
+        "simplant.stream_rtp": [f"127.0.0.1:{port}"],
+    }
+
+
+#: Config overrides for simplant's raw Zenoh frames (``vision.source = "sim"``) instead of
+#: the camera stream: unit tests that put frames on the bus themselves.
+ZENOH_CAMERA: dict[str, Any] = {"vision.source": "sim", "simplant.camera_output": "zenoh"}
 
 
 def nested(dotted: Mapping[str, Any]) -> dict[str, Any]:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import logging
-import socket
 import sys
 import threading
 import time
@@ -29,7 +28,15 @@ from common.bus import PeerChange, open_session
 from common.clock import now
 from common.config import Config, build_config
 from common.messages import Command, Estimate, Health, Plan, PowerCommand, Truth
-from common.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
+from common.procs import (
+    ProcessGroup,
+    ServiceSpec,
+    free_udp_port,
+    nested,
+    peer_port_overrides,
+    stream_port_overrides,
+    write_toml,
+)
 from seaservo.report import build_summary
 from seaservo.sim import MissionResult
 from services.planner.core import PlanResult
@@ -49,13 +56,6 @@ log = logging.getLogger("seaservo.demo")
 
 #: start order: the world first (the vehicle must answer the actuator's handshake)
 SERVICES = ("simplant", "vision", "planner", "actuator")
-
-
-def free_udp_port() -> int:
-    """Return a UDP port on 127.0.0.1 that is free now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @dataclass
@@ -112,6 +112,8 @@ def run_config(
     policy, free ports and the mission clock ``scenario.t0 = now + startup_s``."""
     udp = free_udp_port()
     overrides: dict[str, Any] = peer_port_overrides()
+    if build_config(cfg_table).simplant.camera_output == "stream":
+        overrides |= stream_port_overrides()
     overrides |= {
         "trigger.policy": policy,
         "scenario.t0": now() + startup_s,
@@ -219,6 +221,62 @@ def trigger_latency_ms(rec: DistributedRecord) -> dict[str, dict[str, float]]:
         "plan": stats(plan_ms),
         "plan_after_frame": stats(after_frame_ms),
         "first_control": stats(first_ms),
+    }
+
+
+def camera_summary(cfg: Config, rec: DistributedRecord) -> dict[str, Any]:
+    """Return the summary's ``camera`` section: how frames reached vision (``transport``:
+    "rtp-h264", "rtsp" or "zenoh"), the frames it decoded, the latency from the planner's
+    wake to vision's ok estimate (ms, median / p95 / n), and the CPU vision spent asleep and
+    awake: ms of CPU per s in each state, the ratio of the two, and ``asleep_cpu_share``,
+    the fraction of vision's CPU spent asleep."""
+    src = cfg.vision.source
+    transport = (
+        "rtsp" if src.startswith(("rtsp://", "rtsps://")) else "zenoh" if src == "sim" else
+        "rtp-h264" if src.startswith(("rtp://", "sdp:")) else src.split(":", 1)[0]
+    )  # fmt: skip
+    health = rec.health.get("vision")
+    c = health.counters if health is not None else {}
+    woke = {p.wake_id: p.stamp for p in rec.power if p.state == "awake" and p.target == "vision"}
+    first_ok: dict[int, float] = {}
+    for e in rec.estimates:
+        if e.ok and e.wake_id in woke and e.wake_id not in first_ok:
+            first_ok[e.wake_id] = e.stamp
+    lat = np.array([1e3 * (t - woke[w]) for w, t in first_ok.items()])
+    # how old the frame of each ok estimate was when its wake began (a stream's newest
+    # frame is taken before the wake; < 0: taken during it)
+    ages = np.array(
+        [
+            1e3 * (woke[e.wake_id] - e.frame_stamp)
+            for e in rec.estimates
+            if e.ok and e.wake_id in woke
+        ]
+    )
+    rate = {
+        state: (c.get(f"cpu_ms.{state}", 0) / (c.get(f"wall_ms.{state}", 0) / 1e3))
+        if c.get(f"wall_ms.{state}", 0) > 0
+        else float("nan")
+        for state in ("asleep", "awake")
+    }
+    cpu_total = c.get("cpu_ms.asleep", 0) + c.get("cpu_ms.awake", 0)
+    return {
+        "transport": transport,
+        "decoded_frames": int(c.get("stream.decoded_frames", 0)),
+        "stream_losses": int(c.get("stream.losses", 0)),
+        "wake_to_estimate_ms": {
+            "median": float(np.median(lat)) if lat.size else float("nan"),
+            "p95": float(np.percentile(lat, 95)) if lat.size else float("nan"),
+            "n": int(lat.size),
+        },
+        "frame_age_at_wake_ms": {
+            "median": float(np.median(ages)) if ages.size else float("nan"),
+            "max": float(ages.max()) if ages.size else float("nan"),
+        },
+        "cpu_ms_per_s": rate,
+        "asleep_to_awake_cpu_rate": rate["asleep"] / rate["awake"]
+        if rate["awake"] > 0
+        else float("nan"),
+        "asleep_cpu_share": c.get("cpu_ms.asleep", 0) / cpu_total if cpu_total else float("nan"),
     }
 
 
@@ -346,6 +404,7 @@ def run_distributed(
                 "cpu_s": cpu_mission,
                 "cpu_total_s": {name: r.cpu_s for name, r in results.items()},
                 "estimates_outside_wake": estimates_outside_wake(rec),
+                "camera": camera_summary(cfg, rec),
                 "trigger_latency_ms": trigger_latency_ms(rec),
                 "exit_codes": {name: r.returncode for name, r in results.items()},
             }

@@ -1,4 +1,5 @@
-"""The whole distributed mission: four processes over Zenoh and MAVLink on loopback.
+"""The whole distributed mission: four processes over Zenoh and MAVLink on loopback, the
+camera streamed as a BlueROV2 streams it (H.264 over RTP from simplant to vision).
 
 Slow by nature (a real-time mission): one self-triggered run of 45 s mission time.
 """
@@ -32,11 +33,20 @@ def test_distributed_mission_converges_without_violation(mission: dict) -> None:
     assert all(code == 0 for code in mission["exit_codes"].values()), mission["exit_codes"]
 
 
-def test_vision_processed_no_frame_while_asleep(mission: dict) -> None:
-    assert mission["estimates_outside_wake"] == 0
+def test_vision_slept_between_wakes_while_the_camera_streamed(mission: dict) -> None:
+    cam = mission["camera"]
+    assert cam["transport"] == "rtp-h264" and cam["stream_losses"] == 0, cam
+    # the camera streamed all the time (15 fps), vision processed a frame only per wake
+    assert mission["frames_rendered"] >= 0.9 * 15.0 * DURATION
     assert mission["vision_frames"] == mission["estimates"]  # every frame processed answered
     assert mission["vision_frames"] <= 0.4 * mission["steps"]
-    assert mission["frames_rendered"] <= mission["vision_frames"] + mission["wakes"]
+    # asleep it only kept the compressed packets: its CPU per second asleep is a small
+    # fraction of its CPU per second awake (decoding and detecting)
+    assert cam["asleep_to_awake_cpu_rate"] <= 0.10, cam
+    assert cam["decoded_frames"] >= mission["vision_frames"]
+    assert cam["wake_to_estimate_ms"]["median"] <= 60.0, cam
+    # every estimate came from the newest frame at its wake: never an old one
+    assert cam["frame_age_at_wake_ms"]["max"] <= 1e3 * (2 / 15.0 + 0.07) + 50.0, cam
 
 
 def test_actuator_drove_the_vehicle_over_mavlink(mission: dict) -> None:

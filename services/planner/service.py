@@ -40,7 +40,7 @@ from common import keys
 from common.bus import Bus, Inbox
 from common.clock import StepClock, now, sleep_until
 from common.config import Config
-from common.messages import Estimate, Health, Plan, PowerCommand
+from common.messages import CAMERA_UNAVAILABLE, Estimate, Health, Plan, PowerCommand
 from common.model import constants_from_config, deviation_bounds, nominal_step
 from common.service_main import StopEvent, serve
 from services.planner.core import Planner, PlanResult
@@ -323,7 +323,8 @@ class PlannerService:
     def await_estimate(self, wake_id: int, deadline: float) -> Estimate | None:
         """Return the first ok Estimate of ``wake_id`` arriving before ``deadline``
         (monotonic s), or None (counted as a timeout, or as "not ok" if only not-ok
-        answers to this wake came). Estimates of other wakes are ignored and counted."""
+        answers to this wake came; at once when vision says its camera is unavailable).
+        Estimates of other wakes are ignored and counted."""
         not_ok = 0
         while not self.stop.is_set():
             remaining = deadline - now()
@@ -337,6 +338,8 @@ class PlannerService:
             elif not est.ok:
                 not_ok += 1
                 log.info("wake %d: no estimate (%s)", wake_id, est.reason)
+                if est.reason == CAMERA_UNAVAILABLE:
+                    break  # vision's camera is down: no other answer will come to this wake
             else:
                 return est
         if not self.stop.is_set():

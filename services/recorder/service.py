@@ -1,11 +1,14 @@
 """The recorder process: every seaservo topic from Zenoh into one Rerun recording.
 
-Owns the recorder's loop (:class:`RecorderService`). It subscribes to truth, frames,
-estimates, power commands (planner -> vision and vision -> camera), plans, commands,
-vehicle status and every service's health; Zenoh's thread only hands each decoded message
-to an :class:`common.bus.Inbox` (frames to a small one of their own, so that a burst of
-images cannot crowd out the control messages or the memory); the loop logs them through
-:class:`services.recorder.telemetry.Telemetry` to ``--rrd`` and/or a live viewer
+Owns the recorder's loop (:class:`RecorderService`). It subscribes to truth, frames (the
+frame vision processed at each wake, JPEG; simplant's raw frames when the camera goes over
+Zenoh), estimates, power commands (planner -> vision and vision -> camera), plans,
+commands, vehicle status and every service's health; with ``recorder.camera_stream`` it
+also reads the camera stream itself and logs its keyframes, at most ``recorder.camera_hz``
+per second (the pilot's live view on the topside). Zenoh's thread only hands each decoded
+message to an :class:`common.bus.Inbox` (frames to a small one of their own, so that a
+burst of images cannot crowd out the control messages or the memory); the loop logs them
+through :class:`services.recorder.telemetry.Telemetry` to ``--rrd`` and/or a live viewer
 (``--connect``). It counts, per message type, what it received and what it logged, and
 what its inboxes dropped; the counts go out in its Health and, at exit, into
 ``--stats`` (JSON, default ``<rrd>.stats.json``). SIGINT / SIGTERM: drain what is queued,
@@ -31,9 +34,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import cv2
+
 from common import keys
 from common.bus import Bus, Inbox, open_session
-from common.clock import now
+from common.clock import StepClock, now
 from common.config import Config, ConfigError, load_config
 from common.messages import (
     Command,
@@ -85,7 +90,46 @@ class RecorderService:
         ]
         for key, cls in small:
             bus.subscribe(key, cls, self._on_message)
-        bus.subscribe(keys.frame_key(vid), Frame, self._on_frame)
+        bus.subscribe(keys.frame_key(vid), Frame, self._on_frame)  # raw frames (unit tests)
+        bus.subscribe(keys.wake_frame_key(vid), Frame, self._on_frame)  # vision's, per wake
+        self._live: threading.Thread | None = None
+        if cfg.recorder.camera_stream:
+            self._live = threading.Thread(target=self._live_camera, name="live-camera", daemon=True)
+            self._live.start()
+
+    def _live_camera(self) -> None:
+        """Log the camera stream ``recorder.camera_stream`` at ``recorder.camera_hz``:
+        its keyframes only (own thread until ``stop``)."""
+        from services.vision.stream import StreamSettings, StreamSource
+
+        cfg = self.cfg
+        src = StreamSource(
+            cfg.recorder.camera_stream,
+            StreamSettings.from_config(cfg.vision),
+            cfg.camera.width,
+            cfg.camera.height,
+        )
+        clock = StepClock(cfg.scenario.t0, cfg.scenario.dt) if cfg.scenario.t0 >= 0 else None
+        last_seq = -1
+        try:
+            while not self.stop.wait(1.0 / cfg.recorder.camera_hz):
+                frame = src.latest_keyframe()
+                if frame is None or frame.seq == last_seq:
+                    continue
+                last_seq = frame.seq
+                ok, buf = cv2.imencode(".jpg", frame.image, [int(cv2.IMWRITE_JPEG_QUALITY), 70])
+                if not ok:
+                    continue
+                h, w = frame.image.shape
+                k = -1 if clock is None else max(-1, clock.step_at(frame.capture))
+                self._on_frame(
+                    Frame(stamp=now(), k=k, seq=frame.seq, camera_stamp=frame.capture,
+                          width=w, height=h, encoding="jpeg", data=buf.tobytes())
+                )  # fmt: skip
+                with self._lock:
+                    self.received["live_frames"] += 1
+        finally:
+            src.close()
 
     def _on_message(self, msg: Message) -> None:
         with self._lock:

@@ -12,7 +12,11 @@ Image formation, per frame (all in OpenCV's BGR order, 8 bit):
    the plane's homography (``cv2.warpPerspective`` into the target's bounding box only).
    The texture is picked from a pyramid so that one texel is 1-2 image pixels: its cells
    are exact box-filtered images of the layout, so the rendered edges carry the correct
-   sub-pixel coverage rather than a sampling staircase;
+   sub-pixel coverage rather than a sampling staircase. With a calibrated lens
+   (``camera.calibration_file``) every pixel of the box is first mapped to its ideal
+   (undistorted) position, once per camera, and the texture sampled there by
+   ``cv2.remap``: the image carries the lens distortion the estimator must undo. The
+   vehicle's roll and pitch (``attitude``) enter the homography;
 3. colour attenuation and backscatter with the range d of the target centre:
    ``(black + (white - black) refl) exp(-att_c d) + back_c (1 - exp(-att_c d))``, times L;
 4. blur: a Gaussian of ``blur_sigma_px + blur_sigma_per_m d`` px over the target's box;
@@ -34,7 +38,14 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from common.optics import Intrinsics, Vector, project_points, target_plane_homography
+from common.optics import (
+    LEVEL,
+    Attitude,
+    Intrinsics,
+    Vector,
+    project_points,
+    target_plane_homography,
+)
 from common.target import TargetLayout
 
 if TYPE_CHECKING:
@@ -64,6 +75,14 @@ class UnderwaterCamera:
         self.cfg = cfg
         self.seed = int(seed) & 0xFFFFFFFF
         self.intrinsics = Intrinsics.from_config(cfg)
+        #: ideal (undistorted) position of every image pixel, (H, W, 2) float32; only
+        #: with a distorting lens
+        self._ideal_px: npt.NDArray[np.float32] | None = None
+        if self.intrinsics.distorted:
+            intr = self.intrinsics
+            grid = np.mgrid[0 : intr.height, 0 : intr.width][::-1].reshape(2, -1).T
+            ideal = intr.undistort(grid.astype(np.float64))
+            self._ideal_px = ideal.reshape(intr.height, intr.width, 2).astype(np.float32)
         self.layout = TargetLayout.from_config(cfg)
         self.mount = tuple(float(v) for v in cfg.camera.mount_xyz_m)
         water = cfg.water
@@ -135,13 +154,21 @@ class UnderwaterCamera:
 
     # -- geometry ----------------------------------------------------------------------------
 
-    def marker_corners_px(self, x: Vector) -> tuple[FloatArray, FloatArray]:
-        """Return the marker's outer corners (4, 2) in pixels and their depths (4,), m."""
-        return project_points(x, self.layout.corners_G(), self.intrinsics, self.mount)
+    def marker_corners_px(
+        self, x: Vector, attitude: Attitude = LEVEL
+    ) -> tuple[FloatArray, FloatArray]:
+        """Return the marker's outer corners (4, 2) in image pixels (through the lens) and
+        their depths (4,), m."""
+        uv, depth = project_points(
+            x, self.layout.corners_G(), self.intrinsics, self.mount, attitude
+        )
+        return self.intrinsics.distort(uv), depth
 
-    def sees_whole_target(self, x: Vector, margin_px: float = 0.0) -> bool:
+    def sees_whole_target(
+        self, x: Vector, margin_px: float = 0.0, attitude: Attitude = LEVEL
+    ) -> bool:
         """Return True if all four marker corners are in front and inside the image."""
-        uv, depth = self.marker_corners_px(x)
+        uv, depth = self.marker_corners_px(x, attitude)
         return bool(np.all(depth > 0.0)) and self.intrinsics.contains(uv, margin_px)
 
     def blur_sigma_px(self, range_m: float) -> float:
@@ -150,17 +177,24 @@ class UnderwaterCamera:
 
     # -- rendering ---------------------------------------------------------------------------
 
-    def render(self, x: Vector, frame_index: int = 0, target_visible: bool = True) -> U8Array:
+    def render(
+        self,
+        x: Vector,
+        frame_index: int = 0,
+        target_visible: bool = True,
+        attitude: Attitude = LEVEL,
+    ) -> U8Array:
         """Return the BGR uint8 frame (height, width, 3) seen from state ``x``.
 
-        ``x`` = [chi, y, z, psi] in G (m, rad); ``frame_index`` selects the noise and snow
-        of this frame (same index, same state, same seed: the same image). With
-        ``target_visible`` False the target is not drawn (an occlusion): water only.
+        ``x`` = [chi, y, z, psi] in G (m, rad); ``attitude`` the vehicle's (roll, pitch)
+        (rad, FRD); ``frame_index`` selects the noise and snow of this frame (same index,
+        same state, same seed: the same image). With ``target_visible`` False the target is
+        not drawn (an occlusion): water only.
         """
         rng = np.random.default_rng([self.seed, int(frame_index) & 0xFFFFFFFF])
         frame = self._background.copy()
         if target_visible:
-            self._draw_target(frame, x)
+            self._draw_target(frame, x, attitude)
         H, W = frame.shape[:2]
         if self._snow:
             canvas = self._snow[int(rng.integers(len(self._snow)))]
@@ -173,15 +207,26 @@ class UnderwaterCamera:
             cv2.subtract(frame, self._noise_neg[oy : oy + H, ox : ox + W], dst=frame)
         return frame
 
-    def _draw_target(self, frame: U8Array, x: Vector) -> None:
+    def _plate_outline_px(self, x: Vector, attitude: Attitude) -> tuple[FloatArray, FloatArray]:
+        """Return the plate's outline in image pixels (through the lens: its corners, or
+        16 points per edge with distortion, which bends the edges) and the corners' depths."""
+        intr = self.intrinsics
+        corners = self.layout.plate_corners_G()
+        uv, depth = project_points(x, corners, intr, self.mount, attitude)
+        if self._ideal_px is None:
+            return uv, depth
+        t = np.linspace(0.0, 1.0, 16, endpoint=False)[:, None]
+        edges = [a + t * (b - a) for a, b in zip(uv, np.roll(uv, -1, axis=0), strict=True)]
+        return intr.distort(np.vstack(edges)), depth
+
+    def _draw_target(self, frame: U8Array, x: Vector, attitude: Attitude = LEVEL) -> None:
         """Warp, colour, light and blur the plate into ``frame`` (in place), if in view."""
         intr = self.intrinsics
         if float(x[0]) >= 0.0:
             return  # at or behind the target plane: the face is not visible
-        plate_uv, plate_depth = project_points(x, self.layout.plate_corners_G(), intr, self.mount)
+        plate_uv, plate_depth = self._plate_outline_px(x, attitude)
         if np.any(plate_depth <= 0.02):
             return  # part of the plate behind the camera: not drawn (cannot be seen whole)
-        centre_uv, centre_depth = project_points(x, np.zeros((1, 3)), intr, self.mount)
         range_m = float(
             np.linalg.norm(np.asarray(x[:3], dtype=float) + np.asarray(self.mount, dtype=float))
         )
@@ -200,28 +245,77 @@ class UnderwaterCamera:
         level = 1 << max(0, min(7, math.floor(math.log2(max(ratio, 1.0)))))
         level = min(level, _MAX_TEXELS_PER_MODULE)
         tex, plane_to_yz = self.texture(level)
-        Hmat = target_plane_homography(x, intr, plane_to_yz, self.mount)
-        shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+        Hmat = target_plane_homography(x, intr, plane_to_yz, self.mount, attitude)
         size = (x1 - x0, y1 - y0)
+        if self._ideal_px is not None:
+            self._composite_distorted(frame, tex, Hmat, (x0, y0, x1, y1), range_m, sigma)
+            return
+        shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
         refl = cv2.warpPerspective(
             tex, shift @ Hmat, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
         )
+        mask = np.zeros((size[1], size[0]), dtype=np.uint8)
+        quad = np.rint((plate_uv - [x0, y0]) * 16.0).astype(np.int32)
+        cv2.fillConvexPoly(mask, quad, 255, lineType=cv2.LINE_AA, shift=4)
+        alpha = mask.astype(np.float32) * (1.0 / 255.0)
+        self._blend(
+            frame, np.asarray(refl, dtype=np.uint8), alpha, (x0, y0, x1, y1), range_m, sigma
+        )
+
+    def _composite_distorted(
+        self,
+        frame: U8Array,
+        tex: U8Array,
+        Hmat: FloatArray,
+        box: tuple[int, int, int, int],
+        range_m: float,
+        sigma: float,
+    ) -> None:
+        """Sample the texture at the ideal position of every pixel of ``box`` (through the
+        lens) and blend it in; the plate's coverage comes from the same remap."""
+        assert self._ideal_px is not None
+        x0, y0, x1, y1 = box
+        ideal = self._ideal_px[y0:y1, x0:x1].reshape(-1, 2).astype(np.float64)
+        Hinv = np.linalg.inv(Hmat)
+        h = np.column_stack((ideal, np.ones(len(ideal)))) @ Hinv.T
+        w = np.where(np.abs(h[:, 2]) < 1e-12, 1e-12, h[:, 2])
+        mapx = (h[:, 0] / w).astype(np.float32).reshape(y1 - y0, x1 - x0)
+        mapy = (h[:, 1] / w).astype(np.float32).reshape(y1 - y0, x1 - x0)
+        refl = cv2.remap(tex, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        cover = cv2.remap(
+            np.full(tex.shape, 255, dtype=np.uint8),
+            mapx,
+            mapy,
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        )
+        alpha = cover.astype(np.float32) * (1.0 / 255.0)
+        self._blend(frame, np.asarray(refl, dtype=np.uint8), alpha, box, range_m, sigma)
+
+    def _blend(
+        self,
+        frame: U8Array,
+        refl: U8Array,
+        alpha: npt.NDArray[np.float32],
+        box: tuple[int, int, int, int],
+        range_m: float,
+        sigma: float,
+    ) -> None:
+        """Colour the reflectance ``refl`` of ``box`` for the water at ``range_m``, light
+        it, blend it over the frame with ``alpha`` and blur it (in place)."""
+        x0, y0, x1, y1 = box
         # Attenuation and backscatter at the centre's range, per channel: value = A refl + B.
         trans = np.exp(-self._att * range_m)
         A = 255.0 * (self._white - self._black) * trans / 255.0
         B = 255.0 * (self._black * trans + self._back * (1.0 - trans))
         colour = cv2.transform(refl[:, :, None], np.column_stack((A, B)))
         colour = cv2.multiply(colour, self._light_u8[y0:y1, x0:x1], scale=1.0 / 255.0)
-        mask = np.zeros((size[1], size[0]), dtype=np.uint8)
-        quad = np.rint((plate_uv - [x0, y0]) * 16.0).astype(np.int32)
-        cv2.fillConvexPoly(mask, quad, 255, lineType=cv2.LINE_AA, shift=4)
-        alpha = mask.astype(np.float32) * (1.0 / 255.0)
         roi = frame[y0:y1, x0:x1]
         blended = cv2.blendLinear(colour, roi, alpha, 1.0 - alpha)
         if sigma > 0.05:
             blended = cv2.GaussianBlur(blended, (0, 0), sigma)
         roi[...] = blended
-        del centre_uv, centre_depth
 
 
 def random_poses_in_view(

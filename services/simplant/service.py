@@ -7,9 +7,11 @@ Owns, in one real-time loop on the mission clock (``scenario.t0``, ``scenario.dt
 - the plant (6): stepped at every step boundary with the mean of the velocity the vehicle
   actually applied (first-order thrust response, sampled ``simplant.substeps`` times per
   step), plus sway and current (``services.simplant.plant``);
-- the camera: while vision asks (``vision/camera``), frames rendered at the current true
-  state at ``simplant.camera_fps`` on ``simplant/frame``, stamped with the wake they
-  answer; none otherwise;
+- the camera, rendered at the current true state at ``simplant.camera_fps``: with
+  ``simplant.camera_output = "stream"`` all the time, H.264 over RTP to UDP ports and / or
+  an RTSP server, as a BlueROV2's camera streams (``services.simplant.stream``); with
+  ``"zenoh"``, raw frames on ``simplant/frame`` only while vision asks
+  (``vision/camera``), stamped with the wake they answer (unit tests);
 - ground truth on ``simplant/truth`` once per step, for tests and telemetry only (no other
   service may use it for control).
 """
@@ -34,6 +36,7 @@ from common.model import current_step, nominal_step
 from common.service_main import StopEvent, serve
 from services.simplant.camera import UnderwaterCamera
 from services.simplant.plant import Plant
+from services.simplant.stream import CameraStreamer
 from services.simplant.vehicle import ArduSubVehicle
 
 __all__ = ["SimplantService", "main"]
@@ -53,6 +56,19 @@ class SimplantService:
         self.dt = cfg.scenario.dt
         self.plant = Plant(cfg)
         self.camera = UnderwaterCamera(cfg, seed=cfg.scenario.seed)
+        self.streamer: CameraStreamer | None = None
+        sp = cfg.simplant
+        if sp.camera_output == "stream":
+            self.streamer = CameraStreamer(
+                cfg.camera.width,
+                cfg.camera.height,
+                sp.camera_fps,
+                gop=sp.stream_gop,
+                preset=sp.stream_preset,
+                crf=sp.stream_crf,
+                rtp_to=sp.stream_rtp,
+                rtsp=sp.stream_rtsp,
+            )
         self.vehicle = ArduSubVehicle(cfg.vehicle)
         self.requests: Inbox[PowerCommand] = Inbox(maxsize=16)
         bus.subscribe(keys.camera_key(self.vid), PowerCommand, self.requests.put)
@@ -81,12 +97,25 @@ class SimplantService:
         V = self.vehicle.body_velocity(t)
         return np.asarray(nominal_step(self.plant.state, V, frac), dtype=float)
 
+    def attitude(self, t: float) -> tuple[float, float]:
+        """Return (roll, pitch) (rad, FRD) of the vehicle at ``t``: what its motion tilts
+        it by (``simplant.pitch_per_surge``, ``roll_per_yaw_rate``; 0 for a level vehicle)."""
+        u, _w, r = self.vehicle.body_velocity(t)
+        sp = self.cfg.simplant
+        return (sp.roll_per_yaw_rate * r, sp.pitch_per_surge * u)
+
     def _render(self, t: float, clock: StepClock) -> None:
         x = self._state_now(t, clock)
         visible = not self.cfg.simplant.occluded(t - clock.t0)
         if not visible:
             self.counters["frames_occluded"] += 1
-        image = self.camera.render(x, self.seq, target_visible=visible)
+        image = self.camera.render(x, self.seq, target_visible=visible, attitude=self.attitude(t))
+        self.counters["frames_rendered"] += 1
+        if self.streamer is not None:
+            grey = np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), dtype=np.uint8)
+            self.streamer.push(grey, t)
+            self.seq += 1
+            return
         encoding = self.cfg.simplant.frame_encoding
         if encoding == "gray8":
             image = np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), dtype=np.uint8)
@@ -106,7 +135,6 @@ class SimplantService:
             ),
         )
         self.seq += 1
-        self.counters["frames_rendered"] += 1
 
     def _step(self, t: float) -> None:
         """Close step ``k``: apply the mean applied velocity to the plant, publish truth."""
@@ -143,6 +171,10 @@ class SimplantService:
         counters.update({f"vehicle.{k}": int(v) for k, v in self.vehicle.counters.items()})
         counters["vehicle.armed"] = int(self.vehicle.armed)
         counters["requests_dropped"] = self.requests.dropped
+        if self.streamer is not None:
+            counters.update({f"stream.{k}": v for k, v in self.streamer.counters.items()})
+            if self.streamer.rtsp is not None:
+                counters["stream.rtsp_playing"] = self.streamer.rtsp.playing
         counters.update({f"bus.{k}": v for k, v in self.bus.counters().items()})
         self.bus.publish(
             keys.health_key(self.vid, SERVICE),
@@ -163,9 +195,11 @@ class SimplantService:
         # A restarted world starts at the step in progress (from x_in), not at step 0:
         # it does not replay the steps it missed.
         self.k = max(0, clock.step_now())
+        streaming = self.streamer is not None
         while not self.stop.is_set():
             t = now()
-            wake = min(next_sub, next_frame if self.camera_on else next_sub)
+            camera = streaming or self.camera_on
+            wake = min(next_sub, next_frame if camera else next_sub)
             self.vehicle.poll(t, timeout_s=max(0.0, min(0.02, wake - t)))
             for req in self.requests.drain():
                 self._camera_request(req)
@@ -177,11 +211,18 @@ class SimplantService:
                     while t >= clock.time_of(self.k + 1):
                         self._step(t)
                 next_sub = max(next_sub + sub_dt, t - sub_dt)
-            if self.camera_on and t >= next_frame and t >= clock.t0 - 1.0:
+            if (
+                (streaming or self.camera_on)
+                and t >= next_frame
+                and (streaming or t >= clock.t0 - 1.0)
+            ):
                 self._render(t, clock)
-                next_frame = t + frame_dt
+                # a steady frame rate (as a camera's), not one that slips with each render
+                next_frame = max(next_frame + frame_dt, t) if streaming else t + frame_dt
             self._health(t)
         self.vehicle.close()
+        if self.streamer is not None:
+            self.streamer.close()
         return 0
 
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import TYPE_CHECKING, Any
@@ -242,7 +243,11 @@ class PoseEstimator:
             grey_roi = self._grey(frame[y0:y1, x0:x1])
             corners, _ = self._detect(grey_roi)
             if corners is not None:
-                refined = self._refine(grey_roi, corners) + np.array([x0, y0], dtype=float)
+                offset = np.array([x0, y0], dtype=float)
+                if self.intrinsics.distorted:
+                    refined = self._refine_ideal(grey_roi, corners + offset, offset)
+                else:
+                    refined = self._refine(grey_roi, corners) + offset
                 return self._accept(refined, pred, True)
         grey = self._grey(frame)
         corners, n_candidates = self._detect(grey)
@@ -262,13 +267,42 @@ class PoseEstimator:
                     roi_tried,
                 )
             return NoEstimate(Reason.NO_TARGET, "no marker in the frame", roi_tried)
+        if self.intrinsics.distorted:
+            return self._accept(self._refine_ideal(grey, corners, np.zeros(2)), pred, False)
         return self._accept(self._refine(grey, corners), pred, False)
+
+    def _refine_ideal(
+        self, grey: npt.NDArray[np.uint8], corners_img: FloatArray, offset: FloatArray
+    ) -> FloatArray:
+        """Return the corners (4, 2) in ideal (undistorted) full-frame pixels, refined
+        through the lens: ``corners_img`` are the detector's full-frame image pixels,
+        ``grey`` the image (or region of interest) whose pixel (0, 0) is the frame's
+        ``offset``. Edge fits run where the edges are straight, sampling through the lens."""
+        intr = self.intrinsics
+        ideal = intr.undistort(corners_img)
+        if self.vis.refine != "edges":
+            return ideal  # OpenCV refined them in the image; only the lens is undone
+        refined = ideal
+        for half_window, step, density in ((12.0, 1.0, 0.5), (4.0, 0.5, 1.0)):
+            better = refine_corners_by_edges(
+                grey,
+                refined,
+                half_window,
+                step,
+                density,
+                to_image=lambda p: intr.distort(p) - offset,
+            )
+            if better is None:
+                return refined
+            refined = better
+        return refined
 
     def _accept(
         self, corners: FloatArray, pred: FloatArray | None, roi_used: bool
     ) -> PoseEstimate | NoEstimate:
-        """Return the pose of refined full-frame ``corners``, or why it is refused."""
-        if not self.intrinsics.contains(corners, self.vis.edge_margin_px):
+        """Return the pose of refined full-frame ``corners`` (ideal pixels), or why it is
+        refused."""
+        if not self.intrinsics.contains(self.intrinsics.distort(corners), self.vis.edge_margin_px):
             return NoEstimate(
                 Reason.PARTIAL_TARGET, "a marker corner is at the image border", roi_used
             )
@@ -277,13 +311,16 @@ class PoseEstimator:
     def _predicted_in_view(self, pred: FloatArray) -> bool:
         """Return True if the predicted state sees the whole marker (with the edge margin)."""
         uv, depth = project_points(pred, self._obj_G, self.intrinsics, self.mount)
-        return bool(np.all(depth > 0)) and self.intrinsics.contains(uv, self.vis.edge_margin_px)
+        return bool(np.all(depth > 0)) and self.intrinsics.contains(
+            self.intrinsics.distort(uv), self.vis.edge_margin_px
+        )
 
     def _roi(self, pred: FloatArray) -> tuple[int, int, int, int] | None:
         """Return the region of interest (x0, y0, x1, y1) around the predicted plate, or None."""
         uv, depth = project_points(pred, self.layout.plate_corners_G(), self.intrinsics, self.mount)
         if np.any(depth <= 0.02) or not np.all(np.isfinite(uv)):
             return None
+        uv = self.intrinsics.distort(uv)
         lo, hi = uv.min(axis=0), uv.max(axis=0)
         size = hi - lo
         grow = self.vis.roi_margin * size + 4.0
@@ -549,6 +586,7 @@ def refine_corners_by_edges(
     max_half_window_px: float = 4.0,
     step_px: float = 0.5,
     samples_per_px: float = 1.0,
+    to_image: Callable[[FloatArray], FloatArray] | None = None,
 ) -> FloatArray | None:
     """Return the marker corners (4, 2) refined by straight-line fits of its outer edges, px.
 
@@ -560,6 +598,10 @@ def refine_corners_by_edges(
     edge has too few usable samples or the lines are degenerate. ``max_half_window_px``
     bounds the half width of the profile (at most 0.6 module), ``step_px`` is its sampling
     step and ``samples_per_px`` the density of profiles along the edge.
+
+    ``to_image`` (through a distorting lens): ``corners`` and the result are ideal
+    (undistorted) pixels, where the edges are straight, and ``to_image`` maps ideal pixels
+    (n, 2) to the pixels of ``grey`` where they are sampled.
     """
     c = np.asarray(corners, dtype=np.float64).reshape(4, 2)
     centroid = c.mean(axis=0)
@@ -571,13 +613,6 @@ def refine_corners_by_edges(
     w = float(np.clip(0.6 * module, 1.5, max_half_window_px))
     offsets = np.arange(-w, w + 1e-9, step_px)
     H, W = grey.shape
-    lo = np.floor(c.min(axis=0) - w - 3).astype(int)
-    hi = np.ceil(c.max(axis=0) + w + 3).astype(int)
-    x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
-    x1, y1 = min(int(hi[0]) + 1, W), min(int(hi[1]) + 1, H)
-    if x1 - x0 < 4 or y1 - y0 < 4:
-        return None
-    patch = grey[y0:y1, x0:x1].astype(np.float32)
     d = (nxt - c) / lengths[:, None]
     nrm = np.column_stack((d[:, 1], -d[:, 0]))
     inward = np.sum(nrm * (0.5 * (c + nxt) - centroid), axis=1) < 0
@@ -589,6 +624,18 @@ def refine_corners_by_edges(
     s = (t0[:, None] + frac[None, :] * (1 - 2 * t0[:, None])) * lengths[:, None]  # (4, m)
     base = c[:, None, :] + s[:, :, None] * d[:, None, :]  # (4, m, 2)
     pts = base[:, :, None, :] + offsets[None, None, :, None] * nrm[:, None, None, :]
+    if to_image is not None:
+        pts = to_image(pts.reshape(-1, 2)).reshape(pts.shape)
+        lo = np.floor(pts.reshape(-1, 2).min(axis=0) - 3).astype(int)
+        hi = np.ceil(pts.reshape(-1, 2).max(axis=0) + 3).astype(int)
+    else:
+        lo = np.floor(c.min(axis=0) - w - 3).astype(int)
+        hi = np.ceil(c.max(axis=0) + w + 3).astype(int)
+    x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
+    x1, y1 = min(int(hi[0]) + 1, W), min(int(hi[1]) + 1, H)
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        return None
+    patch = grey[y0:y1, x0:x1].astype(np.float32)
     mapx = (pts[..., 0] - x0).astype(np.float32).reshape(4 * m, -1)
     mapy = (pts[..., 1] - y0).astype(np.float32).reshape(4 * m, -1)
     prof = cv2.remap(patch, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)

@@ -7,27 +7,43 @@ the pose from each fresh frame of that wake, and publishes an ``Estimate`` for e
 (ok, or not ok with the reason); after the first ok estimate it stops the camera and idles
 until the planner's next command. The estimator is ``services.vision.estimator``.
 
-Frame sources (``vision.source``): ``"sim"``, frames published by simplant on
-``simplant/frame`` while vision asks for them on ``vision/camera``; ``"device:N"`` or
-``"file:PATH"``, read through OpenCV while awake (``services.vision.sources``).
+Frame sources (``vision.source``):
+
+- a camera stream (``rtsp://...``, ``rtp://HOST:PORT``, ``sdp:PATH``): H.264 as a
+  BlueROV2 sends it, one persistent connection for the whole run
+  (``services.vision.stream``). Asleep, only the compressed packets since the last
+  keyframe are kept, nothing is decoded; at a wake the newest frame is decoded from them.
+  A lost stream is reconnected with a backoff; a wake while it is down is answered at once
+  with ``Estimate(ok=False, reason="camera_unavailable")`` and an alarm in Health;
+- ``"sim"``: frames published by simplant on ``simplant/frame`` while vision asks for them
+  on ``vision/camera`` (unit tests);
+- ``"device:N"`` or ``"file:PATH"``: read through OpenCV while awake
+  (``services.vision.sources``).
+
+At each wake the frame an estimate came from is published, JPEG-compressed, on
+``vision/frame`` (``vision.wake_frames``): what the pilot and the recorder see of the
+camera. Health counts the CPU the process spent asleep and awake (``cpu_ms.*``,
+``wall_ms.*``) and the stream's counters (``stream.*``).
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+import time
 from argparse import Namespace
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 
 from common import keys
 from common.bus import Bus, Inbox
-from common.clock import now
+from common.clock import StepClock, now
 from common.config import Config
-from common.messages import Estimate, Frame, Health, PowerCommand
+from common.messages import CAMERA_UNAVAILABLE, Estimate, Frame, Health, PowerCommand
 from common.service_main import StopEvent, serve
 from services.vision.estimator import (
     NoEstimate,
@@ -35,6 +51,7 @@ from services.vision.estimator import (
     PoseEstimator,
     use_one_opencv_thread,
 )
+from services.vision.stream import StreamSettings, StreamSource, is_stream_spec
 
 __all__ = ["VisionService", "frame_image", "main"]
 
@@ -89,6 +106,26 @@ class VisionService:
         self.frames: Inbox[Frame] = Inbox(maxsize=2)  # only the newest frames matter
         self.source_kind = cfg.vision.source
         self._source: Any = None
+        sc = cfg.scenario
+        self._clock = StepClock(sc.t0, sc.dt) if sc.t0 >= 0 else None
+        self.stream: StreamSource | None = None
+        self._stream_seq = 0  # the newest stream packet an estimate was made from
+        if is_stream_spec(self.source_kind):
+            self.stream = StreamSource(
+                self.source_kind,
+                StreamSettings.from_config(cfg.vision),
+                cfg.camera.width,
+                cfg.camera.height,
+            )
+            self.counters["camera_unavailable"] = 0
+        self._publish_frames = cfg.vision.wake_frames and self.source_kind != "sim"
+        self._frame_sent_in_wake = False
+        self.counters["wake_frames"] = 0
+        # CPU accounting per power state (ms): process CPU (all threads) and wall time
+        self._acct_state = "asleep"
+        self._acct_cpu = time.process_time()
+        self._acct_wall = now()
+        self._acct = {f"{w}_ms.{s}": 0.0 for w in ("cpu", "wall") for s in ("asleep", "awake")}
         bus.subscribe(keys.power_key(self.vid), PowerCommand, self._on_power)
         if self.source_kind == "sim":
             bus.subscribe(keys.frame_key(self.vid), Frame, self._on_frame)
@@ -110,7 +147,10 @@ class VisionService:
 
     # -- camera control ---------------------------------------------------------------
     def _camera(self, on: bool, k: int) -> None:
-        """Start or stop the frame source (simplant's camera, or the OpenCV capture)."""
+        """Start or stop the frame source (simplant's camera, or the OpenCV capture); a
+        stream stays connected (it is only not decoded while asleep)."""
+        if self.stream is not None:
+            return
         if self.source_kind == "sim":
             self.bus.publish(
                 keys.camera_key(self.vid),
@@ -133,6 +173,7 @@ class VisionService:
     def _apply_power(self, cmd: PowerCommand) -> None:
         if cmd.state == "awake":
             self.awake, self.done = True, False
+            self._frame_sent_in_wake = False
             self.wake_id = cmd.wake_id
             self.predicted = list(cmd.predicted) if cmd.predicted else None
             self.counters["wakes"] += 1
@@ -194,11 +235,75 @@ class VisionService:
             est = self.process(image, frame.k, frame.camera_stamp)
         self._publish_estimate(est)
 
-    def _publish_estimate(self, est: Estimate) -> None:
+    def _publish_estimate(self, est: Estimate, image: Any = None) -> None:
         self.bus.publish(keys.estimate_key(self.vid), est)
+        if image is not None and self._publish_frames and (est.ok or not self._frame_sent_in_wake):
+            self._publish_wake_frame(image, est)
         if est.ok:
             self.done = True
             self._camera(False, est.k)
+
+    def _publish_wake_frame(self, image: Any, est: Estimate) -> None:
+        """Publish ``image`` (the frame ``est`` came from) as JPEG on ``vision/frame``."""
+        ok, buf = cv2.imencode(
+            ".jpg", image, [int(cv2.IMWRITE_JPEG_QUALITY), self.cfg.vision.wake_frame_quality]
+        )
+        if not ok:
+            return
+        h, w = image.shape[:2]
+        try:
+            self.bus.publish(
+                keys.wake_frame_key(self.vid),
+                Frame(
+                    stamp=now(),
+                    k=est.k,
+                    seq=self.counters["wake_frames"],
+                    camera_stamp=est.frame_stamp,
+                    wake_id=self.wake_id,
+                    width=w,
+                    height=h,
+                    encoding="jpeg",
+                    data=buf.tobytes(),
+                ),
+            )
+        except ValueError as exc:  # a frame too large for the message: say so, go on
+            log.warning("wake frame not published: %s", exc)
+            return
+        self._frame_sent_in_wake = True
+        self.counters["wake_frames"] += 1
+
+    def _step_of(self, t: float) -> int:
+        """Return the mission step at monotonic time ``t`` (-1 without a mission clock)."""
+        return -1 if self._clock is None else max(-1, self._clock.step_at(t))
+
+    def _read_stream_frame(self) -> None:
+        """Decode the newest frame of the stream and estimate from it; answer at once
+        when the stream is down (no estimate can come for this wake)."""
+        src = self.stream
+        assert src is not None
+        problem = src.problem_now()
+        if problem:
+            self.counters["camera_unavailable"] += 1
+            self._publish_estimate(
+                Estimate(
+                    stamp=now(),
+                    k=self._step_of(now()),
+                    ok=False,
+                    wake_id=self.wake_id,
+                    frame_stamp=now(),
+                    reason=CAMERA_UNAVAILABLE,
+                )
+            )
+            self.done = True  # nothing more for this wake; the planner retries
+            return
+        frame = src.latest()
+        if frame is None or frame.seq <= self._stream_seq:
+            src.wait_packet(self._stream_seq, _SLICE_S)  # the next frame (or a keyframe)
+            return
+        self._stream_seq = frame.seq
+        self._publish_estimate(
+            self.process(frame.image, self._step_of(frame.capture), frame.capture), frame.image
+        )
 
     def _read_device_frame(self) -> None:
         """Grab and process one frame from an OpenCV source (device or file)."""
@@ -215,7 +320,8 @@ class VisionService:
             self._publish_estimate(est)
             self.stop.wait(0.05)
             return
-        self._publish_estimate(self.process(frame.image, -1, now()))
+        t = now()
+        self._publish_estimate(self.process(frame.image, self._step_of(t), t), frame.image)
 
     # -- loop -------------------------------------------------------------------------
     def _all_counters(self) -> dict[str, int]:
@@ -225,22 +331,47 @@ class VisionService:
         counters = dict(self.counters)
         counters["power_dropped"] = self.power.dropped
         counters["frames_dropped"] = self.frames.dropped
+        self._account()
+        counters.update({k: round(v) for k, v in self._acct.items()})
+        if self.stream is not None:
+            counters.update({f"stream.{k}": v for k, v in self.stream.counters.items()})
+            counters["stream.connected"] = int(self.stream.connected)
         counters.update({f"bus.{k}": v for k, v in self.bus.counters().items()})
         return counters
+
+    def _alarms(self) -> list[str]:
+        """Return the active alarms: a camera stream that is down."""
+        if self.stream is not None:
+            problem = self.stream.problem_now()
+            if problem:
+                return [problem]
+        return []
+
+    def _account(self) -> None:
+        """Add the CPU and wall time since the last call to the power state of then
+        (``cpu_ms.asleep``, ``cpu_ms.awake``, ``wall_ms.*``)."""
+        cpu, wall = time.process_time(), now()
+        self._acct[f"cpu_ms.{self._acct_state}"] += 1e3 * (cpu - self._acct_cpu)
+        self._acct[f"wall_ms.{self._acct_state}"] += 1e3 * (wall - self._acct_wall)
+        self._acct_cpu, self._acct_wall = cpu, wall
+        self._acct_state = "awake" if self.awake and not self.done else "asleep"
 
     def _health(self) -> None:
         t = now()
         if t - self._last_health < self.cfg.planner.health_period_s:
             return
         self._last_health = t
+        alarms = self._alarms()
+        state = "awake" if self.awake and not self.done else "asleep"
         self.bus.publish(
             keys.health_key(self.vid, SERVICE),
             Health(
                 stamp=t,
                 k=-1,
                 service=SERVICE,
-                state="awake" if self.awake and not self.done else "asleep",
+                state="degraded" if alarms else state,
                 counters=self._all_counters(),
+                alarms=alarms,
             ),
         )
 
@@ -248,6 +379,7 @@ class VisionService:
         """Serve wakes until ``stop`` is set; return the exit code (0)."""
         try:
             while not self.stop.is_set():
+                self._account()
                 for cmd in self.power.drain():
                     self._apply_power(cmd)
                 if self.awake and not self.done:
@@ -255,6 +387,8 @@ class VisionService:
                         frame = self.frames.get(timeout=_SLICE_S)
                         if frame is not None and len(self.power) == 0:
                             self._handle_frame(frame)
+                    elif self.stream is not None:
+                        self._read_stream_frame()
                     else:
                         self._read_device_frame()
                 else:
@@ -270,6 +404,8 @@ class VisionService:
         finally:
             if self.awake and not self.done:
                 self._camera(False, -1)
+            if self.stream is not None:
+                self.stream.close()
             self.last_health_final()
         return 0
 

@@ -1,0 +1,103 @@
+"""The vision process on a camera stream: one connection for the whole run, an immediate
+answer while the camera is down, the frame of each wake for the pilot, CPU per power state."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from common import keys
+from common.bus import Inbox, open_session
+from common.clock import now
+from common.config import build_config
+from common.messages import CAMERA_UNAVAILABLE, Estimate, Frame, Health, PowerCommand
+from common.procs import (
+    ProcessGroup,
+    ServiceSpec,
+    free_udp_port,
+    nested,
+    peer_port_overrides,
+    write_toml,
+)
+from tests._bus_support import first_match
+from tests.test_camera_stream import Sender, streamer
+
+
+def wake(wake_id: int) -> PowerCommand:
+    return PowerCommand(stamp=now(), k=0, target="vision", state="awake", wake_id=wake_id)
+
+
+def test_vision_on_a_stream_answers_at_once_while_the_camera_is_down_then_estimates(
+    tmp_path: Path,
+) -> None:
+    port = free_udp_port()
+    overrides = {
+        **peer_port_overrides(),
+        "vision.source": f"rtp://127.0.0.1:{port}",
+        "vision.stream_timeout_s": 1.0,
+        "planner.health_period_s": 0.3,
+    }
+    cfg = build_config(None, overrides)
+    cfg_file = write_toml(tmp_path / "v.toml", nested(overrides))
+    vid = cfg.bus.vehicle_id
+    planner = open_session(cfg, "planner")
+    estimates: Inbox[Estimate] = Inbox(maxsize=100)
+    health: Inbox[Health] = Inbox(maxsize=100)
+    frames: Inbox[Frame] = Inbox(maxsize=10)
+    planner.subscribe(keys.estimate_key(vid), Estimate, estimates.put)
+    planner.subscribe(keys.health_key(vid, "vision"), Health, health.put)
+    planner.subscribe(keys.wake_frame_key(vid), Frame, frames.put)
+    sender: Sender | None = None
+    try:
+        with ProcessGroup([ServiceSpec("vision")], config=cfg_file, log_dir=tmp_path) as group:
+            group.wait_alive(planner, timeout=30.0)
+            # no camera yet: the wake is answered at once, and Health says why
+            t0 = now()
+            planner.publish(keys.power_key(vid), wake(1))
+            est = first_match(estimates, lambda e: e.wake_id == 1, timeout=5.0)
+            assert est is not None and not est.ok and est.reason == CAMERA_UNAVAILABLE
+            assert est.stamp - t0 < 1.0
+            h = first_match(health, lambda m: bool(m.alarms), timeout=5.0)
+            assert h is not None and "camera stream" in h.alarms[0], h
+            assert h.state == "degraded"
+            # the camera starts streaming (as BlueOS's would): the next wake estimates
+            sender = Sender(streamer(rtp_to=[f"127.0.0.1:{port}"])).start()
+            ok = None
+            for wid in range(2, 40):
+                planner.publish(keys.power_key(vid), wake(wid))
+                ok = first_match(estimates, lambda e, w=wid: e.wake_id == w, timeout=2.0)
+                if ok is not None and ok.ok:
+                    break
+                time.sleep(0.3)
+            assert ok is not None and ok.ok, ok
+            assert np.linalg.norm(np.array(ok.state[:3]) - [-0.9, 0.1, 0.05]) < 0.01
+            assert ok.frame_stamp <= ok.stamp
+            # the frame it came from, for the pilot: JPEG of the camera's size
+            f = first_match(frames, lambda m: m.wake_id == ok.wake_id, timeout=2.0)
+            assert f is not None and f.encoding == "jpeg"
+            img = cv2.imdecode(np.frombuffer(f.data, np.uint8), cv2.IMREAD_GRAYSCALE)
+            assert img.shape == (480, 640)
+            # asleep again: the stream stays connected, vision decodes nothing more
+            planner.publish(keys.power_key(vid), PowerCommand(
+                stamp=now(), k=0, target="vision", state="asleep", wake_id=0))  # fmt: skip
+            time.sleep(1.0)
+            health.drain()
+            h1 = first_match(health, lambda m: m.state == "asleep", timeout=3.0)
+            time.sleep(1.5)
+            health.drain()
+            h2 = first_match(health, lambda m: m.state == "asleep", timeout=3.0)
+            assert h1 is not None and h2 is not None
+            assert h2.counters["stream.connected"] == 1 and h2.counters["stream.connects"] == 1
+            assert h2.counters["stream.decoded_frames"] == h1.counters["stream.decoded_frames"]
+            assert h2.counters["stream.packets"] > h1.counters["stream.packets"]
+            assert h2.counters["camera_unavailable"] >= 1 and h2.counters["wake_frames"] >= 1
+            for c in ("cpu_ms.asleep", "cpu_ms.awake", "wall_ms.asleep", "wall_ms.awake"):
+                assert c in h2.counters
+            assert group.stop()["vision"].returncode == 0
+    finally:
+        if sender is not None:
+            sender.close()
+        planner.close()
