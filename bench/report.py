@@ -110,6 +110,14 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
     if vis:
         roi = vis["estimate_roi_ms"]["median"]
         rows.append(("detection + pose (ROI path) median, ms", roi, 3.0, "ms"))
+    st = results.get("bench_stream")
+    if st and "cpu_ms_per_s" in st:
+        rows += [
+            ("camera stream: vision CPU per s asleep / awake", st["asleep_over_awake"], 0.10,
+             "ratio"),
+            ("camera stream: wake -> ok estimate median (1 s GOP), ms",
+             st["wake_to_estimate_ms"]["median"], 60.0, "ms"),
+        ]  # fmt: skip
     step = results.get("bench_actuator_step")
     if step and "step_median_us" in step:
         rows.append(("actuator step median, ms", step["step_median_us"] / 1000, 0.1, "ms"))
@@ -251,9 +259,49 @@ def vision_section(res: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
+def stream_section(res: dict[str, Any]) -> str:
+    """Return the camera-stream table: encoder, vision's CPU per power state, latencies."""
+    e, c = res["encoder"], res["cpu_ms_per_s"]
+    w, d = res["wake_to_estimate_ms"], res["exposure_to_arrival_ms"]
+    return "\n".join(
+        [
+            f"simplant's camera as a BlueROV2 streams it: H.264 `{e.get('preset')}` crf"
+            f" {e.get('crf')}, {res['fps']:g} fps, a keyframe every {res['gop_frames']} frames"
+            f" (1 s GOP), RTP over UDP on loopback; vision's stream source and estimator in one"
+            f" process (`bench/bench_stream.py`).",
+            "",
+            "| figure | value |",
+            "|---|---:|",
+            f"| encode, ms per frame (sender) | {_f(e.get('encode_ms_per_frame', math.nan))} |",
+            f"| render, ms per frame (sender) | {_f(e.get('render_ms_per_frame', math.nan))} |",
+            f"| stream, kbit/s | {_f(e.get('kbit_per_s', math.nan), 0)} |",
+            f"| vision CPU asleep, ms per s | {_f(c['asleep'])} |",
+            f"| vision CPU awake (every frame decoded, estimated), ms per s |"
+            f" {_f(c['awake'], 1)} |",
+            f"| asleep / awake | {_f(res['asleep_over_awake'], 3)} |",
+            f"| frames decoded while asleep | {res['decoded_while_asleep']} |",
+            f"| wake -> ok estimate, ms median / p95 / max ({w['n']} wakes) |"
+            f" {_f(w['median'], 1)} / {_f(w['p95'], 1)} / {_f(w['max'], 1)} |",
+            f"| packets decoded per wake, median |"
+            f" {_f(res['packets_decoded_per_wake']['median'], 1)} |",
+            f"| exposure -> arrival, ms min / median | {_f(d['min'], 1)} / {_f(d['median'], 1)} |",
+            f"| position error through the codec, mm median |"
+            f" {_f(res['position_error_mm']['median'])} |",
+        ]
+    )
+
+
 def actuator_section(results: dict[str, Any]) -> str:
     """Return the actuator tables (MAVLink send and the whole step), µs."""
     rows = ["| what | median µs | p95 µs | max µs |", "|---|---:|---:|---:|"]
+    st = results.get("bench_stream")
+    if st and "cpu_ms_per_s" in st:
+        rows += [
+            ("camera stream: vision CPU per s asleep / awake", st["asleep_over_awake"], 0.10,
+             "ratio"),
+            ("camera stream: wake -> ok estimate median (1 s GOP), ms",
+             st["wake_to_estimate_ms"]["median"], 60.0, "ms"),
+        ]  # fmt: skip
     step = results.get("bench_actuator_step")
     if step and "step_median_us" in step:
         rows.append(
@@ -443,6 +491,7 @@ SECTIONS: tuple[tuple[str, str, Callable[[dict[str, Any]], str]], ...] = (
     ("bench_nmpc", "NMPC solve time, chosen solver", nmpc_section),
     ("bench_vision", "Vision: render, detection + pose", vision_section),
     ("bench_bus", "Zenoh message latency, one host", bus_section),
+    ("bench_stream", "Camera stream: vision asleep and awake", stream_section),
     ("bench_trigger", "Trigger latency, distributed system", trigger_section),
     ("bench_missions", "Per mission: periodic against self-triggered", missions_section),
     ("bench_sweep", "Savings against the disturbance bound, sigma, N and J_ub", sweep_section),
@@ -457,7 +506,7 @@ def render(results: dict[str, Any]) -> str:
         "",
         machine_section(results),
         "",
-        "### Targets (issue 9)",
+        "### Targets (issues 9 and 13)",
         "",
         targets_section(results),
     ]

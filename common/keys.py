@@ -186,11 +186,15 @@ def message_type_of(key: str) -> type[Message]:
     raise ValueError(f"not a seaservo data key: {key!r}")
 
 
-def subscribed_keys(vehicle_id: str, service: str) -> list[str]:
-    """Return the data keys ``service`` subscribes to (for fault-injection tests and docs)."""
+def subscribed_keys(vehicle_id: str, service: str, *, zenoh_frames: bool = False) -> list[str]:
+    """Return the data keys ``service`` subscribes to (for fault-injection tests and docs).
+
+    ``zenoh_frames``: vision takes simplant's raw frames over Zenoh (``vision.source =
+    "sim"``); by default its frames come as a camera stream, off the bus.
+    """
     table: dict[str, list[str]] = {
         "simplant": [camera_key(vehicle_id)],
-        "vision": [frame_key(vehicle_id), power_key(vehicle_id)],
+        "vision": [power_key(vehicle_id)] + ([frame_key(vehicle_id)] if zenoh_frames else []),
         "planner": [estimate_key(vehicle_id)],  # not actuator/status: unused there
         "actuator": [plan_key(vehicle_id)],
     }

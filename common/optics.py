@@ -215,9 +215,10 @@ def load_calibration(path: str | Path, width: int, height: int) -> Intrinsics:
     if not p.is_file():
         raise CalibrationError(f"camera calibration file not found: {p}")
     try:
+        # a malformed file makes OpenCV's binding raise cv2.error or SystemError
         fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
-    except cv2.error as exc:
-        raise CalibrationError(f"{p}: not an OpenCV calibration file ({exc.err})") from exc
+    except Exception as exc:
+        raise CalibrationError(f"{p}: not an OpenCV calibration file ({exc})") from exc
     try:
         if not fs.isOpened():
             raise CalibrationError(f"{p}: cannot be read as an OpenCV calibration file")
@@ -230,6 +231,10 @@ def load_calibration(path: str | Path, width: int, height: int) -> Intrinsics:
             if not w_node.empty() and not h_node.empty()
             else None
         )
+    except CalibrationError:
+        raise
+    except Exception as exc:
+        raise CalibrationError(f"{p}: unreadable calibration entries ({exc})") from exc
     finally:
         fs.release()
     if K is None or np.asarray(K).shape != (3, 3):

@@ -13,7 +13,7 @@ OpenCV is imported only where a grid is built, never at import time.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -21,7 +21,7 @@ import numpy.typing as npt
 if TYPE_CHECKING:
     from common.config import Config
 
-__all__ = ["TargetLayout", "aruco_dictionary"]
+__all__ = ["PlanarTarget", "TargetLayout", "aruco_dictionary"]
 
 FloatArray = npt.NDArray[np.float64]
 U8Array = npt.NDArray[np.uint8]
@@ -32,6 +32,30 @@ def aruco_dictionary(name: str) -> Any:
     import cv2
 
     return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
+
+
+class PlanarTarget(Protocol):
+    """What the simulated camera draws: a flat printed layout in the plane chi = 0 of G
+    (the target, or a calibration board), as a reflectance texture at any resolution."""
+
+    @property
+    def module_m(self) -> float:
+        """Side of the finest printed cell, m (picks the texture resolution)."""
+        ...
+
+    def corners_G(self) -> FloatArray:
+        """Return the corners (4, 3) in G (m) that must be in view for it to be seen."""
+        ...
+
+    def plate_corners_G(self) -> FloatArray:
+        """Return the corners (4, 3) in G (m) of the printed area, in the texture's order
+        (top-left, top-right, bottom-right, bottom-left as seen by the viewer)."""
+        ...
+
+    def texture(self, texels_per_module: int) -> tuple[U8Array, FloatArray]:
+        """Return ``(texture, plane_to_yz)``: uint8 reflectance, texel (col, row, 1) ->
+        (y, z, 1) in G (m)."""
+        ...
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ COMMANDS: dict[str, str] = {
     "certs": "certs",
     "view": "view",
     "plots": "plots",
+    "calibrate": "calibrate",
 }
 
 _HELP: dict[str, str] = {
@@ -36,6 +37,7 @@ _HELP: dict[str, str] = {
     "certs": "make the CA and the vehicle / topside certificates (openssl)",
     "view": "open the recording(s) of a finished run in the Rerun viewer",
     "plots": "draw the PNG figures of a run's recording(s), all runs side by side",
+    "calibrate": "calibrate the camera (intrinsics, lens distortion) from a ChArUco board",
 }
 
 

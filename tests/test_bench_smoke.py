@@ -6,13 +6,16 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from bench import bench_missions, bench_nmpc, bench_sweep, report
+from bench import bench_missions, bench_nmpc, bench_stream, bench_sweep, report
 from bench.__main__ import discover, merge_results
 
 
 def test_every_bench_module_is_discovered() -> None:
     names = discover()
-    for name in ("bench_nmpc", "bench_vision", "bench_missions", "bench_sweep", "bench_trigger"):
+    for name in (
+        "bench_nmpc", "bench_vision", "bench_missions", "bench_sweep", "bench_trigger",
+        "bench_stream",
+    ):  # fmt: skip
         assert name in names
 
 
@@ -43,5 +46,15 @@ def test_missions_sweep_and_report_tiny(tmp_path: Path) -> None:
     text = doc.read_text()
     assert "STALE-BLOCK" not in text
     assert text.startswith("# Performance") and text.endswith("after\n")
-    assert "### Targets (issue 9)" in text and "self / periodic" in text
+    assert "### Targets (issues 9 and 13)" in text and "self / periodic" in text
     assert "/home/" not in json.dumps(merged) and str(Path.cwd()) not in json.dumps(merged)
+
+
+def test_stream_bench_tiny_and_its_table() -> None:
+    res = bench_stream.run(asleep_s=1.0, awake_s=1.0, wakes=3)
+    assert res["wake_to_estimate_ms"]["n"] == 3 and res["encoder"]["frames"] > 0
+    assert res["cpu_ms_per_s"]["awake"] > res["cpu_ms_per_s"]["asleep"] > 0.0
+    table = report.stream_section(res)
+    assert "asleep / awake" in table and "wake -> ok estimate" in table
+    names = [t["target"] for t in report.targets({"bench_stream": res})]
+    assert any("asleep / awake" in n for n in names)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import itertools
 import socket
 import struct
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -18,9 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.config import default_config
 from common.procs import free_tcp_ports, free_udp_port
-from services.simplant.camera import UnderwaterCamera
 from services.simplant.stream import (
     CameraStreamer,
     RtpPacketizer,
@@ -29,76 +26,7 @@ from services.simplant.stream import (
 )
 from services.vision.estimator import NoEstimate, PoseEstimate, PoseEstimator, Reason
 from services.vision.stream import StreamSettings, StreamSource, rtp_sdp
-
-FPS = 15.0
-GOP = 15
-CFG = default_config()
-X = [-0.9, 0.1, 0.05, 0.1]
-
-
-def marked(image: np.ndarray, index: int) -> np.ndarray:
-    """Return ``image`` with ``index`` written as the grey level of a 32x32 corner patch."""
-    out = image.copy()
-    out[:32, :32] = (index % 50) * 5
-    return out
-
-
-def index_of(image: np.ndarray) -> int:
-    """Return the index :func:`marked` wrote into ``image``."""
-    return round(float(image[8:24, 8:24].mean()) / 5.0)
-
-
-class Sender:
-    """Pushes rendered, marked frames into a CameraStreamer at FPS from a thread."""
-
-    def __init__(self, streamer: CameraStreamer, shape: tuple[int, int] = (480, 640)) -> None:
-        self.streamer = streamer
-        cam = UnderwaterCamera(CFG, 1)
-        grey = cam.render(X, 0)[:, :, 1]
-        if grey.shape != shape:
-            import cv2
-
-            grey = cv2.resize(grey, (shape[1], shape[0]))
-        self.base = np.ascontiguousarray(grey)
-        self.sent = 0
-        self._run = threading.Event()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, daemon=True)
-        self._thread.start()
-
-    def _loop(self) -> None:
-        t_next = time.monotonic()
-        while not self._stop.is_set():
-            if self._run.is_set():
-                self.streamer.push(marked(self.base, self.sent), time.monotonic())
-                self.sent += 1
-            t_next += 1.0 / FPS
-            self._stop.wait(max(0.0, t_next - time.monotonic()))
-
-    def start(self) -> Sender:
-        self._run.set()
-        return self
-
-    def pause(self) -> None:
-        self._run.clear()
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2.0)
-        self.streamer.close()
-
-
-def streamer(**kw: object) -> CameraStreamer:
-    return CameraStreamer(640, 480, FPS, gop=GOP, preset="ultrafast", crf=23, **kw)  # type: ignore[arg-type]
-
-
-def wait_for(cond: object, timeout: float = 8.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():  # type: ignore[operator]
-            return True
-        time.sleep(0.05)
-    return False
+from tests._camera_support import CFG, FPS, GOP, Sender, X, index_of, streamer, wait_for
 
 
 @pytest.fixture

@@ -141,7 +141,9 @@ def _role_config(t: Tether, role: str, out: Path, t0: float, **extra: Any) -> Pa
     }
     if role == "vehicle":
         over["deploy"]["roles"] = {"vehicle": ["simplant", "vision", "actuator"]}
-        over["vision"] = {"source": "sim"}
+        # simplant streams its camera on the vehicle's loopback, as BlueOS's camera would
+        over["vision"] = {"source": "rtp://127.0.0.1:5600"}
+        over["simplant"] = {"stream_rtp": ["127.0.0.1:5600"]}
         over["mavlink"] = {"url": "udpin:127.0.0.1:14551"}
         over["vehicle"] = {"url": "udpout:127.0.0.1:14551"}
     table = _merge(_merge(table, over), extra)

@@ -11,7 +11,9 @@ be refused (by the decoder, or for those plans by the actuator's buffer) before 
 sent. Then: every service is still alive and the mission goes on (fresh estimates, plans
 and plan controls after the fuzz), the rejections are counted in each service's Health
 (the bus may drop some of a burst: at least 90 % must be counted), each kind is logged
-once per key, and no out-of-range or non-finite control ever reached MAVLink.
+once per key, and no out-of-range or non-finite control ever reached MAVLink. The camera
+streams off the bus (RTP, as a BlueROV2's): garbage on its UDP port is
+tests/test_camera_stream.py's.
 """
 
 from __future__ import annotations
@@ -45,8 +47,16 @@ from common.messages import (
     VehicleStatus,
     decode,
 )
-from common.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
-from seaservo.demo import DistributedRecord, free_udp_port
+from common.procs import (
+    ProcessGroup,
+    ServiceSpec,
+    free_udp_port,
+    nested,
+    peer_port_overrides,
+    stream_port_overrides,
+    write_toml,
+)
+from seaservo.demo import DistributedRecord
 
 PER_KEY = 10_000
 BIG = 3 * 1024 * 1024
@@ -147,12 +157,16 @@ def test_every_service_survives_10000_bad_payloads_per_key(tmp_path: Path) -> No
     pre = build_config(None, peer_port_overrides())
     sniffer = _Sniffer(pre.limits.u_bar, pre.limits.w_bar, pre.limits.r_bar)
     relay = UdpRelay(udp, tap=sniffer)
-    overrides = peer_port_overrides() | {
-        "scenario.t0": now() + 8.0,
-        "mavlink.url": f"udpin:127.0.0.1:{udp}",
-        "vehicle.url": f"udpout:127.0.0.1:{relay.master_port}",
-        "planner.health_period_s": 0.3,
-    }
+    overrides = (
+        peer_port_overrides()
+        | stream_port_overrides()
+        | {
+            "scenario.t0": now() + 8.0,
+            "mavlink.url": f"udpin:127.0.0.1:{udp}",
+            "vehicle.url": f"udpout:127.0.0.1:{relay.master_port}",
+            "planner.health_period_s": 0.3,
+        }
+    )
     cfg = build_config(None, overrides)
     cfg_file = write_toml(tmp_path / "f.toml", nested(overrides))
     vid = cfg.bus.vehicle_id
@@ -161,13 +175,14 @@ def test_every_service_survives_10000_bad_payloads_per_key(tmp_path: Path) -> No
     payloads: dict[str, list[bytes]] = {}
     owner: dict[str, str] = {}
     for service in SERVICES:
-        for key in keys.subscribed_keys(vid, service):
+        for key in keys.subscribed_keys(vid, service, zenoh_frames=cfg.vision.source == "sim"):
             cls = keys.message_type_of(key)
             payloads[key] = bad_payloads(cls, PER_KEY, rng)
             owner[key] = service
     plan_key = keys.plan_key(vid)
     plans = bad_plans(2000, cfg.limits.u_bar)
-    assert len(payloads) == 5 and all(len(v) >= PER_KEY for v in payloads.values())
+    # the camera streams off the bus (RTP): vision subscribes to its power commands only
+    assert len(payloads) == 4 and all(len(v) >= PER_KEY for v in payloads.values())
     payloads[plan_key] += plans  # 12,000 on the plan key
     print(f"generated {sum(map(len, payloads.values()))} payloads on {len(payloads)} keys in "
           f"{time.perf_counter() - t_gen:.1f} s")  # fmt: skip

@@ -84,7 +84,7 @@ def test_sim_recording_carries_a_blueprint(sim_run: tuple[Path, object]) -> None
 
 @pytest.fixture(scope="module")
 def distributed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
-    """A short periodic mission: vision awake at every step, frames at every step."""
+    """A short periodic mission: vision awake at every step, a frame of each wake."""
     out = tmp_path_factory.mktemp("distributed")
     summary = run_distributed({}, out, "periodic", duration_s=DIST_DURATION, startup_s=8.0)
     return out / "recording.rrd", summary
@@ -105,8 +105,10 @@ def test_recorder_drops_nothing_and_logs_one_row_per_message(
     assert rows[input_entity("u")] == received["Command"]
     assert rows[ENTITY["vehicle"]] == received["Truth"] >= summary["truth_steps"]
     assert rows[ENTITY["image"]] == received["Frame"] > 0
-    # frames travel with congestion control DROP: Zenoh may drop one on a busy link
-    assert received["Frame"] >= 0.9 * summary["frames_rendered"]
+    # the frame of each wake (vision/frame, JPEG): one per ok estimate, and the first one
+    # of a wake that gave none; frames travel with congestion control DROP: Zenoh may drop
+    # one on a busy link
+    assert 0.9 * summary["estimates_ok"] <= received["Frame"] <= summary["estimates"]
     # one row per ok estimate: a frame may legitimately give none (e.g. "poor_fit")
     assert rows[ENTITY["estimate"]] == summary["estimates_ok"] >= 0.9 * summary["estimates"]
     power_rows = rows[power_entity("vision")] + rows.get(power_entity("camera"), 0)

@@ -23,7 +23,7 @@ from common.procs import (
     write_toml,
 )
 from tests._bus_support import first_match
-from tests.test_camera_stream import Sender, streamer
+from tests._camera_support import Sender, streamer
 
 
 def wake(wake_id: int) -> PowerCommand:

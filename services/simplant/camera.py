@@ -46,7 +46,7 @@ from common.optics import (
     project_points,
     target_plane_homography,
 )
-from common.target import TargetLayout
+from common.target import PlanarTarget, TargetLayout
 
 if TYPE_CHECKING:
     from common.config import Config
@@ -67,11 +67,12 @@ _SNOW_CANVASES = 3
 class UnderwaterCamera:
     """Renders BGR uint8 frames (height, width, 3) of the target from a vehicle state.
 
-    ``cfg`` gives the camera (intrinsics, mounting), the target layout and the water;
-    ``seed`` makes the noise and the marine snow reproducible.
+    ``cfg`` gives the camera (intrinsics, lens, mounting), the target layout and the
+    water; ``seed`` makes the noise and the marine snow reproducible; ``layout`` draws
+    another flat print than the configured target (e.g. a calibration board).
     """
 
-    def __init__(self, cfg: Config, seed: int = 0) -> None:
+    def __init__(self, cfg: Config, seed: int = 0, layout: PlanarTarget | None = None) -> None:
         self.cfg = cfg
         self.seed = int(seed) & 0xFFFFFFFF
         self.intrinsics = Intrinsics.from_config(cfg)
@@ -83,7 +84,7 @@ class UnderwaterCamera:
             grid = np.mgrid[0 : intr.height, 0 : intr.width][::-1].reshape(2, -1).T
             ideal = intr.undistort(grid.astype(np.float64))
             self._ideal_px = ideal.reshape(intr.height, intr.width, 2).astype(np.float32)
-        self.layout = TargetLayout.from_config(cfg)
+        self.layout: PlanarTarget = layout or TargetLayout.from_config(cfg)
         self.mount = tuple(float(v) for v in cfg.camera.mount_xyz_m)
         water = cfg.water
         # BGR order of the per-channel water parameters (the config gives r, g, b).

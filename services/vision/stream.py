@@ -218,7 +218,7 @@ class StreamSource:
                 container = self._av.open(
                     self.url,
                     options=self.options,
-                    timeout=(self.settings.timeout_s + 3.0, self.settings.timeout_s),
+                    timeout=(self.settings.timeout_s, self.settings.timeout_s),
                 )
             except Exception as exc:
                 self.counters["connect_failures"] += 1
@@ -424,11 +424,13 @@ class StreamSource:
         self._last = None
 
     def close(self) -> None:
-        """Stop the receiver and release the stream (idempotent)."""
+        """Stop the receiver and release the stream (idempotent). Does not wait for a
+        receiver blocked in FFmpeg (at most ``timeout_s`` more: it ends by itself, a
+        daemon thread), so that a stop is never held up by a silent camera."""
         self._stop.set()
         with self._lock:
             self._lock.notify_all()
-        self._thread.join(timeout=self.settings.timeout_s + 5.0)
+        self._thread.join(timeout=0.5)
         if self._sdp_dir is not None:
             self._sdp_dir.cleanup()
             self._sdp_dir = None
