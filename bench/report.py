@@ -294,14 +294,6 @@ def stream_section(res: dict[str, Any]) -> str:
 def actuator_section(results: dict[str, Any]) -> str:
     """Return the actuator tables (MAVLink send and the whole step), µs."""
     rows = ["| what | median µs | p95 µs | max µs |", "|---|---:|---:|---:|"]
-    st = results.get("bench_stream")
-    if st and "cpu_ms_per_s" in st:
-        rows += [
-            ("camera stream: vision CPU per s asleep / awake", st["asleep_over_awake"], 0.10,
-             "ratio"),
-            ("camera stream: wake -> ok estimate median (1 s GOP), ms",
-             st["wake_to_estimate_ms"]["median"], 60.0, "ms"),
-        ]  # fmt: skip
     step = results.get("bench_actuator_step")
     if step and "step_median_us" in step:
         rows.append(
@@ -516,7 +508,8 @@ def render(results: dict[str, Any]) -> str:
         seeds = results[key].get("seeds") or [0]
         span = f"seeds {seeds[0]}-{seeds[-1]}"
         title = f"Per mission, with {over}" if over else f"Per mission, {span}"
-        sections.insert(sections.index(SECTIONS[4]) + 1, (key, title, missions_section))
+        after = next(i for i, sec in enumerate(sections) if sec[0] == "bench_missions")
+        sections.insert(after + 1, (key, title, missions_section))
     for key, title, fn in sections:
         res = results.get(key)
         if not res:

@@ -112,8 +112,11 @@ def run_config(
     policy, free ports and the mission clock ``scenario.t0 = now + startup_s``."""
     udp = free_udp_port()
     overrides: dict[str, Any] = peer_port_overrides()
-    if build_config(cfg_table).simplant.camera_output == "stream":
-        overrides |= stream_port_overrides()
+    camera_set = "source" in cfg_table.get("vision", {}) or any(
+        k in cfg_table.get("simplant", {}) for k in ("stream_rtp", "stream_rtsp")
+    )
+    if build_config(cfg_table).simplant.camera_output == "stream" and not camera_set:
+        overrides |= stream_port_overrides()  # the user's camera settings stand as they are
     overrides |= {
         "trigger.policy": policy,
         "scenario.t0": now() + startup_s,

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from common.config import default_config
+from common.procs import free_tcp_ports
 from seaservo.demo import run_distributed
 from seaservo.report import build_summary
 from seaservo.sim import run_mission
@@ -69,9 +70,17 @@ def test_distributed_run_agrees_with_the_one_process_loop(mission: dict) -> None
 
 
 def test_manual_control_mode_flies_the_reference_mission(tmp_path: Path) -> None:
-    """MANUAL mode with MANUAL_CONTROL sticks (the mode a vehicle without DVL needs)."""
-    table = {"mavlink": {"command_mode": "manual_control"}}
+    """MANUAL mode with MANUAL_CONTROL sticks (the mode a vehicle without DVL needs), the
+    camera read over RTSP as from BlueOS's camera manager on the vehicle."""
+    (port,) = free_tcp_ports(1)
+    table = {
+        "mavlink": {"command_mode": "manual_control"},
+        "simplant": {"stream_rtp": [], "stream_rtsp": f"127.0.0.1:{port}/video0"},
+        "vision": {"source": f"rtsp://127.0.0.1:{port}/video0"},
+    }
     s = run_distributed(table, tmp_path, "selftriggered", duration_s=30.0, startup_s=8.0)
     assert s["max_state_violation"] == 0.0 and s["max_input_violation"] == 0.0
     assert s["settled_error"] <= 0.1, s["settled_error"]
     assert s["mavlink_commands"] >= s["steps"] * 0.9
+    assert s["camera"]["transport"] == "rtsp" and s["camera"]["stream_losses"] == 0, s["camera"]
+    assert s["vision_frames"] == s["estimates"] <= 0.5 * s["steps"]

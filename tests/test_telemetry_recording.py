@@ -126,3 +126,45 @@ def test_distributed_recording_gives_back_the_summary(distributed: tuple[Path, d
     assert back["policy"] == "periodic"
     assert back["solves"] == summary["solves"]
     assert back["triggers"] == summary["triggers"]
+
+
+def test_recorder_shows_the_pilot_the_live_camera_at_a_low_rate(tmp_path: Path) -> None:
+    """``recorder.camera_stream``: the topside recorder reads the camera stream itself and
+    logs only its keyframes (1 s GOP), at most ``recorder.camera_hz``."""
+    import json
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from common.procs import free_udp_port, nested, peer_port_overrides, write_toml
+    from tests._camera_support import Sender, streamer
+
+    port = free_udp_port()
+    overrides = {
+        **peer_port_overrides(),
+        "recorder.camera_stream": f"rtp://127.0.0.1:{port}",
+        "recorder.camera_hz": 4.0,
+    }
+    cfg_file = write_toml(tmp_path / "r.toml", nested(overrides))
+    rrd = tmp_path / "live.rrd"
+    sender = Sender(streamer(rtp_to=[f"127.0.0.1:{port}"])).start()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.recorder", "--config", str(cfg_file), "--rrd", str(rrd)],
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        time.sleep(6.0)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=20.0) == 0, proc.stderr.read() if proc.stderr else ""
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        sender.close()
+    stats = json.loads(Path(f"{rrd}.stats.json").read_text())
+    live = stats["received"].get("live_frames", 0)
+    # ~5 s of keyframes at 1 per s (the GOP) although 4 per s were allowed: keyframes only
+    assert 3 <= live <= 7, stats
+    assert stats["logged"]["Frame"] == live
+    assert entity_rows(rrd)[ENTITY["image"]] == live

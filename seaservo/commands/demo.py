@@ -26,6 +26,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/demo", help="output directory")
     parser.add_argument("--duration", type=float, help="mission length in seconds")
     parser.add_argument("--startup", type=float, default=8.0, help="seconds before step 0")
+    parser.add_argument(
+        "--camera",
+        choices=["stream", "zenoh"],
+        default="stream",
+        help="stream: simplant's camera as H.264 over RTP, as a BlueROV2 streams it (default);"
+        " zenoh: raw frames over the bus only while vision asks (the unit tests' path)",
+    )
     from seaservo.viewer import add_recording_arguments
 
     add_recording_arguments(parser)
@@ -49,6 +56,9 @@ def run(args: argparse.Namespace) -> int:
     from seaservo.report import _jsonable, print_table
 
     table = _table(args.config)
+    if args.camera == "zenoh":
+        table.setdefault("vision", {})["source"] = "sim"
+        table.setdefault("simplant", {})["camera_output"] = "zenoh"
     build_config(table)  # refuse a broken or unsafe config before anything starts
     out = Path(args.out)
     policies = [args.policy] if args.policy else list(POLICIES)
@@ -80,9 +90,13 @@ def run(args: argparse.Namespace) -> int:
     print_table(summaries)
     for s in summaries:
         cpu = ", ".join(f"{k} {v:.2f}" for k, v in s["cpu_s"].items())
+        cam = s["camera"]
         print(
             f"{s['policy']}: vision frames {s['vision_frames']}, rendered {s['frames_rendered']},"
-            f" MAVLink commands {s['mavlink_commands']}, CPU s: {cpu}"
+            f" MAVLink commands {s['mavlink_commands']}, CPU s: {cpu}; camera"
+            f" {cam['transport']}: {cam['decoded_frames']} frames decoded, wake -> estimate"
+            f" median {cam['wake_to_estimate_ms']['median']:.1f} ms, vision CPU asleep / awake"
+            f" {cam['asleep_to_awake_cpu_rate']:.3f} per s"
         )
     ok = all(
         s["converged"] and s["max_state_violation"] == 0 and s["max_input_violation"] == 0
