@@ -106,3 +106,51 @@ def test_calibrate_says_what_is_wrong_with_bad_input(
     assert not (tmp_path / "c.yaml").exists()
     assert main(["calibrate", "--squares", "7by5", "--images", str(images)]) == 2
     assert main(["calibrate"]) == 2
+
+
+def test_calibrate_from_a_video_and_from_a_live_stream(
+    board_views: tuple[Path, Path], tmp_path: Path
+) -> None:
+    import threading
+    import time
+
+    from common.procs import free_udp_port
+    from services.simplant.stream import CameraStreamer
+    from services.vision.sources import VideoRecorder
+
+    images, lens = board_views
+    frames = [cv2.imread(str(f)) for f in sorted(images.iterdir())]
+    truth = load_calibration(lens, 640, 480)
+    video = tmp_path / "board.mkv"
+    with VideoRecorder(video, 10.0, (640, 480)) as rec:
+        for f in frames:
+            rec.write(f)
+    out = tmp_path / "from_video.yaml"
+    assert main(["calibrate", "--video", str(video), "--every", "0.1", "--out", str(out)]) == 0
+    assert abs(load_calibration(out, 640, 480).fx - truth.fx) < 2.0
+    # the same views streamed as H.264 over RTP, as the vehicle's camera would send them
+    port = free_udp_port()
+    st = CameraStreamer(640, 480, 10.0, gop=10, preset="ultrafast", crf=18,
+                        rtp_to=[f"127.0.0.1:{port}"])  # fmt: skip
+    stop = threading.Event()
+
+    def send() -> None:
+        i = 0
+        while not stop.wait(0.1):
+            grey = cv2.cvtColor(frames[(i // 4) % len(frames)], cv2.COLOR_BGR2GRAY)
+            st.push(grey, time.monotonic())  # each view for 0.4 s
+            i += 1
+
+    sender = threading.Thread(target=send, daemon=True)
+    sender.start()
+    out = tmp_path / "from_stream.yaml"
+    try:
+        code = main(["calibrate", "--source", f"rtp://127.0.0.1:{port}", "--every", "0.3",
+                     "--duration", "14", "--out", str(out)])  # fmt: skip
+    finally:
+        stop.set()
+        sender.join()
+        st.close()
+    assert code == 0
+    got = load_calibration(out, 640, 480)
+    assert abs(got.fx - truth.fx) < 3.0 and abs(got.cx - truth.cx) < 3.0
