@@ -42,13 +42,16 @@ GOP = 15
 POSE = [-0.9, 0.1, 0.05, 0.1]
 
 
-def _mark(image: np.ndarray, index: int) -> np.ndarray:
+def marked(image: np.ndarray, index: int) -> np.ndarray:
+    """Return a grey ``image`` with ``index`` (mod 50) written as the grey level of a
+    32x32 corner patch (survives the codec: a flat block)."""
     out = image.copy()
     out[:32, :32] = (index % 50) * 5
     return out
 
 
-def _index(image: np.ndarray) -> int:
+def index_of(image: np.ndarray) -> int:
+    """Return the index (mod 50) :func:`marked` wrote into ``image``."""
     return round(float(image[8:24, 8:24].mean()) / 5.0) % 50
 
 
@@ -74,7 +77,7 @@ def sender(port: int, duration_s: float) -> None:
         t = time.monotonic()
         grey = cv2.cvtColor(cam.render(POSE, i), cv2.COLOR_BGR2GRAY)
         render_s += time.monotonic() - t
-        st.push(_mark(grey, i), t)
+        st.push(marked(grey, i), t)
         print(f"{i} {t:.6f}", flush=True)
         i += 1
         t_next += 1.0 / FPS
@@ -129,7 +132,7 @@ def run(asleep_s: float = 10.0, awake_s: float = 10.0, wakes: int = 60) -> dict[
                     continue
                 seq = f.seq
                 r = est.estimate(f.image)
-                decoded_index.append((_index(f.image), f.arrival))
+                decoded_index.append((index_of(f.image), f.arrival))
                 arrivals[f.seq] = f.arrival
                 if isinstance(r, PoseEstimate):
                     errors.append(float(np.linalg.norm(r.x[:3] - np.array(POSE[:3]))))

@@ -11,6 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from bench.bench_stream import marked
 from common.config import default_config
 from services.simplant.camera import UnderwaterCamera
 from services.simplant.stream import CameraStreamer
@@ -37,18 +38,6 @@ FPS = 15.0
 GOP = 15
 CFG = default_config()
 X = [-0.9, 0.1, 0.05, 0.1]
-
-
-def marked(image: np.ndarray, index: int) -> np.ndarray:
-    """Return ``image`` with ``index`` written as the grey level of a 32x32 corner patch."""
-    out = image.copy()
-    out[:32, :32] = (index % 50) * 5
-    return out
-
-
-def index_of(image: np.ndarray) -> int:
-    """Return the index :func:`marked` wrote into ``image``."""
-    return round(float(image[8:24, 8:24].mean()) / 5.0)
 
 
 class Sender:

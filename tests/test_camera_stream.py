@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bench.bench_stream import index_of
 from common.procs import free_tcp_ports, free_udp_port
 from services.simplant.stream import (
     CameraStreamer,
@@ -26,7 +27,7 @@ from services.simplant.stream import (
 )
 from services.vision.estimator import NoEstimate, PoseEstimate, PoseEstimator, Reason
 from services.vision.stream import StreamSettings, StreamSource, rtp_sdp
-from tests._camera_support import CFG, FPS, GOP, Sender, X, index_of, streamer, wait_for
+from tests._camera_support import CFG, FPS, GOP, Sender, X, streamer, wait_for
 
 
 @pytest.fixture
