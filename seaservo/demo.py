@@ -178,8 +178,10 @@ def run_config(
     if "bus.router.listen" in user:
         ports.pop("bus.router.listen", None)
     overrides |= ports
-    if build_config(cfg_table).simplant.camera_output == "stream":
-        overrides |= {k: v for k, v in stream_port_overrides().items() if k not in user}
+    camera_keys = ("vision.source", "simplant.stream_rtp", "simplant.stream_rtsp")
+    camera_set = any(k in user for k in camera_keys)
+    if build_config(cfg_table).simplant.camera_output == "stream" and not camera_set:
+        overrides |= stream_port_overrides()  # the user's camera settings stand as they are
     overrides |= {k: v for k, v in PILOTLESS.items() if k not in user}
     return build_config(cfg_table, overrides), overrides
 
