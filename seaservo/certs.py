@@ -7,6 +7,10 @@ certificate signed by it (``<name>.key``, ``<name>.pem``) whose common name is t
 names are the host's names and addresses (the TLS client checks the address it dials
 against them). Both usages (server and client) are set: each router listens and connects.
 
+An installation's certificates are added to, never silently replaced: :func:`make_certs`
+keeps an existing CA (it signs the new identities; without its key it refuses), and refuses
+an identity whose files exist unless it is named in ``renew``, before writing anything.
+
 Private keys are written with mode 0600. Nothing here does I/O at import time.
 """
 
@@ -16,10 +20,18 @@ import ipaddress
 import os
 import shutil
 import subprocess
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 
-__all__ = ["DEFAULT_IDENTITIES", "CertError", "make_ca", "make_certs", "make_identity", "san_entry"]
+__all__ = [
+    "DEFAULT_IDENTITIES",
+    "CertError",
+    "existing_identities",
+    "make_ca",
+    "make_certs",
+    "make_identity",
+    "san_entry",
+]
 
 #: The two identities of a tether and their default names / addresses (a BlueROV2's
 #: companion is 192.168.2.2 on the tether, the topside computer 192.168.2.1).
@@ -106,16 +118,55 @@ def make_identity(out: Path, name: str, sans: Sequence[str], *, days: int = 825)
     return out / f"{name}.pem"
 
 
+def existing_identities(out: Path) -> list[str]:
+    """Return the names of the identities whose certificate or key is in ``out`` (sorted;
+    the CA not included)."""
+    if not out.is_dir():
+        return []
+    names = {p.stem for p in out.iterdir() if p.suffix in (".pem", ".key") and p.stem != "ca"}
+    return sorted(names)
+
+
 def make_certs(
-    out: Path, identities: Mapping[str, Sequence[str]] | None = None, *, days: int = 825
+    out: Path,
+    identities: Mapping[str, Sequence[str]] | None = None,
+    *,
+    days: int = 825,
+    renew: Collection[str] = (),
 ) -> dict[str, Path]:
-    """Make a CA in ``out`` (kept if ``out/ca.pem`` and ``out/ca.key`` exist) and one
-    certificate per identity (name -> its host names / addresses); return name -> .pem path
-    (the CA as ``"ca"``). ``days``: validity of the identities, days."""
+    """Make a CA in ``out`` unless one is there, then one certificate per identity (name ->
+    its host names / addresses); return name -> .pem path (the CA as ``"ca"``).
+
+    An existing CA (``ca.pem`` with ``ca.key``) is kept and signs the new identities. An
+    identity whose ``<name>.pem`` or ``<name>.key`` exists is issued again only if it is
+    in ``renew``; otherwise CertError names it and says how, and nothing is written.
+    ``days``: validity of the identities. Raises CertError also for a CA certificate
+    without its key (or the other way round) and when openssl fails.
+    """
+    wanted = dict(identities or DEFAULT_IDENTITIES)
+    ca_pem, ca_key = out / "ca.pem", out / "ca.key"
+    if ca_pem.is_file() != ca_key.is_file():
+        have, lack = (ca_pem, ca_key) if ca_pem.is_file() else (ca_key, ca_pem)
+        raise CertError(
+            f"{have} is there but {lack.name} is not: the CA's certificate and key sign new"
+            " identities together; put the missing file back (nothing was written)"
+        )
+    for name in wanted:
+        if not name or any(c in name for c in "/\\ =,") or name == "ca":
+            raise CertError(f"identity name {name!r} must be a plain word other than 'ca'")
+    clash = [n for n in wanted if n not in renew and n in existing_identities(out)]
+    if clash:
+        listed = ", ".join(f"{n}.pem" for n in clash)
+        raise CertError(
+            f"{listed} already in {out}: kept, nothing was written. To add another identity"
+            " give only it (--identity NAME:ADDR); to issue one again, with a new key, add"
+            f" --renew {clash[0]} (its old certificate stays valid until it expires: for a"
+            " stolen key make a new CA in an empty directory)"
+        )
     out.mkdir(parents=True, exist_ok=True)
-    if not ((out / "ca.pem").is_file() and (out / "ca.key").is_file()):
+    if not ca_pem.is_file():
         make_ca(out)
-    paths = {"ca": out / "ca.pem"}
-    for name, sans in (identities or DEFAULT_IDENTITIES).items():
+    paths = {"ca": ca_pem}
+    for name, sans in wanted.items():
         paths[name] = make_identity(out, name, sans, days=days)
     return paths

@@ -1,4 +1,4 @@
-"""``seaservo certs``: make the CA and the vehicle / topside identities of an installation."""
+"""``seaservo certs``: make the CA and the identities of an installation, or add one."""
 
 from __future__ import annotations
 
@@ -7,7 +7,9 @@ from pathlib import Path
 
 HELP = (
     "Make a CA and the certificates of the tether's identities (vehicle, topside) with the"
-    " openssl command line; an existing CA in --out is kept and signs the new ones."
+    " openssl command line, or add identities to an existing CA: only the identities named"
+    " are written (all of vehicle and topside when none is named); one that exists is"
+    " refused unless --renew names it."
 )
 
 
@@ -18,43 +20,74 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--vehicle",
         action="append",
         metavar="ADDR",
-        help="a name or address of the vehicle on the tether (repeatable; default 192.168.2.2)",
+        help="make the vehicle's identity, valid for this name or address on the tether"
+        " (repeatable; 127.0.0.1 is added)",
     )
     parser.add_argument(
         "--topside",
         action="append",
         metavar="ADDR",
-        help="a name or address of the topside computer (repeatable; default 192.168.2.1)",
+        help="make the topside's identity, valid for this name or address (repeatable)",
     )
     parser.add_argument(
         "--identity",
         action="append",
         default=[],
         metavar="NAME[:ADDR,...]",
-        help="an extra identity (e.g. a second topside laptop); it needs an ACL rule to act",
+        help="make another identity (e.g. a second topside laptop); it needs an ACL rule to act",
+    )
+    parser.add_argument(
+        "--renew",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="issue NAME again (new key) although it exists (vehicle / topside: with the"
+        " addresses given, else the defaults)",
     )
     parser.add_argument("--days", type=int, default=825, help="validity of the identities")
 
 
-def run(args: argparse.Namespace) -> int:
-    """Write the certificates; return 0, or 1 when openssl fails."""
-    from seaservo.certs import DEFAULT_IDENTITIES, CertError, make_certs
+def requested_identities(args: argparse.Namespace) -> dict[str, list[str]]:
+    """Return name -> names / addresses of the identities the options ask for: those named
+    by --vehicle, --topside, --identity and --renew, or vehicle and topside with their
+    default addresses when none is named. Raises ValueError for a --renew of an extra
+    identity whose addresses are not given."""
+    from seaservo.certs import DEFAULT_IDENTITIES
 
-    identities = {
-        "vehicle": [*(args.vehicle or DEFAULT_IDENTITIES["vehicle"][1:2]), "127.0.0.1"],
-        "topside": [*(args.topside or DEFAULT_IDENTITIES["topside"][1:2]), "127.0.0.1"],
-    }
+    out: dict[str, list[str]] = {}
+    if args.vehicle:
+        out["vehicle"] = [*args.vehicle, "127.0.0.1"]
+    if args.topside:
+        out["topside"] = [*args.topside, "127.0.0.1"]
     for spec in args.identity:
         name, _, addrs = spec.partition(":")
-        identities[name] = [a for a in addrs.split(",") if a]
+        out[name] = [a for a in addrs.split(",") if a]
+    for name in args.renew:
+        if name in out:
+            continue
+        if name not in DEFAULT_IDENTITIES:
+            raise ValueError(f"--renew {name}: give its addresses too (--identity {name}:ADDR)")
+        out[name] = list(DEFAULT_IDENTITIES[name][1:])
+    if not out:
+        out = {name: list(sans[1:]) for name, sans in DEFAULT_IDENTITIES.items()}
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    """Write the certificates; return 0, or 1 when refused or openssl fails."""
+    from seaservo.certs import CertError, make_certs
+
     out = Path(args.out)
+    had_ca = (out / "ca.pem").is_file()
     try:
-        paths = make_certs(out, identities, days=args.days)
-    except CertError as exc:
+        identities = requested_identities(args)
+        paths = make_certs(out, identities, days=args.days, renew=set(args.renew))
+    except (CertError, ValueError) as exc:
         print(f"seaservo certs: {exc}")
         return 1
+    print(f"ca: {paths.pop('ca')} ({'kept' if had_ca else 'made'})")
     for name, path in paths.items():
-        print(f"{name}: {path}")
+        print(f"{name}: {path} (made; valid for {', '.join(dict.fromkeys(identities[name]))})")
     print(
         "copy ca.pem + vehicle.pem/.key to the vehicle, ca.pem + topside.pem/.key to the"
         f" topside computer; keep {out}/ca.key offline"
