@@ -454,7 +454,8 @@ class Deploy(_Section):
     the config file that names them), and the supervision: a service must be alive within
     ``start_timeout_s`` (s); at most ``max_restarts`` restarts within ``restart_window_s``
     (s), ``restart_delay_s`` (s) apart; a service in ``optional`` may fail for good without
-    stopping the others."""
+    stopping the others; a status line of the mission every ``status_period_s`` (s, 0 =
+    none); ``zenoh_log``, the Rust log filter of the router's own messages (refusals)."""
 
     identity: str
     certs_dir: str
@@ -464,6 +465,8 @@ class Deploy(_Section):
     restart_window_s: float
     restart_delay_s: float
     optional: list[str]
+    status_period_s: float
+    zenoh_log: str
     roles: DeployRoles
     restart: DeployRestart
 
@@ -476,6 +479,10 @@ class Deploy(_Section):
             value = getattr(self, name)
             if not (math.isfinite(value) and 0.0 <= value <= 3600.0):
                 raise ValueError(f"deploy.{name} = {value} outside [0, 3600] s")
+        if not (math.isfinite(self.status_period_s) and 0.0 <= self.status_period_s <= 3600.0):
+            raise ValueError(f"deploy.status_period_s = {self.status_period_s} outside [0, 3600] s")
+        if not self.zenoh_log.strip():
+            raise ValueError("deploy.zenoh_log is empty (a Rust log filter such as 'warn')")
         if self.start_timeout_s <= 0.0:
             raise ValueError("deploy.start_timeout_s must be > 0")
         if not 0 <= self.max_restarts <= 1000:

@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "record": "record",
     "launch": "launch",
     "certs": "certs",
+    "status": "status",
     "view": "view",
     "plots": "plots",
 }
@@ -33,7 +34,8 @@ _HELP: dict[str, str] = {
     "target": "write the printable fiducial target (PNG at true scale with DPI, SVG)",
     "record": "record a rendered mission to a video file (FFV1 lossless) with its true states",
     "launch": "run this host's router and its role's services (vehicle, topside, sim)",
-    "certs": "make the CA and the vehicle / topside certificates (openssl)",
+    "certs": "make the CA and the vehicle / topside certificates, or add one (openssl)",
+    "status": "the mission as this host sees it: step, error, triggers, vehicle state",
     "view": "open the recording(s) of a finished run in the Rerun viewer",
     "plots": "draw the PNG figures of a run's recording(s), all runs side by side",
 }

@@ -2,9 +2,10 @@
 
 Owns what ``seaservo launch --role {vehicle,topside,sim}`` does on a host:
 
-- the run config handed to the services: the role's TOML with the paths of ``[deploy]``
-  resolved against the config file's directory and the mission clock (``scenario.t0``)
-  fixed, written to ``<run-dir>/config.toml``;
+- the run config handed to the services: the role's TOML files (a role config, then
+  overlays such as ``deploy/sim-vehicle.toml``, each merged over the one before) with the
+  paths of ``[deploy]`` resolved against the directory of the file that names them and the
+  mission clock (``scenario.t0``) fixed, written to ``<run-dir>/config.toml``;
 - the safety checks before anything listens: a router endpoint on a non-loopback address
   must be ``tls/`` with this host's identity and certificates (nothing listens in the
   clear beyond 127.0.0.1), and every certificate file must exist;
@@ -16,7 +17,17 @@ Owns what ``seaservo launch --role {vehicle,topside,sim}`` does on a host:
   ``[deploy.restart]`` policy with at most ``deploy.max_restarts`` restarts per
   ``deploy.restart_window_s``, and stops everything in reverse order on SIGINT / SIGTERM.
   A required service that keeps failing stops the launch with exit code 1 and a message
-  naming it, with the tail of its log.
+  naming it, with the tail of its log;
+- the mission as this host sees it (:class:`seaservo.observe.MissionMonitor`): a status
+  line every ``deploy.status_period_s``, the end of the mission once it has flown
+  ``scenario.duration_s`` (the role then stops cleanly, exit 0) and ``<run-dir>/summary.json``;
+- what the router refused (:mod:`seaservo.router_watch`): Zenoh's own log of refused TLS
+  connections and access-control denials, reported in the launcher's output and counted in
+  the Health message ``router-<role>``.
+
+A service's liveliness token is what "ready" means: ``up`` is announced once every
+service's token is seen (the actuator declares its token once the vehicle answered its
+handshake). The recorder, when a role lists it, writes ``<run-dir>/recording.rrd``.
 
 Nothing here does I/O at import time.
 """
@@ -24,7 +35,9 @@ Nothing here does I/O at import time.
 from __future__ import annotations
 
 import ipaddress
+import json
 import logging
+import sys
 import threading
 import time
 import tomllib
@@ -34,21 +47,28 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from common import keys
 from common.bus import Bus, BusError, Router, open_router, open_session
 from common.clock import now
 from common.config import Config, ConfigError, build_config
+from common.messages import Health
 from common.procs import ProcessGroup, ServiceSpec, write_toml
+from seaservo.observe import MissionMonitor
+from seaservo.report import _jsonable
+from seaservo.router_watch import RouterWatch, ZenohLogCapture
 
 __all__ = [
     "ROLES",
     "LaunchError",
     "Supervisor",
+    "check_acl",
     "check_endpoints",
     "launch",
     "monotonic_of_wall",
     "prepare_run_config",
     "role_services",
     "router_tls",
+    "service_specs",
 ]
 
 log = logging.getLogger("seaservo.launch")
@@ -97,8 +117,33 @@ def _resolve(path: str, base_dir: Path) -> str:
     return str(p if p.is_absolute() else (base_dir / p).resolve())
 
 
+def _resolved_table(config_file: Path) -> dict[str, Any]:
+    """Return the TOML table of ``config_file`` with its relative paths
+    (``deploy.certs_dir``, ``deploy.router_zenoh_config``, ``bus.zenoh_config``) made
+    absolute against the file's directory. Raises ConfigError for a missing or malformed
+    file."""
+    try:
+        table = tomllib.loads(config_file.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise ConfigError(f"config file not found: {config_file}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{config_file}: malformed TOML: {exc}") from exc
+    except OSError as exc:  # e.g. not readable by this user
+        raise ConfigError(f"config file {config_file}: {exc.strerror}") from exc
+    base_dir = config_file.resolve().parent
+    deploy = table.get("deploy")
+    if isinstance(deploy, dict):
+        for key in ("certs_dir", "router_zenoh_config"):
+            if key in deploy:
+                deploy[key] = _resolve(str(deploy[key]), base_dir)
+    bus = table.get("bus")
+    if isinstance(bus, dict) and bus.get("zenoh_config"):
+        bus["zenoh_config"] = _resolve(str(bus["zenoh_config"]), base_dir)
+    return table
+
+
 def prepare_run_config(
-    config_file: Path | None,
+    config_files: Path | Sequence[Path] | None,
     run_dir: Path,
     *,
     t0: float | None = None,
@@ -107,41 +152,37 @@ def prepare_run_config(
     """Write the services' config of this launch to ``run_dir/config.toml``; return it loaded
     and its path.
 
-    The user's TOML (or the defaults) gets ``overrides`` (a nested table) merged in, the
-    paths ``deploy.certs_dir``, ``deploy.router_zenoh_config`` and ``bus.zenoh_config``
-    resolved against the config file's directory, and ``scenario.t0 = t0`` (monotonic s)
-    when given. Raises ConfigError for a missing, malformed or refused file.
+    The user's TOML files (or only the defaults) are merged in order, each over the ones
+    before (a role config, then overlays), after the paths ``deploy.certs_dir``,
+    ``deploy.router_zenoh_config`` and ``bus.zenoh_config`` of each were resolved against
+    its own directory; then ``overrides`` (a nested table) and ``scenario.t0 = t0``
+    (monotonic s) when given. Raises ConfigError for a missing, malformed or refused file.
     """
+    if config_files is None:
+        files: list[Path] = []
+    elif isinstance(config_files, Path):
+        files = [config_files]
+    else:
+        files = list(config_files)
     table: dict[str, Any] = {}
-    base_dir = Path.cwd()
-    if config_file is not None:
-        try:
-            table = tomllib.loads(config_file.read_text(encoding="utf-8"))
-        except FileNotFoundError as exc:
-            raise ConfigError(f"config file not found: {config_file}") from exc
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{config_file}: malformed TOML: {exc}") from exc
-        base_dir = config_file.resolve().parent
+    for config_file in files:
+        table = _deep_merge(table, _resolved_table(config_file))
     table = _deep_merge(table, overrides or {})
-    deploy = dict(table.get("deploy", {}))
-    for key in ("certs_dir", "router_zenoh_config"):
-        if key in deploy:
-            deploy[key] = _resolve(str(deploy[key]), base_dir)
-    if deploy:
-        table["deploy"] = deploy
-    bus = dict(table.get("bus", {}))
-    if bus.get("zenoh_config"):
-        bus["zenoh_config"] = _resolve(str(bus["zenoh_config"]), base_dir)
-        table["bus"] = bus
     if t0 is not None:
         table["scenario"] = {**table.get("scenario", {}), "t0": float(t0)}
-    where = f"{config_file}: " if config_file is not None else ""
+    where = f"{', '.join(map(str, files))}: " if files else ""
     try:
         cfg = build_config(table)
     except ConfigError as exc:
         raise ConfigError(f"{where}{exc}") from exc
-    run_dir.mkdir(parents=True, exist_ok=True)
-    return cfg, write_toml(run_dir / "config.toml", table)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        return cfg, write_toml(run_dir / "config.toml", table)
+    except OSError as exc:
+        raise ConfigError(
+            f"cannot write the run directory {run_dir}: {exc.strerror} (it must be writable"
+            " by the user that runs the role: docs/deploy.md)"
+        ) from exc
 
 
 def _host_of(endpoint: str) -> str:
@@ -204,6 +245,53 @@ def check_endpoints(cfg: Config) -> None:
             raise ConfigError(f"'{key}' entry {endpoint!r} is TLS but deploy.identity is empty")
 
 
+def service_specs(names: Sequence[str], run_dir: Path, config_path: Path) -> list[ServiceSpec]:
+    """Return the process specs of ``names``: ``python -m services.<name> --config
+    <run config>``; the recorder also gets ``--rrd <run_dir>/recording.rrd``."""
+    specs = []
+    for name in names:
+        if name == "recorder":
+            argv = [sys.executable, "-m", "services.recorder", "--config", str(config_path)]
+            argv += ["--rrd", str(run_dir / "recording.rrd")]
+            specs.append(ServiceSpec(name, argv=argv))
+        else:
+            specs.append(ServiceSpec(name))
+    return specs
+
+
+#: Link protocols of a tether (authenticated by a certificate): no ACL subject may trust
+#: them for an interface alone.
+TETHER_PROTOCOLS = frozenset({"tls", "quic"})
+
+
+def check_acl(zenoh_file: str) -> None:
+    """Refuse (ConfigError) a router json5 whose access control trusts a link for its
+    interface (or zid, user name) alone on a tether protocol: a subject without
+    ``cert_common_names`` must name ``link_protocols`` and none of TLS / QUIC, or a tether
+    over that interface (one machine: over lo) would bypass the certificate checks."""
+    import zenoh
+
+    try:
+        zc = zenoh.Config.from_file(zenoh_file)
+        acl = json.loads(zc.get_json("access_control"))
+    except (zenoh.ZError, ValueError) as exc:
+        raise ConfigError(f"deploy.router_zenoh_config {zenoh_file}: {exc}") from exc
+    if not isinstance(acl, dict) or not acl.get("enabled"):
+        return
+    for subject in acl.get("subjects") or []:
+        if subject.get("cert_common_names"):
+            continue
+        protocols = subject.get("link_protocols")
+        if not protocols or TETHER_PROTOCOLS & {str(p) for p in protocols}:
+            raise ConfigError(
+                f"{zenoh_file}: access_control subject {subject.get('id')!r} trusts"
+                f" {subject.get('interfaces') or 'any interface'} without a certificate name"
+                f" for {protocols or 'every link protocol'}: a tether on"
+                " that interface would bypass the certificate checks; give it link_protocols:"
+                ' ["tcp"] (docs/deploy.md, "Security on the tether")'
+            )
+
+
 @dataclass
 class _Track:
     """Supervision state of one service."""
@@ -230,15 +318,19 @@ class Supervisor:
         log_dir: Path,
         stop: threading.Event,
         report: Callable[[str], None] = print,
+        tick: Callable[[], bool] | None = None,
     ) -> None:
         self.cfg = cfg
         self.specs = list(specs)
         self.bus = bus
         self.stop = stop
         self.report = report
+        self.tick = tick
         self.group = ProcessGroup(self.specs, config=config_path, log_dir=log_dir)
         self.tracks = {s.name: _Track() for s in self.specs}
         self.failure: str | None = None
+        self.finished = False  # ``tick`` said the work is done (the mission flew its duration)
+        self.up = False  # every service came alive once
 
     # -- policy --------------------------------------------------------------------
 
@@ -323,17 +415,22 @@ class Supervisor:
                     return
 
     def run(self) -> int:
-        """Start the services in order, supervise them until :attr:`stop` is set or a
-        required service gives up, stop them all; return the exit code (0 stopped by a
-        signal or all ended cleanly, 1 a required service failed)."""
+        """Start the services in order, supervise them until :attr:`stop` is set, a
+        required service gives up or ``tick`` (called about every 0.1 s once all are up)
+        returns True, stop them all; return the exit code (0 stopped by a signal, finished
+        or all ended cleanly, 1 a required service failed)."""
         try:
             for spec in self.specs:
                 self._bring_up(spec.name)
                 if self.stop.is_set() or self.failure is not None:
                     break
             else:
+                self.up = True
                 self.report("seaservo launch: up: " + ", ".join(s.name for s in self.specs))
             while not self.stop.is_set() and self.failure is None:
+                if self.up and self.tick is not None and self.tick():
+                    self.finished = True
+                    break
                 for name, track in self.tracks.items():
                     if track.done:
                         continue
@@ -357,53 +454,186 @@ class Supervisor:
         return EXIT_OK
 
 
+def _check_start_in(names: Sequence[str], role: str) -> None:
+    """Refuse ``--start-in`` (ConfigError) for a role that does not run both the planner
+    and the actuator: with two launchers each would take its own "now"."""
+    if not {"planner", "actuator"} <= set(names):
+        raise ConfigError(
+            f"--start-in is for one launcher that runs the whole mission (planner and"
+            f" actuator); role {role} runs {', '.join(names)}: give every launcher the same"
+            " --start-at UNIX_S (synchronised clocks), or neither (the planner starts the"
+            " mission, docs/deploy.md 'Mission clock across hosts')"
+        )
+
+
+class _MissionWatch:
+    """The launcher's ``tick``: the status line, the router's Health, the mission's end."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        role: str,
+        bus: Bus,
+        monitor: MissionMonitor,
+        watch: RouterWatch,
+        report: Callable[[str], None],
+    ) -> None:
+        self.cfg, self.role, self.bus = cfg, role, bus
+        self.monitor, self.watch, self.report = monitor, watch, report
+        self._next_status = now() + cfg.deploy.status_period_s
+        self._next_health = now()
+
+    def publish_health(self, state: str = "ok") -> None:
+        """Publish the router's Health (refusals counted, recent ones as alarms)."""
+        k = self.monitor.step()
+        try:
+            self.bus.publish(
+                keys.health_key(self.cfg.bus.vehicle_id, f"router-{self.role}"),
+                Health(
+                    stamp=now(),
+                    k=-1 if k is None else k,
+                    service=f"router-{self.role}",
+                    state=state,
+                    counters=self.watch.counters(),
+                    alarms=self.watch.alarms(),
+                ),
+            )
+        except (BusError, ValueError) as exc:
+            log.warning("launch: cannot publish the router's Health: %s", exc)
+
+    def __call__(self) -> bool:
+        """Report and publish what is due; return True once the mission has ended."""
+        t = now()
+        if t >= self._next_health:
+            self._next_health = t + self.cfg.planner.health_period_s
+            self.publish_health()
+        period = self.cfg.deploy.status_period_s
+        if period > 0 and t >= self._next_status:
+            self._next_status = t + period
+            self.report(f"seaservo launch: {self.monitor.status_line()}")
+        return self.monitor.ended()
+
+
+def write_summary(monitor: MissionMonitor, run_dir: Path, *, ended: bool) -> dict[str, Any]:
+    """Write ``run_dir/summary.json`` (the mission as this host saw it); return it."""
+    summary = monitor.summary(ended=ended)
+    (run_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
+    return summary
+
+
+def _summary_line(summary: Mapping[str, Any]) -> str:
+    """Return one line of a mission summary: steps, convergence by estimate (and truth)."""
+    est = summary["estimate"]
+    text = (
+        f"{summary['steps']} steps, {len(summary['triggers'])} plans seen; estimate: final"
+        f" error {est['final_error']:.3f} m, settled {est['settled_error']:.3f} m,"
+        f" {'converged' if est['converged'] else 'NOT converged'}"
+    )
+    if summary.get("ground_truth") and "final_error" in summary:
+        text += (
+            f"; truth: final error {summary['final_error']:.3f} m, settled"
+            f" {summary['settled_error']:.3f} m,"
+            f" {'converged' if summary['converged'] else 'NOT converged'}, constraint"
+            f" violation {summary['max_state_violation']:.3g}"
+        )
+    return text
+
+
 def launch(
     role: str,
-    config_file: Path | None,
+    config_files: Path | Sequence[Path] | None,
     run_dir: Path,
     *,
     t0: float | None = None,
+    start_in: bool = False,
     stop: threading.Event | None = None,
     report: Callable[[str], None] = print,
 ) -> int:
-    """Run ``role`` on this host until ``stop`` (or a required service gives up): write the
-    run config, open the router, supervise the services; return the exit code.
+    """Run ``role`` on this host until the mission has flown ``scenario.duration_s``,
+    ``stop`` is set, or a required service gives up: write the run config, open the router
+    (with its refusals watched), supervise the services, report the mission's status,
+    write ``run_dir/summary.json``; return the exit code.
 
-    Raises ConfigError for a refused config and LaunchError when the router cannot open.
+    ``start_in``: ``t0`` came from ``--start-in`` (refused unless the role runs the planner
+    and the actuator). Raises ConfigError for a refused config and LaunchError when the
+    router cannot open.
     """
     stop = stop or threading.Event()
-    cfg, cfg_path = prepare_run_config(config_file, run_dir, t0=t0)
+    cfg, cfg_path = prepare_run_config(config_files, run_dir, t0=t0)
     names = role_services(cfg, role)
     if not names:
         raise ConfigError(f"deploy.roles.{role} is empty: nothing to launch")
+    if start_in:
+        _check_start_in(names, role)
     check_endpoints(cfg)
     extra = router_tls(cfg)
     zfile = cfg.deploy.router_zenoh_config
     if zfile and not Path(zfile).is_file():
         raise ConfigError(f"deploy.router_zenoh_config file not found: {zfile}")
+    if zfile:
+        check_acl(zfile)
+    watch = RouterWatch(report)
+    capture = ZenohLogCapture(cfg.deploy.zenoh_log, watch.on_line)
     try:
-        router: Router = open_router(cfg, zenoh_file=zfile or None, extra=extra)
-    except BusError as exc:
-        raise LaunchError(str(exc)) from exc
+        try:
+            router: Router = open_router(cfg, zenoh_file=zfile or None, extra=extra)
+        except BusError as exc:
+            raise LaunchError(str(exc)) from exc
+        try:
+            return _run_role(cfg, role, names, router, watch, cfg_path, run_dir, stop, report)
+        finally:
+            router.close()
+    finally:
+        capture.close()
+
+
+def _run_role(
+    cfg: Config,
+    role: str,
+    names: Sequence[str],
+    router: Router,
+    watch: RouterWatch,
+    cfg_path: Path,
+    run_dir: Path,
+    stop: threading.Event,
+    report: Callable[[str], None],
+) -> int:
+    """Supervise the role's services over ``router``; return the exit code (see launch)."""
+    links = router.session.info.declare_link_events_listener(watch.on_link_event, history=True)
     report(
         f"seaservo launch: role {role}, router on {', '.join(router.listen)}"
         + (f" -> {', '.join(cfg.bus.router.connect)}" if cfg.bus.router.connect else "")
         + (f", identity {cfg.deploy.identity}" if cfg.deploy.identity else ", no TLS")
         + (f", t0 {cfg.scenario.t0:.3f}" if cfg.scenario.t0 >= 0 else "")
+        + f", mission {cfg.scenario.duration_s:g} s"
     )
     try:
         with open_session(cfg, "launcher", alive=False) as bus:
+            monitor = MissionMonitor(cfg)
+            monitor.attach(bus)
+            tick = _MissionWatch(cfg, role, bus, monitor, watch, report)
             sup = Supervisor(
                 cfg,
-                [ServiceSpec(n) for n in names],
+                service_specs(names, run_dir, cfg_path),
                 bus,
                 config_path=cfg_path,
                 log_dir=run_dir / "logs",
                 stop=stop,
                 report=report,
+                tick=tick,
             )
-            return sup.run()
+            code = sup.run()
+            if sup.up:
+                time.sleep(0.2)  # the services' last Health messages
+                tick.publish_health("stopped")
+                summary = write_summary(monitor, run_dir, ended=sup.finished)
+                how = "over" if sup.finished else "stopped"
+                report(
+                    f"seaservo launch: mission {how}: {_summary_line(summary)};"
+                    f" summary in {run_dir / 'summary.json'}"
+                )
+            return code
     except BusError as exc:
         raise LaunchError(f"cannot reach this host's router: {exc}") from exc
     finally:
-        router.close()
+        links.undeclare()

@@ -1,17 +1,34 @@
-"""Watch a deployed mission from one host and summarise it (``python -m seaservo.observe``).
+"""Watch a deployed mission from one host: its status as it flies, its end, its summary.
 
-Owns: a client session to this host's router that records what the services publish
-(truth, plans with their arrival time here, commands, estimates, power commands, health)
-from ``scenario.t0`` for ``--duration`` s, and the summary of it: the same fields as
-``seaservo demo`` (converged, final error, violations, solves) plus what a tether
-changes: trigger latency (a plan's arrival here minus the planner's wake command that
-started it: wake, frame, estimate, solve, plan, across the tether twice), transport time
-(arrival minus the plan's stamp), plan margin (start of the plan's first step minus its
-arrival; < 0: late), plans lost (plan ids that never arrived) and commands by reason.
-Latencies compare stamps of two hosts: their monotonic clocks must be one (network
-namespaces of one machine), else only the margin is meaningful. Written as JSON to ``--out``.
+Owns :class:`MissionMonitor`, what the launcher (``seaservo launch``), ``seaservo status``
+and ``python -m seaservo.observe`` know of a mission from what the services publish on
+this host's router: truth (only a simulated vehicle publishes it), plans with their
+arrival time here, commands, estimates, power commands, vehicle status and every
+service's health. From it:
 
-Run it on the vehicle (where the actuator is) to see what the vehicle got.
+- the mission step, the same on every host without a shared clock: with ``scenario.t0``
+  set (one clock for every process), the step of this host's clock; else the step of the
+  actuator's latest command (its clock comes from the first plan it accepted) counted
+  from the first step it flew on a plan, which is when the mission begins for the
+  vehicle (the planner's clock may have started long before: the planner starts it when
+  it is ready, whether the vehicle is up or not);
+- :meth:`MissionMonitor.status_line`: step, error, triggers, open-loop steps left, vehicle
+  state, refusals of the routers;
+- :meth:`MissionMonitor.ended`: the mission has flown ``scenario.duration_s``;
+- :meth:`MissionMonitor.summary`: what the system itself knows (the estimate's error
+  against ``x_d``, solves, open-loop stretches, commands by reason, the vehicle's state,
+  alarms) and, only when a simulated vehicle published its truth, the same ground-truth
+  fields as ``seaservo demo`` (converged, final error, violations), plus what a tether
+  changes: trigger latency (a plan's arrival here minus the planner's wake command that
+  started it), transport time (arrival minus the plan's stamp), plan margin (start of the
+  plan's first step minus its arrival; < 0: late), plans lost and commands by reason.
+  Latencies compare stamps of two hosts: their monotonic clocks must be one (network
+  namespaces of one machine), else only the margin is meaningful. Without ``scenario.t0``
+  the truth and the estimates carry the steps of simplant's own clock; they are put on
+  the mission's steps by their arrival here.
+
+``python -m seaservo.observe`` records a mission whose ``scenario.t0`` is in the given
+config for ``--duration`` s and writes the summary as JSON to ``--out``.
 """
 
 from __future__ import annotations
@@ -27,24 +44,57 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from common import keys
-from common.bus import open_session
+from common.bus import Bus, open_session
 from common.clock import now
 from common.config import Config, load_config
-from common.messages import Command, Estimate, Health, Plan, PowerCommand, Truth
+from common.messages import (
+    Command,
+    Estimate,
+    Health,
+    Plan,
+    PowerCommand,
+    Truth,
+    VehicleStatus,
+)
 from seaservo.demo import DistributedRecord, mission_result
 from seaservo.report import _jsonable, build_summary
 
-__all__ = ["ObservedRecord", "main", "observe", "tether_figures"]
+__all__ = ["MissionMonitor", "ObservedRecord", "main", "observe", "tether_figures"]
+
+#: Seconds of mission at the end over which the settled error is averaged.
+SETTLE_S = 5.0
 
 
 @dataclass
 class ObservedRecord(DistributedRecord):
-    """A :class:`DistributedRecord` that also keeps each plan's arrival time (monotonic s)."""
+    """A :class:`DistributedRecord` that also keeps when plans and commands arrived here
+    (monotonic s) and the latest vehicle status; of Health and Command only the latest
+    per service / step are kept (a launcher may run for hours before its mission)."""
 
     plan_arrivals: list[float] = field(default_factory=list)
+    command_arrivals: dict[int, float] = field(default_factory=dict)
+    truth_arrivals: list[tuple[float, list[float]]] = field(default_factory=list)
+    estimate_arrivals: list[float] = field(default_factory=list)
+    first_plan_step: int | None = None  # the first step the actuator commanded from a plan
+    status: VehicleStatus | None = None
+
+    def on_truth(self, m: Truth) -> None:
+        """Record the true state of step ``m.k`` and when it arrived here."""
+        t = now()
+        with self.lock:
+            self.truth[m.k] = list(m.state)
+            self.truth_arrivals.append((t, list(m.state)))
+
+    def on_estimate(self, m: Estimate) -> None:
+        """Record the estimate and when it arrived here."""
+        t = now()
+        with self.lock:
+            self.estimates.append(m)
+            self.estimate_arrivals.append(t)
 
     def on_plan(self, m: Plan) -> None:
         """Record the plan and when it arrived here."""
@@ -52,6 +102,25 @@ class ObservedRecord(DistributedRecord):
         with self.lock:
             self.plans.append(m)
             self.plan_arrivals.append(t)
+
+    def on_command(self, m: Command) -> None:
+        """Record the command of step ``m.k`` and when it arrived here."""
+        t = now()
+        with self.lock:
+            self.commands[m.k] = m
+            self.command_arrivals.setdefault(m.k, t)
+            if m.reason == "plan" and m.k >= 0 and self.first_plan_step is None:
+                self.first_plan_step = m.k
+
+    def on_health(self, m: Health) -> None:
+        """Keep the latest Health of each service."""
+        with self.lock:
+            self.health[m.service] = m
+
+    def on_status(self, m: VehicleStatus) -> None:
+        """Keep the latest vehicle status."""
+        with self.lock:
+            self.status = m
 
 
 def _stats(values: list[float]) -> dict[str, float]:
@@ -67,10 +136,12 @@ def _stats(values: list[float]) -> dict[str, float]:
     }
 
 
-def tether_figures(cfg: Config, rec: ObservedRecord) -> dict[str, Any]:
+def tether_figures(cfg: Config, rec: ObservedRecord, t0: float | None = None) -> dict[str, Any]:
     """Return the figures a tether changes (trigger latency, plans lost, late plans,
-    neutral commands by reason), times in s."""
-    t0, dt = cfg.scenario.t0, cfg.scenario.dt
+    neutral commands by reason), times in s. ``t0``: step 0 on this host's clock
+    (default ``scenario.t0``); the plan margins are NaN without one."""
+    t0 = cfg.scenario.t0 if t0 is None else t0
+    dt = cfg.scenario.dt
     pairs = list(zip(rec.plans, rec.plan_arrivals, strict=True))
     wakes = sorted(p.stamp for p in rec.power if p.state == "awake")
     trig = []
@@ -79,7 +150,7 @@ def tether_figures(cfg: Config, rec: ObservedRecord) -> dict[str, Any]:
         if i:
             trig.append(t - wakes[i - 1])
     transport = [t - p.stamp for p, t in pairs]
-    margin = [t0 + p.k_start * dt - t for p, t in pairs]
+    margin = [t0 + p.k_start * dt - t for p, t in pairs] if t0 >= 0 else []
     ids = sorted({p.plan_id for p in rec.plans})
     planner = rec.health.get("planner")
     published = int(planner.counters.get("plans", 0)) if planner else 0
@@ -100,40 +171,250 @@ def tether_figures(cfg: Config, rec: ObservedRecord) -> dict[str, Any]:
     }
 
 
-def observe(cfg: Config, duration_s: float, *, wait_for: list[str], wait_s: float) -> dict:
-    """Record the mission from ``scenario.t0`` for ``duration_s`` s; return its summary.
+def _router_refusals(health: dict[str, Health]) -> dict[str, int]:
+    """Return the refusals counted by the routers' Health (``router-<role>``), by router."""
+    out = {}
+    for name, h in health.items():
+        if name.startswith("router-"):
+            c = h.counters
+            out[name] = int(c.get("tls_refused", 0) + c.get("acl_unlisted", 0))
+            out[name] += int(c.get("acl_denied", 0))
+    return out
 
-    Waits up to ``wait_s`` s for the liveliness of ``wait_for`` first (RuntimeError if
-    they do not all appear).
+
+class MissionMonitor:
+    """What this host sees of the mission (see the module docstring).
+
+    ``cfg``: the run config (``scenario.dt``, ``duration_s``, ``x_d``, ``t0``). Call
+    :meth:`attach` with an open session; the other methods may be called from any thread.
     """
-    if cfg.scenario.t0 < 0:
-        raise RuntimeError("observe needs scenario.t0 (the mission clock) in the config")
-    rec = ObservedRecord()
-    vid = cfg.bus.vehicle_id
-    steps = round(duration_s / cfg.scenario.dt)
-    with open_session(cfg, "observer", alive=False) as bus:
+
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        self.rec = ObservedRecord()
+        self.steps = round(cfg.scenario.duration_s / cfg.scenario.dt)
+        self.started_at = now()
+
+    def attach(self, bus: Bus) -> None:
+        """Subscribe ``bus`` to the mission's topics (not the camera frames)."""
+        vid = self.cfg.bus.vehicle_id
+        rec = self.rec
         bus.subscribe(keys.truth_key(vid), Truth, rec.on_truth)
         bus.subscribe(keys.command_key(vid), Command, rec.on_command)
         bus.subscribe(keys.plan_key(vid), Plan, rec.on_plan)
         bus.subscribe(keys.estimate_key(vid), Estimate, rec.on_estimate)
         bus.subscribe(keys.power_key(vid), PowerCommand, rec.on_power)
         bus.subscribe(keys.health_pattern(vid), Health, rec.on_health)
+        bus.subscribe(keys.status_key(vid), VehicleStatus, rec.on_status)
+
+    # -- the mission clock -------------------------------------------------------------
+
+    def shared_clock(self) -> bool:
+        """Return True when every process has ``scenario.t0`` (one clock, one host)."""
+        return self.cfg.scenario.t0 >= 0
+
+    def k0(self) -> int | None:
+        """Return the actuator's step at which the mission began (0 with a shared clock;
+        else the first step it commanded from a plan; None before that)."""
+        if self.shared_clock():
+            return 0
+        with self.rec.lock:
+            return self.rec.first_plan_step
+
+    def t0(self) -> float | None:
+        """Return the actuator's step 0 on this host's monotonic clock (s): ``scenario.t0``,
+        else estimated from the arrival of its commands (each is sent at its step's start:
+        the earliest-arriving one bounds it from above, late by the transport), else None."""
+        if self.shared_clock():
+            return self.cfg.scenario.t0
+        dt = self.cfg.scenario.dt
+        with self.rec.lock:
+            starts = [t - k * dt for k, t in self.rec.command_arrivals.items() if k >= 0]
+        return min(starts) if starts else None
+
+    def step(self) -> int | None:
+        """Return the running mission step (see the module docstring); None before step 0."""
+        k0 = self.k0()
+        if k0 is None:
+            return None
+        if self.shared_clock():
+            k = math.floor((now() - self.cfg.scenario.t0) / self.cfg.scenario.dt)
+            return k if k >= 0 else None
+        with self.rec.lock:
+            ks = [k for k in self.rec.commands if k >= 0]
+        return max(ks) - k0 if ks else None
+
+    def ended(self) -> bool:
+        """Return True once the mission has flown ``scenario.duration_s`` (the step after its
+        last has begun, so that the truth of the final step is in)."""
+        k = self.step()
+        return k is not None and k > self.steps
+
+    def mission_record(self) -> DistributedRecord:
+        """Return the record on the mission's steps 0, 1, ...: as recorded with a shared
+        clock; else commands and plans shifted by :meth:`k0`, truth and estimates placed by
+        their arrival here (the step of the actuator's clock they arrived in)."""
+        rec = self.rec
+        k0, t0 = self.k0(), self.t0()
+        with rec.lock:
+            if self.shared_clock() or k0 is None or t0 is None:
+                return rec
+            dt = self.cfg.scenario.dt
+            start = t0 + k0 * dt
+            out = DistributedRecord()
+            out.health = dict(rec.health)
+            out.power = list(rec.power)
+            out.commands = {k - k0: c for k, c in rec.commands.items() if k >= k0}
+            out.plans = [
+                msgspec.structs.replace(p, k_start=p.k_start - k0)
+                for p in rec.plans
+                if p.k_start >= k0
+            ]
+            for t, state in rec.truth_arrivals:
+                k = math.floor((t - start) / dt)
+                if k >= 0:
+                    out.truth.setdefault(k, state)
+            for e, t in zip(rec.estimates, rec.estimate_arrivals, strict=True):
+                k = math.floor((t - start) / dt)
+                if k >= 0:
+                    out.estimates.append(msgspec.structs.replace(e, k=k))
+            return out
+
+    # -- what it says ------------------------------------------------------------------
+
+    def _error(self, x: list[float]) -> float:
+        """Return ||x - x_d|| (m and rad mixed, as the summary's errors)."""
+        return float(np.linalg.norm(np.asarray(x, dtype=float) - self.cfg.scenario.x_d))
+
+    def status_line(self) -> str:
+        """Return one line: step, error (estimate; truth when published), solves, open-loop
+        steps left, the vehicle's state, the routers' refusals."""
+        k, k0 = self.step(), self.k0() or 0
+        dt = self.cfg.scenario.dt
+        rec = self.rec
+        with rec.lock:
+            est = next((e for e in reversed(rec.estimates) if e.ok), None)
+            truth_k = max(rec.truth) if rec.truth else None
+            truth = rec.truth[truth_k] if truth_k is not None else None
+            plan = rec.plans[-1] if rec.plans else None
+            planner = rec.health.get("planner")
+            actuator = rec.health.get("actuator")
+            status = rec.status
+            refusals = _router_refusals(rec.health)
+            seen_plans = len(rec.plans)
+        parts = []
+        if k is None:
+            parts.append(f"waiting for step 0 (mission of {self.steps} steps)")
+        else:
+            parts.append(f"step {k}/{self.steps} ({k * dt:.1f} s)")
+        if est is not None:
+            parts.append(f"error {self._error(est.state):.3f} m (estimate)")
+        else:
+            parts.append("no estimate yet")
+        if truth is not None:
+            parts.append(f"{self._error(truth):.3f} m (truth)")
+        solves = int(planner.counters.get("solves", seen_plans)) if planner else seen_plans
+        parts.append(f"solves {solves}")
+        if plan is not None and k is not None:
+            left = plan.k_start + plan.d_i - (k + k0)
+            parts.append(f"open loop {max(0, left)} steps left (plan {plan.plan_id})")
+        if status is not None:
+            link = "link ok" if status.link_ok else f"LINK LOST {status.heartbeat_age_s:.0f} s"
+            armed = "armed" if status.armed else "disarmed"
+            parts.append(f"vehicle {armed} {status.mode}, {link}")
+        else:
+            parts.append("vehicle: no status")
+        if actuator is not None:
+            alarms = f" ({'; '.join(actuator.alarms)})" if actuator.alarms else ""
+            parts.append(f"actuator {actuator.state}{alarms}")
+        if refusals:
+            parts.append("refused " + ", ".join(f"{n} {c}" for n, c in sorted(refusals.items())))
+        return " | ".join(parts)
+
+    def summary(self, *, ended: bool) -> dict[str, Any]:
+        """Return the mission's summary (see the module docstring); ``ended``: it flew its
+        duration (else it was stopped before, or never began)."""
+        cfg = self.cfg
+        dt = cfg.scenario.dt
+        k_last, t0, k0 = self.step(), self.t0(), self.k0()
+        mrec = self.mission_record()
+        with self.rec.lock:  # mrec may be self.rec
+            steps = self.steps if ended else max(0, min(self.steps, k_last or 0))
+            ok = [e for e in mrec.estimates if e.ok and 0 <= e.k <= steps]
+            errs = [(e.k, self._error(e.state)) for e in ok]
+            settle = [err for kk, err in errs if kk >= steps - round(SETTLE_S / dt)]
+            settled = float(np.mean(settle)) if settle else math.nan
+            plans = [p for p in mrec.plans if 0 <= p.k_start < max(steps, 1)]
+            status = self.rec.status
+            out: dict[str, Any] = {
+                "ended": "duration" if ended else "stopped",
+                "steps": steps,
+                "duration_s": cfg.scenario.duration_s,
+                "policy": cfg.trigger.policy,
+                "ground_truth": bool(mrec.truth),
+                "first_step": k0,
+                "estimate": {
+                    "n": len(errs),
+                    "final_error": errs[-1][1] if errs else math.nan,
+                    "settled_error": settled,
+                    "converged": bool(settle) and settled <= cfg.scenario.tolerance_m,
+                },
+                "solves_seen": len(plans),
+                "triggers": [p.k_start for p in plans],
+                "open_loop_steps": [p.d_i for p in plans],
+                "solve_ms_seen": _stats([p.solve_ms for p in plans]),
+                "commands_sent": sum(0 <= k < steps for k in mrec.commands),
+                "neutral_commands": sum(
+                    c.neutral for k, c in mrec.commands.items() if 0 <= k < steps
+                ),
+                "truth_steps": sum(0 <= k <= steps for k in mrec.truth),
+                "vehicle": {
+                    "armed": status.armed,
+                    "mode": status.mode,
+                    "link_ok": status.link_ok,
+                    "depth": status.depth,
+                }
+                if status is not None
+                else None,
+                "health": {
+                    name: {"state": h.state, "alarms": list(h.alarms)}
+                    for name, h in sorted(self.rec.health.items())
+                },
+                "router_counters": {
+                    name: dict(h.counters)
+                    for name, h in sorted(self.rec.health.items())
+                    if name.startswith("router-")
+                },
+                "t0_local": t0,
+            }
+            if mrec.truth and steps > 0:
+                result = mission_result(cfg, cfg.trigger.policy, mrec, steps)
+                out.update(build_summary(result))
+            out.update(tether_figures(cfg, self.rec, t0 if t0 is not None else -1.0))
+        return out
+
+
+def observe(cfg: Config, duration_s: float, *, wait_for: list[str], wait_s: float) -> dict:
+    """Record the mission from ``scenario.t0`` for ``duration_s`` s; return its summary.
+
+    Waits up to ``wait_s`` s for the liveliness of ``wait_for`` first (RuntimeError if
+    they do not all appear, or without ``scenario.t0``).
+    """
+    if cfg.scenario.t0 < 0:
+        raise RuntimeError("observe needs scenario.t0 (the mission clock) in the config")
+    monitor = MissionMonitor(cfg)
+    monitor.steps = round(duration_s / cfg.scenario.dt)
+    with open_session(cfg, "observer", alive=False) as bus:
+        monitor.attach(bus)
         alive = bus.wait_alive(wait_for, timeout=wait_s)
         if not alive:
             missing = sorted(set(wait_for) - bus.alive_services())
             raise RuntimeError(f"not alive after {wait_s} s: {missing}")
-        t_end = cfg.scenario.t0 + (steps + 1) * cfg.scenario.dt + 0.5
+        t_end = cfg.scenario.t0 + (monitor.steps + 1) * cfg.scenario.dt + 0.5
         while now() < t_end:
             time.sleep(min(0.2, max(0.0, t_end - now())))
         time.sleep(1.2)  # one more Health period
-    with rec.lock:
-        result = mission_result(cfg, cfg.trigger.policy, rec, steps)
-        summary = build_summary(result)
-        summary.update(tether_figures(cfg, rec))
-        summary["truth_steps"] = len(rec.truth)
-        summary["commands_sent"] = len(rec.commands)
-        summary["neutral_commands"] = sum(c.neutral for c in rec.commands.values())
-    return summary
+    return monitor.summary(ended=True)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,20 +11,31 @@ from pathlib import Path
 
 HELP = (
     "Run this host's Zenoh router and the services of its role (vehicle, topside or sim) under"
-    " one supervisor, until SIGINT / SIGTERM. Exit 1 when a required service keeps failing."
+    " one supervisor until the mission has flown scenario.duration_s (then write"
+    " <run-dir>/summary.json) or SIGINT / SIGTERM. Exit 1 when a required service keeps"
+    " failing, 2 for a refused config."
 )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of ``seaservo launch``."""
     parser.add_argument("--role", required=True, choices=["vehicle", "topside", "sim"])
-    parser.add_argument("--config", help="the role's TOML (e.g. deploy/vehicle.toml)")
+    parser.add_argument(
+        "--config",
+        action="append",
+        metavar="TOML",
+        help="the role's TOML (e.g. deploy/vehicle.toml); repeat it for overlays, each merged"
+        " over the ones before (e.g. deploy/sim-vehicle.toml)",
+    )
     parser.add_argument(
         "--run-dir", help="where the run config and logs/ go (default runs/launch-<role>)"
     )
     start = parser.add_mutually_exclusive_group()
     start.add_argument(
-        "--start-in", type=float, metavar="S", help="mission step 0 this many s from now"
+        "--start-in",
+        type=float,
+        metavar="S",
+        help="mission step 0 this many s from now (one launcher running planner and actuator)",
     )
     start.add_argument(
         "--start-at",
@@ -36,7 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the role until a signal; return 0 on a clean stop, 1 when a service gave up."""
+    """Run the role until its mission ends or a signal; return 0 on a clean stop, 1 when a
+    service gave up or the router cannot open."""
     from common.clock import now
     from seaservo.launch import LaunchError, launch, monotonic_of_wall
 
@@ -59,9 +71,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         return launch(
             args.role,
-            Path(args.config) if args.config else None,
+            [Path(c) for c in args.config or []],
             run_dir,
             t0=t0,
+            start_in=args.start_in is not None,
             stop=stop,
             report=report,
         )
