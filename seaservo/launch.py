@@ -524,6 +524,8 @@ def write_summary(monitor: MissionMonitor, run_dir: Path, *, ended: bool) -> dic
 def _summary_line(summary: Mapping[str, Any]) -> str:
     """Return one line of a mission summary: steps, convergence by estimate (and truth)."""
     est = summary["estimate"]
+    if not summary["steps"]:
+        return "no mission flown (no plan reached the actuator)"
     text = (
         f"{summary['steps']} steps, {len(summary['triggers'])} plans seen; estimate: final"
         f" error {est['final_error']:.3f} m, settled {est['settled_error']:.3f} m,"

@@ -6,8 +6,8 @@ Owns:
   (fd 1), with the filter given to ``zenoh.init_log_from_env_or`` (the ``RUST_LOG``
   variable wins). The capture puts a pipe in fd 1's place before the router opens; a
   thread copies every line back to the real standard output, except the access control's
-  per-message "is authorized" trace lines (one per message routed: they would flood it),
-  and hands each line to a callback. :meth:`ZenohLogCapture.close` puts fd 1 back.
+  per-message "is authorized" and per-key "caching permissions" trace lines (they would
+  flood it), and hands each line to a callback. :meth:`ZenohLogCapture.close` puts fd 1 back.
 - :class:`RouterWatch`: the lines that say the router refused someone, and the router's
   links, turned into report lines and counters (the launcher's Health ``router-<role>``):
 
@@ -101,7 +101,7 @@ class RouterWatch:
 
     def on_line(self, line: str) -> bool:
         """Take one line of Zenoh's log; return whether it should be shown (everything but
-        the access control's per-message "is authorized" trace lines)."""
+        the access control's "is authorized" and "caching permissions" trace lines)."""
         m = _LINE.match(_ANSI.sub("", line.rstrip("\n")))
         if m is None:
             return True
@@ -110,7 +110,7 @@ class RouterWatch:
             return True
         level, target, msg = m["level"], t["target"], t["msg"]
         if target == _ACL:
-            if level == "TRACE" and " is authorized to " in msg:
+            if level == "TRACE" and (" is authorized to " in msg or "caching permissions" in msg):
                 return False
             if (u := _UNLISTED.match(msg)) is not None:
                 self._unlisted(u["zid"])

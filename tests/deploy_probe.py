@@ -11,6 +11,10 @@ and publish a plan of full surge every step for S s; print JSON ``{"published": 
 ``python tests/deploy_probe.py watch --endpoint E --duration S``: wait for the actuator,
 then record its Command messages for S s; print JSON with the count per reason and the
 largest |u| commanded.
+
+``python tests/deploy_probe.py put --endpoint E --certs D --cert NAME --key K [--count N]``:
+put N small payloads on the key K (a key the identity may not publish on); print JSON
+``{"put": n}``.
 """
 
 from __future__ import annotations
@@ -132,10 +136,21 @@ def watch(args: argparse.Namespace) -> dict[str, Any]:
     return {"actuator_alive": alive, "reasons": dict(reasons), "max_u": max_u[0]}
 
 
+def put(args: argparse.Namespace) -> dict[str, Any]:
+    """Put ``args.count`` payloads on ``args.key``, 0.1 s apart."""
+    session = _open_retrying((args.endpoint, args.certs, args.cert), 20.0)
+    for _ in range(args.count):
+        session.put(args.key, b"probe")
+        time.sleep(0.1)
+    time.sleep(0.3)
+    session.close()
+    return {"put": args.count}
+
+
 def main() -> int:
     """Run one probe; print its JSON result; return 0."""
     parser = argparse.ArgumentParser()
-    parser.add_argument("probe", choices=["connect", "rogue", "watch"])
+    parser.add_argument("probe", choices=["connect", "rogue", "watch", "put"])
     parser.add_argument("--endpoint", required=True)
     parser.add_argument("--certs")
     parser.add_argument("--cert")
@@ -143,8 +158,11 @@ def main() -> int:
     parser.add_argument("--dt", type=float, default=0.15)
     parser.add_argument("--duration", type=float, default=3.0)
     parser.add_argument("--vehicle-id", default="rov1")
+    parser.add_argument("--key", default="")
+    parser.add_argument("--count", type=int, default=3)
     args = parser.parse_args()
-    result = {"connect": connect, "rogue": rogue, "watch": watch}[args.probe](args)
+    probes = {"connect": connect, "rogue": rogue, "watch": watch, "put": put}
+    result = probes[args.probe](args)
     print(json.dumps(result), flush=True)
     return 0
 

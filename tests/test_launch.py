@@ -253,3 +253,339 @@ def test_launch_command_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
     assert code == 0, rest
     assert "vision stopped (SIGINT, exit 0)" in rest
     assert (tmp_path / "run" / "config.toml").is_file()
+
+
+# -- certificates: adding, refusing ------------------------------------------------------
+
+
+def _certs_cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [PY, "-m", "seaservo.cli", "certs", *args],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        check=False,
+        timeout=60,
+    )
+
+
+def _digests(d: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(d.iterdir()) if p.suffix in (".pem", ".key")}
+
+
+def test_certs_adds_an_identity_without_touching_the_others_and_refuses_a_reissue(
+    tmp_path: Path,
+) -> None:
+    out = tmp_path / "ca"
+    made = _certs_cli("--out", str(out), "--vehicle", "192.168.2.2", "--topside", "192.168.2.1")
+    assert made.returncode == 0, made.stdout + made.stderr
+    before = _digests(out)
+    assert set(before) == {"ca.pem", "ca.key", "vehicle.pem", "vehicle.key", "topside.pem",
+                           "topside.key"}  # fmt: skip
+    added = _certs_cli("--out", str(out), "--identity", "laptop:192.168.2.10")
+    assert added.returncode == 0, added.stdout
+    after = _digests(out)
+    assert {k: after[k] for k in before} == before  # CA, vehicle and topside byte for byte
+    assert "laptop.pem" in after and "ACL rule" in added.stdout
+    again = _certs_cli("--out", str(out))  # vehicle and topside by default: they exist
+    assert again.returncode == 1
+    assert "already in" in again.stdout and "--renew vehicle" in again.stdout
+    assert _digests(out) == after  # nothing written
+    renewed = _certs_cli("--out", str(out), "--renew", "vehicle")
+    assert renewed.returncode == 0, renewed.stdout
+    final = _digests(out)
+    assert final["vehicle.pem"] != after["vehicle.pem"]
+    assert {k: v for k, v in final.items() if not k.startswith("vehicle")} == {
+        k: v for k, v in after.items() if not k.startswith("vehicle")
+    }
+    (out / "ca.key").rename(tmp_path / "ca.key.offline")  # the CA key kept offline
+    lonely = _certs_cli("--out", str(out), "--identity", "spare:10.0.0.9")
+    assert lonely.returncode == 1 and "ca.key" in lonely.stdout
+    assert not (out / "spare.pem").exists() and (out / "ca.pem").read_bytes() == final["ca.pem"]
+
+
+# -- run config, clock ---------------------------------------------------------------------
+
+
+def test_overlays_merge_in_order_with_paths_taken_from_each_files_directory(
+    tmp_path: Path,
+) -> None:
+    from seaservo.launch import prepare_run_config
+
+    (tmp_path / "etc").mkdir()
+    (tmp_path / "over").mkdir()
+    base = write_toml(
+        tmp_path / "etc" / "role.toml",
+        {"deploy": {"router_zenoh_config": "role-router.json5"}, "scenario": {"seed": 4}},
+    )
+    over = write_toml(
+        tmp_path / "over" / "sim.toml",
+        {"scenario": {"seed": 9}, "vision": {"source": "sim"}, "bus": {"zenoh_config": ""}},
+    )
+    cfg, path = prepare_run_config([base, over], tmp_path / "run", t0=12.5)
+    assert cfg.scenario.seed == 9 and cfg.vision.source == "sim"  # the overlay wins
+    assert cfg.deploy.router_zenoh_config == str(tmp_path / "etc" / "role-router.json5")
+    assert cfg.scenario.t0 == 12.5
+    assert path == tmp_path / "run" / "config.toml" and path.is_file()
+
+
+def test_start_in_is_refused_for_a_role_whose_mission_needs_two_launchers(
+    tmp_path: Path,
+) -> None:
+    proc = subprocess.run(
+        [PY, "-m", "seaservo.cli", "launch", "--role", "topside", "--config",
+         str(REPO / "deploy" / "topside.toml"), "--start-in", "5", "--run-dir",
+         str(tmp_path / "run")],
+        capture_output=True, text=True, cwd=REPO, check=False, timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    assert "--start-at" in proc.stderr and "planner and actuator" in proc.stderr
+
+
+# -- the access control over loopback, refusals ----------------------------------------------
+
+
+def test_an_acl_subject_that_trusts_an_interface_for_tls_is_refused(tmp_path: Path) -> None:
+    from seaservo.launch import check_acl
+
+    for role in ("vehicle", "topside"):
+        check_acl(str(REPO / "deploy" / f"{role}-router.json5"))  # the shipped ones pass
+    text = (REPO / "deploy" / "vehicle-router.json5").read_text(encoding="utf-8")
+    trusting = text.replace(', link_protocols: ["tcp"]', "")
+    assert trusting != text
+    (tmp_path / "lo.json5").write_text(trusting, encoding="utf-8")
+    with pytest.raises(ConfigError, match="bypass the certificate checks"):
+        check_acl(str(tmp_path / "lo.json5"))
+    tls_too = text.replace('link_protocols: ["tcp"]', 'link_protocols: ["tcp", "tls"]')
+    (tmp_path / "tls.json5").write_text(tls_too, encoding="utf-8")
+    with pytest.raises(ConfigError, match="bypass the certificate checks"):
+        check_acl(str(tmp_path / "tls.json5"))
+
+
+def _probe(*args: str) -> dict:
+    import json
+
+    proc = subprocess.run(
+        [PY, str(REPO / "tests" / "deploy_probe.py"), *args],
+        capture_output=True, text=True, cwd=REPO, check=False, timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
+
+
+def _wait_line(proc: subprocess.Popen[str], needle: str, timeout: float) -> list[str]:
+    """Read ``proc``'s stderr until a line holds ``needle``; return the lines read."""
+    assert proc.stderr is not None
+    lines: list[str] = []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        if not line:
+            break
+        lines.append(line)
+        if needle in line:
+            return lines
+    raise AssertionError(f"no {needle!r} within {timeout} s:\n{''.join(lines)}")
+
+
+def test_a_tether_over_loopback_is_judged_by_its_certificate_and_every_refusal_is_reported(
+    tmp_path: Path,
+) -> None:
+    """One machine, distinct ports: the vehicle role's router with its TLS port on 127.0.0.1.
+    An unlisted certificate over lo is not trusted as local; the launcher names every
+    refusal and counts it in its Health."""
+    import json
+
+    from common.bus import Inbox
+    from common.keys import health_key, plan_key
+    from common.messages import Health, Plan
+    from tests._bus_support import first_match
+
+    certs = tmp_path / "certs"
+    make_certs(certs, {"vehicle": ["vehicle", "127.0.0.1"], "topside": ["topside", "127.0.0.1"],
+                       "laptop": ["laptop", "127.0.0.1"]})  # fmt: skip
+    from seaservo.certs import make_ca
+
+    make_ca(tmp_path / "foreign", name="foreign-ca")
+    make_certs(tmp_path / "foreign", {"topside": ["topside", "127.0.0.1"]})
+    local, tether = free_tcp_ports(2)
+    over = write_toml(
+        tmp_path / "one-machine.toml",
+        {
+            "bus": {
+                "connect": [f"tcp/127.0.0.1:{local}"],
+                "router": {"listen": [f"tcp/127.0.0.1:{local}", f"tls/127.0.0.1:{tether}"]},
+            },
+            "deploy": {
+                "certs_dir": str(certs),
+                "status_period_s": 0.0,
+                "roles": {"vehicle": ["vision"]},
+            },
+            "vision": {"source": "sim"},
+        },
+    )
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen(
+        [PY, "-m", "seaservo.cli", "launch", "--role", "vehicle", "--config",
+         str(REPO / "deploy" / "vehicle.toml"), "--config", str(over), "--run-dir", str(run_dir)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO,
+    )  # fmt: skip
+    cfg = build_config({"bus": {"mode": "client", "connect": [f"tcp/127.0.0.1:{local}"]}})
+    try:
+        _wait_line(proc, "up: vision", 30.0)
+        bus = open_session(cfg, "observer", alive=False)
+        plans: Inbox[Plan] = Inbox()
+        health: Inbox[Health] = Inbox()
+        bus.subscribe(plan_key("rov1"), Plan, plans.put)
+        bus.subscribe(health_key("rov1", "router-vehicle"), Health, health.put)
+        ep = f"tls/127.0.0.1:{tether}"
+        assert not _probe("connect", "--endpoint", ep, "--certs", str(certs))["connected"]
+        foreign = _probe("connect", "--endpoint", ep, "--certs", str(tmp_path / "foreign"),
+                         "--cert", "topside")  # fmt: skip
+        assert not foreign["connected"]
+        assert not _probe("connect", "--endpoint", f"tcp/127.0.0.1:{tether}")["connected"]
+        rogue = ("rogue", "--endpoint", ep, "--certs", str(certs), "--duration", "1.0")
+        assert _probe(*rogue, "--cert", "laptop")["published"] > 3
+        assert first_match(plans, lambda p: True, timeout=1.0) is None  # not trusted on lo
+        assert _probe(*rogue, "--cert", "topside")["published"] > 3  # the positive control
+        assert first_match(plans, lambda p: True, timeout=2.0) is not None
+        _probe("put", "--endpoint", ep, "--certs", str(certs), "--cert", "topside",
+               "--key", "seaservo/rov1/actuator/command")  # fmt: skip
+        counted = first_match(health, lambda h: h.counters.get("acl_denied", 0) >= 3, timeout=5.0)
+        assert counted is not None
+        bus.close()
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=30.0)
+        assert proc.stderr is not None
+        err = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert code == 0, err
+    for said in (
+        "refused a TLS connection: no client certificate",
+        "refused a TLS connection: a certificate of another CA",
+        "refused a TLS connection: not TLS",
+        "certificate 'laptop' from tls/127.0.0.1:",
+        "is in no ACL subject",
+        "denied Put (ingress) on seaservo/rov1/actuator/command from certificate 'topside'",
+        "TLS link up",
+    ):
+        assert said in err, (said, err)
+    c = counted.counters
+    assert c["tls_refused.no_certificate"] >= 1 and c["tls_refused.unknown_ca"] >= 1, c
+    assert c["tls_refused.not_tls"] >= 1 and c["acl_unlisted"] >= 1, c
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["ended"] == "stopped" and summary["router_counters"]["router-vehicle"]
+
+
+def test_the_shipped_topside_role_records_into_its_run_directory(tmp_path: Path) -> None:
+    certs = tmp_path / "certs"
+    make_certs(certs, {"topside": ["topside", "127.0.0.1"]})
+    local, tether = free_tcp_ports(2)
+    over = write_toml(
+        tmp_path / "loopback.toml",
+        {
+            "bus": {
+                "connect": [f"tcp/127.0.0.1:{local}"],
+                "router": {"listen": [f"tcp/127.0.0.1:{local}", f"tls/127.0.0.1:{tether}"],
+                           "connect": []},
+            },
+            "deploy": {"certs_dir": str(certs), "status_period_s": 1.0},
+        },
+    )  # fmt: skip
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen(
+        [PY, "-m", "seaservo.cli", "launch", "--role", "topside", "--config",
+         str(REPO / "deploy" / "topside.toml"), "--config", str(over), "--run-dir", str(run_dir)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO,
+    )  # fmt: skip
+    try:
+        _wait_line(proc, "up: planner, recorder", 60.0)
+        _wait_line(proc, "waiting for step 0", 10.0)  # the status line before any plan
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=30.0)
+        assert proc.stderr is not None
+        err = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert code == 0, err
+    assert (run_dir / "recording.rrd").is_file()
+    assert "recorder stopped (SIGINT, exit 0)" in err
+    assert (run_dir / "summary.json").is_file()
+
+
+# -- the mission as a host sees it -------------------------------------------------------------
+
+
+def test_monitor_reports_the_mission_from_the_actuators_steps_and_ends_at_its_duration() -> None:
+    from common.messages import Command, Estimate, Health, Plan, VehicleStatus
+    from seaservo.observe import MissionMonitor
+
+    cfg = build_config({"scenario": {"duration_s": 1.5}})  # 10 steps, no shared clock
+    mon = MissionMonitor(cfg)
+    rec = mon.rec
+    assert mon.step() is None and "waiting for step 0" in mon.status_line()
+    rec.on_plan(Plan(stamp=1.0, k=40, plan_id=3, k_start=40, dt=0.15,
+                     controls=[[0.1, 0.0, 0.0]] * 6, d_i=6, solve_ms=2.0, status="optimal",
+                     J=0.4))  # fmt: skip
+    for k in range(40, 46):
+        rec.on_command(Command(stamp=1.0, k=k, u=0.1, w=0.0, r=0.0, mode="guided",
+                               neutral=False, plan_id=3, reason="plan"))  # fmt: skip
+    rec.on_estimate(Estimate(stamp=1.0, k=41, ok=True, frame_stamp=1.0,
+                             state=[-0.66, 0.0, 0.0, 0.0], covariance=[1e-4] * 4))  # fmt: skip
+    rec.on_status(VehicleStatus(stamp=1.0, k=45, armed=True, mode="GUIDED",
+                                attitude=[0.0, 0.0, 0.0], depth=3.0, link_ok=True))  # fmt: skip
+    rec.on_health(Health(stamp=1.0, k=45, service="planner", state="ok", counters={"solves": 7}))
+    line = mon.status_line()
+    assert mon.step() == 5  # the first plan command (step 40) is mission step 0
+    for part in ("step 5/10", "error 0.060 m (estimate)", "solves 7", "open loop 1 steps left",
+                 "vehicle armed GUIDED, link ok"):  # fmt: skip
+        assert part in line, (part, line)
+    assert "truth" not in line and not mon.ended()
+    for k in range(46, 52):
+        rec.on_command(Command(stamp=1.0, k=k, u=0.0, w=0.0, r=0.0, mode="guided",
+                               neutral=True, reason="underrun"))  # fmt: skip
+    assert mon.ended()
+    summary = mon.summary(ended=True)
+    assert summary["ended"] == "duration" and summary["first_step"] == 40
+    assert summary["ground_truth"] is False and "final_error" not in summary  # no truth
+    assert abs(summary["estimate"]["final_error"] - 0.06) < 1e-9
+    assert summary["estimate"]["converged"] is True  # 0.06 m <= tolerance 0.10 m
+    assert summary["vehicle"]["mode"] == "GUIDED"
+
+
+# -- systemd units ---------------------------------------------------------------------------
+
+
+def _unit(role: str) -> dict[str, list[str]]:
+    entries: dict[str, list[str]] = {}
+    for raw in (REPO / "deploy" / "systemd" / f"seaservo-{role}.service").read_text().splitlines():
+        line = raw.strip()
+        if line and not line.startswith(("#", "[")) and "=" in line:
+            key, _, value = line.partition("=")
+            entries.setdefault(key, []).append(value)
+    return entries
+
+
+def test_systemd_units_run_the_documented_launch_as_the_documented_user() -> None:
+    import shlex
+
+    from tests._deploy_support import doc_steps, expanded_argv
+
+    steps = doc_steps()
+    variables = steps["all:variables"]
+    for role, step in (("vehicle", "vehicle:launch-hardware"), ("topside", "topside:launch")):
+        unit = _unit(role)
+        ((user, *argv),) = expanded_argv(steps[step], variables)
+        assert unit["User"] == [user] and unit["Group"] == [user], (role, unit["User"])
+        assert shlex.split(unit["ExecStart"][0]) == argv, (role, unit["ExecStart"], argv)
+        assert "2" in unit["RestartPreventExitStatus"][0].split()  # a refused config
+        assert unit["Restart"] == ["on-failure"] and unit["KillSignal"] == ["SIGINT"]
+        run_dir = argv[argv.index("--run-dir") + 1]
+        assert unit["StateDirectory"] == [run_dir.removeprefix("/var/lib/")]
+        assert unit["WorkingDirectory"] == [run_dir]
+        assert f"seaservo-{role}.service" in steps[f"{role}:systemd"]

@@ -88,8 +88,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"ca: {paths.pop('ca')} ({'kept' if had_ca else 'made'})")
     for name, path in paths.items():
         print(f"{name}: {path} (made; valid for {', '.join(dict.fromkeys(identities[name]))})")
-    print(
-        "copy ca.pem + vehicle.pem/.key to the vehicle, ca.pem + topside.pem/.key to the"
-        f" topside computer; keep {out}/ca.key offline"
-    )
+    hosts = [n for n in ("vehicle", "topside") if n in paths]
+    copy = "; ".join(f"ca.pem + {n}.pem/.key to the {n} computer" for n in hosts)
+    extra = [n for n in paths if n not in hosts]
+    if extra:
+        copy = "; ".join([*filter(None, [copy]), f"ca.pem + {extra[0]}.pem/.key to its host"])
+        print(f"{', '.join(extra)}: heard over the tether only once an ACL rule names it")
+    print(f"copy {copy}; keep {out}/ca.key offline")
     return 0
