@@ -1,7 +1,7 @@
 """Watch a deployed mission from one host: its status as it flies, its end, its summary.
 
-Owns :class:`MissionMonitor`, what the launcher (``seaservo launch``), ``seaservo status``
-and ``python -m seaservo.observe`` know of a mission from what the services publish on
+Owns :class:`MissionMonitor`, what the launcher (``seaservo launch``) and ``seaservo status``
+know of a mission from what the services publish on
 this host's router: truth (only a simulated vehicle publishes it), plans with their
 arrival time here, commands, estimates, power commands, vehicle status and every
 service's health. From it:
@@ -27,30 +27,24 @@ service's health. From it:
   the truth and the estimates carry the steps of simplant's own clock; they are put on
   the mission's steps by their arrival here.
 
-``python -m seaservo.observe`` records a mission whose ``scenario.t0`` is in the given
-config for ``--duration`` s and writes the summary as JSON to ``--out``.
+Nothing here does I/O at import time.
 """
 
 from __future__ import annotations
 
-import argparse
 import bisect
-import json
 import math
-import sys
-import time
 from collections import Counter
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import msgspec
 import numpy as np
 
 from common import keys
-from common.bus import Bus, open_session
+from common.bus import Bus
 from common.clock import now
-from common.config import Config, load_config
+from common.config import Config
 from common.messages import (
     Command,
     Estimate,
@@ -61,9 +55,9 @@ from common.messages import (
     VehicleStatus,
 )
 from seaservo.demo import DistributedRecord, mission_result
-from seaservo.report import _jsonable, build_summary
+from seaservo.report import build_summary
 
-__all__ = ["MissionMonitor", "ObservedRecord", "main", "observe", "tether_figures"]
+__all__ = ["MissionMonitor", "ObservedRecord", "tether_figures"]
 
 #: Seconds of mission at the end over which the settled error is averaged.
 SETTLE_S = 5.0
@@ -392,50 +386,3 @@ class MissionMonitor:
                 out.update(build_summary(result))
             out.update(tether_figures(cfg, self.rec, t0 if t0 is not None else -1.0))
         return out
-
-
-def observe(cfg: Config, duration_s: float, *, wait_for: list[str], wait_s: float) -> dict:
-    """Record the mission from ``scenario.t0`` for ``duration_s`` s; return its summary.
-
-    Waits up to ``wait_s`` s for the liveliness of ``wait_for`` first (RuntimeError if
-    they do not all appear, or without ``scenario.t0``).
-    """
-    if cfg.scenario.t0 < 0:
-        raise RuntimeError("observe needs scenario.t0 (the mission clock) in the config")
-    monitor = MissionMonitor(cfg)
-    monitor.steps = round(duration_s / cfg.scenario.dt)
-    with open_session(cfg, "observer", alive=False) as bus:
-        monitor.attach(bus)
-        alive = bus.wait_alive(wait_for, timeout=wait_s)
-        if not alive:
-            missing = sorted(set(wait_for) - bus.alive_services())
-            raise RuntimeError(f"not alive after {wait_s} s: {missing}")
-        t_end = cfg.scenario.t0 + (monitor.steps + 1) * cfg.scenario.dt + 0.5
-        while now() < t_end:
-            time.sleep(min(0.2, max(0.0, t_end - now())))
-        time.sleep(1.2)  # one more Health period
-    return monitor.summary(ended=True)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Observe and write the summary JSON; return 0, or 1 when the services never came up."""
-    parser = argparse.ArgumentParser(prog="python -m seaservo.observe", description=__doc__)
-    parser.add_argument("--config", required=True, help="the run config (with scenario.t0)")
-    parser.add_argument("--duration", type=float, required=True, help="mission time, s")
-    parser.add_argument("--out", required=True, help="summary JSON file")
-    parser.add_argument("--wait-for", default="", help="comma-separated services to wait for")
-    parser.add_argument("--wait", type=float, default=30.0, help="seconds to wait for them")
-    args = parser.parse_args(argv)
-    cfg = load_config(args.config)
-    wait_for = [s for s in args.wait_for.split(",") if s]
-    try:
-        summary = observe(cfg, args.duration, wait_for=wait_for, wait_s=args.wait)
-    except RuntimeError as exc:
-        print(f"observe: {exc}", file=sys.stderr)
-        return 1
-    Path(args.out).write_text(json.dumps(_jsonable(summary), indent=2), encoding="utf-8")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -22,12 +22,17 @@ Owns:
                         configured ACL subject"                 link of that zid)
   ``acl_denied.<act>``  ``...access_control`` TRACE "<zid> on   the subject (interface,
                         <subject> is unauthorized to <action>   certificate name) and the key
-                        on <key>"
+                        on <key>" (a message denied)
   ====================  ======================================  =============================
 
   Each distinct refusal (kind, who, what) is reported once; repeats are only counted. A
   TLS link being added or removed (the tether, and any certificate connecting) is
-  reported too, with its certificate's name.
+  reported too, with its certificate's name. What Zenoh 1.10 cannot tell: when a peer
+  declares a key expression (a publisher's or a subscriber's), the access control judges
+  every action on it once ("caching permissions for `<key>`", then one line per action,
+  denied ones included, whether the peer ever tries them or not) and then drops that
+  key's denied messages without a word; those lines are not messages and are not counted.
+  A denied message is seen only on a key the peer did not declare.
 
 Nothing here does I/O at import time.
 """
@@ -55,6 +60,8 @@ _UNLISTED = re.compile(r"^(?P<zid>[0-9a-f]+) did not match any configured ACL su
 _DENIED = re.compile(
     r"^(?P<zid>[0-9a-f]+) on (?P<subject>\S+) is unauthorized to (?P<action>.+?) on (?P<key>\S+)$"
 )
+_CACHING = re.compile(r"^ACL \((?P<flow>\w+)\): caching permissions for `(?P<key>[^`]*)`")
+_THREAD = re.compile(r"ThreadId\((?P<id>\d+)\)")
 _HINT = ". Hint: increase the system open file limit."
 #: How long a refusal stays among the alarms of the Health message, s.
 ALARM_S = 60.0
@@ -96,6 +103,7 @@ class RouterWatch:
         self._links: dict[str, tuple[str, str]] = {}  # zid -> (remote locator, cert name)
         self._pending: dict[str, float] = {}  # unlisted zids not yet named, since (monotonic s)
         self._recent: list[tuple[float, str]] = []  # (monotonic s, alarm text)
+        self._caching: dict[str, str] = {}  # thread -> the key whose permissions it caches
 
     # -- input ------------------------------------------------------------------------
 
@@ -110,11 +118,21 @@ class RouterWatch:
             return True
         level, target, msg = m["level"], t["target"], t["msg"]
         if target == _ACL:
-            if level == "TRACE" and (" is authorized to " in msg or "caching permissions" in msg):
+            thread = _THREAD.search(m["rest"])
+            where = thread["id"] if thread else ""
+            if (c := _CACHING.match(msg)) is not None:
+                with self._lock:
+                    self._caching[where] = c["key"]
+                return False
+            if level == "TRACE" and " is authorized to " in msg:
                 return False
             if (u := _UNLISTED.match(msg)) is not None:
                 self._unlisted(u["zid"])
             elif (d := _DENIED.match(msg)) is not None:
+                with self._lock:
+                    judged_once = self._caching.get(where) == d["key"]
+                if judged_once:  # a key expression declared: its permissions, not a message
+                    return False
                 self._denied(d["zid"], d["subject"], d["action"], d["key"])
             return True
         if target.startswith("zenoh_link_tls") and level == "WARN":

@@ -1,31 +1,41 @@
-"""Vehicle and topside as two hosts: two network namespaces joined by a veth pair.
+"""Vehicle and topside as two hosts, installed and flown exactly as docs/deploy.md says.
 
-The vehicle namespace runs ``seaservo launch --role vehicle`` (simplant as the vehicle's
-world, vision, actuator, and its router with mutual TLS on 10.77.0.1), the topside one
-``seaservo launch --role topside`` (the planner and its router, which dials the vehicle's
-over the veth). The reference mission is flown across them, then again with the link
-impaired (20 ms each way through a delaying relay, 5 % loss each way by nftables), and
-the routers are probed: no certificate, a foreign CA or clear TCP cannot connect; a valid
-but unlisted certificate connects and cannot make the actuator move.
+The document's ``bash deploy:HOST:STEP`` blocks are run as they are (``bash -e``, after
+its variables block), with the variables pointed at a temporary directory: the one-machine
+recipe makes two network namespaces at the tether's addresses (192.168.2.2 vehicle,
+192.168.2.1 topside), the install makes a system user (a unique name) and a venv from
+Debian's Python, the trusted machine's steps make the certificates (and add one more
+identity), each host's steps configure it and launch its role, the vehicle's with the
+documented simulated-vehicle overlay; the topside's status step runs during the mission.
+Both launchers must end the mission by themselves and summarise it; the truth must have
+converged. Meanwhile the routers are probed: no certificate, a foreign CA or clear TCP
+cannot connect; every refusal is reported and counted. Then, with the test's own
+configs on the same hosts: a valid but unlisted certificate cannot make the actuator
+move, and the mission is flown again over an impaired link (20 ms each way through a
+delaying relay, 5 % loss each way by nftables).
 
-Needs root (``ip netns``); it skips, with the reason, only where a namespace cannot be
-made. Namespaces, processes and nft rules are removed also on failure. Slow by nature:
-two real-time missions of 45 s each.
+Needs root (``ip netns``, ``useradd``); it skips, with the reason, only where a namespace
+cannot be made. The service user, the namespaces, every process, the nft rules and the
+temporary directory are removed also when a test fails. Slow by nature: an install and two
+real-time missions (60 s and 45 s).
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
+import pwd
 import shutil
 import signal
+import stat
 import subprocess
 import sys
+import tempfile
 import time
-import tomllib
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,128 +44,218 @@ import pytest
 from common.clock import now
 from common.procs import ProcessGroup, ServiceSpec, write_toml
 from seaservo.certs import make_ca, make_certs
+from tests._deploy_support import doc_steps
 
 REPO = Path(__file__).resolve().parent.parent
 PY = sys.executable
-DURATION = 45.0
-STARTUP = 15.0
-VEH_ADDR, TOP_ADDR = "10.77.0.1", "10.77.0.2"
+VEH_ADDR, TOP_ADDR = "192.168.2.2", "192.168.2.1"
 TLS_PORT, RELAY_PORT = 7448, 7449
+#: What the test does with each step of docs/deploy.md: run it, or check it (systemd).
+RUN_STEPS = {
+    "all:variables", "all:install", "trusted:certificates", "trusted:add-identity",
+    "vehicle:configure", "topside:configure", "vehicle:launch-sim", "topside:launch",
+    "topside:status", "machine:namespaces", "machine:namespaces-remove",
+}  # fmt: skip
+CHECKED_STEPS = {"vehicle:launch-hardware", "vehicle:systemd", "topside:systemd"}
+#: The documented mission (scenario.duration_s of common/default.toml) and its start-up.
+DOC_MISSION_S = 60.0
+IMPAIRED_S = 45.0
+STARTUP = 15.0
 
 
-@dataclass(frozen=True)
-class Tether:
-    """Two namespaces and the veth between them."""
+@dataclass
+class Hosts:
+    """The two namespaces, the install and the certificates made by the document's steps."""
 
-    vehicle: str
+    root: Path
+    env: dict[str, str]  # the variables common to every host
+    steps: dict[str, str]
+    user: str
+    vehicle: str  # namespace names
     topside: str
     veth_vehicle: str
-    veth_topside: str
-    certs: Path
+    certs: Path  # the trusted machine's directory: ca, vehicle, topside, laptop
+    foreign: Path  # another CA's topside certificate
+    digests: dict[str, dict[str, str]] = field(default_factory=dict)
+
+    def host_env(self, host: str) -> dict[str, str]:
+        """Return the variables of ``host`` ("vehicle", "topside", "trusted")."""
+        env = dict(self.env)
+        if host in ("vehicle", "topside"):
+            env["SEASERVO_ETC"] = str(self.root / host / "etc")
+            env["SEASERVO_VAR"] = str(self.root / host / "var")
+        return env
+
+    def ns(self, host: str) -> str | None:
+        return {"vehicle": self.vehicle, "topside": self.topside}.get(host)
+
+    def step_argv(self, step: str, host: str, *, strict: bool = True) -> list[str]:
+        """Return the command line that runs the document's ``step`` on ``host``: ``bash -e``
+        (``strict``) after the variables block, with only the host's variables in its
+        environment (a fresh root shell), inside the host's namespace."""
+        script = self.steps["all:variables"] + self.steps[step]
+        env = [f"{k}={v}" for k, v in self.host_env(host).items()]
+        argv = ["env", "-i", *env, "bash", *(["-e"] if strict else []), "-c", script]
+        ns = self.ns(host)
+        return ["ip", "netns", "exec", ns, *argv] if ns else argv
+
+    def run_step(self, step: str, host: str, timeout: float = 300.0) -> str:
+        """Run the document's ``step`` on ``host``; return its output (assert exit 0)."""
+        proc = subprocess.run(
+            self.step_argv(step, host),
+            cwd=self.root,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            check=False,
+        )
+        assert proc.returncode == 0, f"{step} on {host}: exit {proc.returncode}\n{proc.stderr}"
+        return proc.stdout + proc.stderr
 
 
 def _ip(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(["ip", *args], capture_output=True, text=True, check=False)
 
 
-def _delete_namespace(name: str) -> None:
-    """Kill what still runs in ``name`` (our processes only) and delete it."""
-    pids = _ip("netns", "pids", name).stdout.split()
-    for pid in pids:
-        with contextlib.suppress(ProcessLookupError, ValueError):
-            os.kill(int(pid), signal.SIGKILL)
-    for _ in range(50):
-        if _ip("netns", "del", name).returncode == 0 or name not in _ip("netns").stdout:
-            return
-        time.sleep(0.1)
-
-
 def _in(ns: str, *argv: str) -> list[str]:
     return ["ip", "netns", "exec", ns, *argv]
 
 
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _kill_namespace(name: str) -> None:
+    """Kill what still runs in ``name`` (this test's processes only) and delete it."""
+    for pid in _ip("netns", "pids", name).stdout.split():
+        with contextlib.suppress(ProcessLookupError, ValueError):
+            os.kill(int(pid), signal.SIGKILL)
+    for _ in range(50):
+        if name not in _ip("netns").stdout or _ip("netns", "del", name).returncode == 0:
+            return
+        time.sleep(0.1)
+
+
+def _kill_user(user: str) -> None:
+    """Kill the processes of ``user`` (this test's own service user) by their ids."""
+    import psutil
+
+    for proc in psutil.process_iter(["username"]):
+        if proc.info.get("username") == user:
+            with contextlib.suppress(psutil.Error):
+                proc.kill()
+
+
+def _service_python() -> str:
+    """Return the interpreter docs/deploy.md requires for the service user (Debian's
+    python3 >= 3.11 with venv), failing with the document's words if there is none."""
+    exe = "/usr/bin/python3"
+    ok = Path(exe).is_file() and subprocess.run(
+        [exe, "-c", "import sys, venv, ensurepip; assert sys.version_info >= (3, 11)"],
+        capture_output=True,
+        check=False,
+    )
+    if not ok or ok.returncode != 0:
+        pytest.fail(
+            "docs/deploy.md requires a Python >= 3.11 with venv that the service user can"
+            " execute (Debian: apt-get install python3 python3-venv; .ci/run installs it)"
+        )
+    return exe
+
+
+def _copy_tree(dest: Path) -> None:
+    """Copy the working tree's files (tracked and untracked, not ignored) to ``dest``: the
+    checkout a user would have."""
+    names = subprocess.run(
+        ["git", "ls-files", "-co", "--exclude-standard", "-z"],
+        cwd=REPO,
+        capture_output=True,
+        check=True,
+    ).stdout.split(b"\0")
+    for raw in names:
+        if not raw:
+            continue
+        src = REPO / raw.decode()
+        if src.is_file():
+            target = dest / raw.decode()
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, target)
+
+
 @pytest.fixture(scope="module")
-def tether(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Tether]:
-    """Make the two namespaces (skip where that is impossible) and the certificates."""
+def hosts() -> Iterator[Hosts]:
+    """The document's one-machine recipe, install and certificates (see the module
+    docstring); everything is removed afterwards, also on failure."""
     if shutil.which("ip") is None:
         pytest.skip("the ip command (iproute2) is not installed")
+    if os.geteuid() != 0:
+        pytest.skip("needs root (network namespaces, a system user)")
+    steps = doc_steps()
+    unknown = set(steps) - RUN_STEPS - CHECKED_STEPS
+    assert not unknown, f"docs/deploy.md has steps this test neither runs nor checks: {unknown}"
+    missing = (RUN_STEPS | CHECKED_STEPS) - set(steps)
+    assert not missing, f"docs/deploy.md lost the steps {missing}"
     tag = f"{os.getpid() % 100000}"
-    t = Tether(f"ssv{tag}v", f"ssv{tag}t", f"ssv{tag}v0", f"ssv{tag}t0", Path())
-    made = _ip("netns", "add", t.vehicle)
-    if made.returncode != 0:
-        pytest.skip(f"cannot create a network namespace here: {made.stderr.strip()}")
-    try:
-        steps = [
-            ("netns", "add", t.topside),
-            ("link", "add", t.veth_vehicle, "type", "veth", "peer", "name", t.veth_topside),
-            ("link", "set", t.veth_vehicle, "netns", t.vehicle),
-            ("link", "set", t.veth_topside, "netns", t.topside),
-            ("-n", t.vehicle, "addr", "add", f"{VEH_ADDR}/24", "dev", t.veth_vehicle),
-            ("-n", t.topside, "addr", "add", f"{TOP_ADDR}/24", "dev", t.veth_topside),
-            ("-n", t.vehicle, "link", "set", "lo", "up"),
-            ("-n", t.topside, "link", "set", "lo", "up"),
-            ("-n", t.vehicle, "link", "set", t.veth_vehicle, "up"),
-            ("-n", t.topside, "link", "set", t.veth_topside, "up"),
-        ]
-        for step in steps:
-            res = _ip(*step)
-            assert res.returncode == 0, f"ip {' '.join(step)}: {res.stderr}"
-        certs = tmp_path_factory.mktemp("certs")
-        make_certs(
-            certs,
-            {
-                "vehicle": ["vehicle", VEH_ADDR, "127.0.0.1"],
-                "topside": ["topside", TOP_ADDR, "127.0.0.1"],
-                "intruder": ["intruder", TOP_ADDR],
-            },
-        )
-        foreign = certs / "foreign"
-        make_ca(foreign, name="foreign-ca")
-        make_certs(foreign, {"topside": ["topside", TOP_ADDR]})
-        yield Tether(t.vehicle, t.topside, t.veth_vehicle, t.veth_topside, certs)
-    finally:
-        _delete_namespace(t.vehicle)
-        _delete_namespace(t.topside)
-
-
-def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
-def _role_config(t: Tether, role: str, out: Path, t0: float, **extra: Any) -> Path:
-    """Write the shipped ``deploy/<role>.toml`` with this test's addresses, certificates,
-    simulated vehicle and mission clock; return its path."""
-    table = tomllib.loads((REPO / "deploy" / f"{role}.toml").read_text(encoding="utf-8"))
-    addr = VEH_ADDR if role == "vehicle" else TOP_ADDR
-    over: dict[str, Any] = {
-        "scenario": {"t0": t0},
-        "bus": {"router": {"listen": ["tcp/127.0.0.1:7447", f"tls/{addr}:{TLS_PORT}"]}},
-        "deploy": {
-            "certs_dir": str(t.certs),
-            "router_zenoh_config": str(REPO / "deploy" / f"{role}-router.json5"),
-            "start_timeout_s": 20.0,
-        },
+    user = f"ssvdeploy{tag}"
+    with contextlib.suppress(KeyError):
+        pwd.getpwnam(user)
+        pytest.fail(f"a user {user} exists already: not this test's to use or remove")
+    root = Path(tempfile.mkdtemp(prefix="ssvdeploy-", dir="/tmp"))
+    root.chmod(0o755)  # the service user must reach the venv and its run directory
+    env = {
+        "PATH": "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
+        "HOME": "/root",
+        "LANG": "C.UTF-8",
+        "SEASERVO_USER": user,
+        "SEASERVO_PYTHON": "",
+        "SEASERVO_SRC": str(root / "src"),
+        "SEASERVO_OPT": str(root / "opt"),
+        "SEASERVO_CERTS": str(root / "trusted-ca"),
+        "SEASERVO_CERTS_IN": str(root / "trusted-ca"),  # "copied" = the same directory
+        "SEASERVO_NS_VEHICLE": f"ssv{tag}v",
+        "SEASERVO_NS_TOPSIDE": f"ssv{tag}t",
+        "SEASERVO_VETH": f"ssv{tag}",
     }
-    if role == "vehicle":
-        over["deploy"]["roles"] = {"vehicle": ["simplant", "vision", "actuator"]}
-        over["vision"] = {"source": "sim"}
-        over["mavlink"] = {"url": "udpin:127.0.0.1:14551"}
-        over["vehicle"] = {"url": "udpout:127.0.0.1:14551"}
-    table = _merge(_merge(table, over), extra)
-    out.mkdir(parents=True, exist_ok=True)
-    return write_toml(out / f"{role}.toml", table)
-
-
-def _launch_spec(t: Tether, role: str, cfg: Path, run_dir: Path) -> ServiceSpec:
-    ns = t.vehicle if role == "vehicle" else t.topside
-    argv = _in(
-        ns, PY, "-m", "seaservo.cli", "launch", "--role", role, "--config", str(cfg),
-        "--run-dir", str(run_dir),
+    h = Hosts(
+        root, env, steps, user, f"ssv{tag}v", f"ssv{tag}t", f"ssv{tag}-v",
+        root / "trusted-ca", root / "foreign",
     )  # fmt: skip
-    return ServiceSpec(f"launch-{role}", argv=argv)
+    made = subprocess.run(
+        h.step_argv("machine:namespaces", "machine"),
+        cwd=root, capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    try:
+        if made.returncode != 0:
+            if "Operation not permitted" in made.stderr or "Permission denied" in made.stderr:
+                pytest.skip(f"cannot create a network namespace here: {made.stderr.strip()}")
+            raise AssertionError(f"machine:namespaces failed:\n{made.stderr}")
+        env["SEASERVO_PYTHON"] = _service_python()
+        _copy_tree(root / "src")
+        t = time.monotonic()
+        h.run_step("all:install", "machine", timeout=900.0)
+        print(f"install: {time.monotonic() - t:.0f} s")
+        assert pwd.getpwnam(user).pw_shell == "/usr/sbin/nologin"
+        h.run_step("trusted:certificates", "trusted")
+        first = {p.name: _digest(p) for p in sorted(h.certs.glob("*.*")) if p.suffix != ".srl"}
+        added = h.run_step("trusted:add-identity", "trusted")
+        after = {p.name: _digest(p) for p in sorted(h.certs.glob("*.*")) if p.suffix != ".srl"}
+        h.digests = {"before": first, "after": after, "output": {"add-identity": added}}
+        make_ca(h.foreign, name="foreign-ca")
+        make_certs(h.foreign, {"topside": ["topside", TOP_ADDR]})
+        yield h
+    finally:
+        subprocess.run(  # the document's own clean-up first, then ours where it fell short
+            h.step_argv("machine:namespaces-remove", "machine", strict=False),
+            cwd=root, capture_output=True, check=False, timeout=60,
+        )  # fmt: skip
+        _kill_namespace(h.vehicle)
+        _kill_namespace(h.topside)
+        with contextlib.suppress(KeyError):
+            pwd.getpwnam(user)
+            _kill_user(user)
+            subprocess.run(["userdel", user], capture_output=True, check=False)
+            subprocess.run(["groupdel", user], capture_output=True, check=False)
+        shutil.rmtree(root, ignore_errors=True)
 
 
 def _probe(ns: str, *args: str, timeout: float = 60.0) -> dict[str, Any]:
@@ -171,131 +271,93 @@ def _probe(ns: str, *args: str, timeout: float = 60.0) -> dict[str, Any]:
     return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
 
 
-def _wait_file(path: Path, timeout: float, group: ProcessGroup) -> None:
-    deadline = time.monotonic() + timeout
-    while not path.exists():
-        for name in group.procs:
-            code = group.poll(name)
-            assert code is None, f"{name} exited with {code}:\n{group.log_tail(name)}"
-        assert time.monotonic() < deadline, f"{path} not written in {timeout} s"
-        time.sleep(0.1)
-
-
-def _impair(t: Tether, loss_pct: int) -> None:
-    """Drop ``loss_pct`` % of the packets each way on the vehicle's veth (nftables)."""
-    rules = f"""
-table inet ssv_impair {{
-  chain in {{ type filter hook input priority 0; policy accept;
-    iifname "{t.veth_vehicle}" numgen random mod 100 < {loss_pct} drop; }}
-  chain out {{ type filter hook output priority 0; policy accept;
-    oifname "{t.veth_vehicle}" numgen random mod 100 < {loss_pct} drop; }}
-}}
-"""
-    res = subprocess.run(
-        _in(t.vehicle, "nft", "-f", "-"), input=rules, capture_output=True, text=True, check=False
-    )
-    assert res.returncode == 0, f"nft: {res.stderr}"
-
-
-def _unimpair(t: Tether) -> None:
-    subprocess.run(
-        _in(t.vehicle, "nft", "delete", "table", "inet", "ssv_impair"),
-        capture_output=True,
-        check=False,
-    )
-
-
-def _fly(t: Tether, out: Path, *, impaired: bool) -> dict[str, Any]:
-    """Fly the mission across the tether; return the vehicle-side observer's summary with
-    the launchers' exit codes and the router probes (taken while both were up)."""
-    t0 = now() + STARTUP
-    dial = f"tls/{VEH_ADDR}:{RELAY_PORT if impaired else TLS_PORT}"
-    veh_cfg = _role_config(t, "vehicle", out, t0)
-    top_cfg = _role_config(t, "topside", out, t0, bus={"router": {"connect": [dial]}})
-    specs = [
-        _launch_spec(t, "vehicle", veh_cfg, out / "run-vehicle"),
-        _launch_spec(t, "topside", top_cfg, out / "run-topside"),
-    ]
-    if impaired:
-        relay = _in(
-            t.vehicle, PY, str(REPO / "tests" / "tether_relay.py"),
-            "--listen", f"{VEH_ADDR}:{RELAY_PORT}", "--to", f"{VEH_ADDR}:{TLS_PORT}",
-            "--delay-ms", "20",
-        )  # fmt: skip
-        specs.insert(0, ServiceSpec("relay", argv=relay))
-    summary_path = out / "summary.json"
-    observer = _in(
-        t.vehicle, PY, "-m", "seaservo.observe", "--config", str(out / "run-vehicle/config.toml"),
-        "--duration", str(DURATION), "--out", str(summary_path),
-        "--wait-for", "simplant,vision,actuator,planner", "--wait", str(STARTUP - 1.0),
-    )  # fmt: skip
-    group = ProcessGroup([*specs, ServiceSpec("observer", argv=observer)], log_dir=out / "logs")
-    probes: dict[str, Any] = {}
-    try:
-        if impaired:
-            _impair(t, 5)
-        for spec in specs:
-            group.start_one(spec.name)
-        _wait_file(out / "run-vehicle" / "config.toml", 20.0, group)
-        group.start_one("observer")
-        deadline = time.monotonic() + STARTUP + DURATION + 30.0
-        while group.poll("observer") is None:
-            for spec in specs:
-                code = group.poll(spec.name)
-                assert code is None, f"{spec.name} exited with {code}:\n{group.log_tail(spec.name)}"
-            assert time.monotonic() < deadline, "observer did not finish"
-            time.sleep(0.2)
-        assert group.poll("observer") == 0, group.log_tail("observer")
-        if not impaired:
-            probes = _router_probes(t)
-        results = group.stop()
-    finally:
-        group.stop()
-        if impaired:
-            _unimpair(t)
-    summary = json.loads(summary_path.read_text(encoding="utf-8"))
-    summary["exit_codes"] = {n: r.returncode for n, r in results.items() if n != "observer"}
-    summary["probes"] = probes
-    summary["logs"] = {n: group.log_tail(n, 1500) for n in group.procs}
-    (out / "result.json").write_text(json.dumps(summary, indent=2, default=str))
-    return summary
-
-
-def _router_probes(t: Tether) -> dict[str, Any]:
-    """Try to reach both routers without a valid certificate; return the probe results."""
-    certs = str(t.certs)
+def _router_probes(h: Hosts) -> dict[str, Any]:
+    """Try to reach both routers without a valid certificate, and with valid ones on keys
+    they may not use; return the probe results."""
+    certs = str(h.certs)
     out: dict[str, Any] = {}
-    for name, addr, ns in (("vehicle", VEH_ADDR, t.topside), ("topside", TOP_ADDR, t.vehicle)):
+    for name, addr, ns in (("vehicle", VEH_ADDR, h.topside), ("topside", TOP_ADDR, h.vehicle)):
         tls = f"tls/{addr}:{TLS_PORT}"
         out[f"{name}/no-cert"] = _probe(ns, "connect", "--endpoint", tls, "--certs", certs)
         out[f"{name}/foreign-ca"] = _probe(
-            ns, "connect", "--endpoint", tls, "--certs", f"{certs}/foreign", "--cert", "topside"
+            ns, "connect", "--endpoint", tls, "--certs", str(h.foreign), "--cert", "topside"
         )
         out[f"{name}/clear-tcp"] = _probe(ns, "connect", "--endpoint", f"tcp/{addr}:{TLS_PORT}")
         out[f"{name}/clear-tcp-7447"] = _probe(ns, "connect", "--endpoint", f"tcp/{addr}:7447")
         out[f"{name}/valid-cert"] = _probe(
-            ns, "connect", "--endpoint", tls, "--certs", certs, "--cert", "intruder"
+            ns, "connect", "--endpoint", tls, "--certs", certs, "--cert", "laptop"
         )
+    out["vehicle/denied-key"] = _probe(
+        h.topside, "put", "--endpoint", f"tls/{VEH_ADDR}:{TLS_PORT}", "--certs", certs,
+        "--cert", "topside", "--key", "seaservo/rov1/actuator/command",
+    )  # fmt: skip
     return out
 
 
-@pytest.fixture(scope="module")
-def mission(tether: Tether, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """The reference mission across the unimpaired tether."""
-    return _fly(tether, tmp_path_factory.mktemp("tether"), impaired=False)
+def _wait_for(path: Path, needle: str, timeout: float, group: ProcessGroup) -> str:
+    """Wait until ``path`` (a log) holds ``needle``; fail if a process of ``group`` ends."""
+    deadline = time.monotonic() + timeout
+    while True:
+        text = path.read_text(errors="replace") if path.exists() else ""
+        if needle in text:
+            return text
+        for name in group.procs:
+            code = group.poll(name)
+            assert code is None, f"{name} exited with {code}:\n{group.log_tail(name, 3000)}"
+        assert time.monotonic() < deadline, f"no {needle!r} in {path} in {timeout} s:\n{text}"
+        time.sleep(0.2)
 
 
 @pytest.fixture(scope="module")
-def impaired_mission(tether: Tether, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """The reference mission across a tether with 20 ms delay and 5 % loss each way."""
-    if shutil.which("nft") is None:
-        pytest.skip("nft (Debian package nftables) is not installed; .ci/run installs it")
-    return _fly(tether, tmp_path_factory.mktemp("impaired"), impaired=True)
+def documented(hosts: Hosts) -> dict[str, Any]:
+    """The document's steps on each host, its two launch blocks flown together."""
+    h = hosts
+    for host in ("vehicle", "topside"):
+        h.run_step(f"{host}:configure", host)
+    logs = h.root / "launch-logs"
+    specs = [
+        ServiceSpec(f"launch-{host}", argv=h.step_argv(step, host))
+        for host, step in (("vehicle", "vehicle:launch-sim"), ("topside", "topside:launch"))
+    ]
+    group = ProcessGroup(specs, log_dir=logs, cwd=h.root)
+    out: dict[str, Any] = {}
+    try:
+        t_start = time.monotonic()
+        for spec in specs:
+            group.start_one(spec.name)
+        for host, up in (("vehicle", "up: simplant, vision, actuator"),
+                         ("topside", "up: planner, recorder")):  # fmt: skip
+            _wait_for(logs / f"launch-{host}.log", up, 90.0, group)
+        _wait_for(logs / "launch-topside.log", "seaservo launch: step ", 60.0, group)
+        out["status"] = h.run_step("topside:status", "topside", timeout=60.0)
+        out["probes"] = _router_probes(h)
+        deadline = t_start + STARTUP + DOC_MISSION_S + 90.0
+        while any(group.poll(s.name) is None for s in specs):
+            assert time.monotonic() < deadline, "the launchers did not end the mission"
+            time.sleep(0.5)
+        out["elapsed_s"] = time.monotonic() - t_start
+        out["exit_codes"] = {s.name: group.poll(s.name) for s in specs}
+    finally:
+        results = group.stop()
+    out["exit_codes"] = {n: r.returncode for n, r in results.items()}
+    out["logs"] = {s.name: (logs / f"{s.name}.log").read_text(errors="replace") for s in specs}
+    for host in ("vehicle", "topside"):
+        var = h.root / host / "var" / host
+        out[f"summary-{host}"] = json.loads((var / "summary.json").read_text())
+        out[f"files-{host}"] = sorted(p.name for p in var.iterdir())
+        out[f"owner-{host}"] = pwd.getpwuid(var.stat().st_uid).pw_name
+    key = h.root / "vehicle" / "etc" / "certs" / "vehicle.key"
+    out["key_mode"] = stat.S_IMODE(key.stat().st_mode)
+    (h.root / "documented.json").write_text(json.dumps(out, indent=2, default=str))
+    return out
 
 
 def _figures(s: dict[str, Any]) -> str:
     def ms(stats: dict[str, float]) -> str:
-        return f"median {1e3 * stats['median']:.0f} / p95 {1e3 * stats['p95']:.0f} ms"
+        med, p95 = stats.get("median"), stats.get("p95")
+        if med is None or p95 is None:
+            return "n/a"
+        return f"median {1e3 * med:.0f} / p95 {1e3 * p95:.0f} ms"
 
     return (
         f"converged {s['converged']}, final error {s['final_error']:.3f} m, settled"
@@ -306,23 +368,180 @@ def _figures(s: dict[str, Any]) -> str:
     )
 
 
-def test_mission_across_two_hosts_converges_without_violation(mission: dict[str, Any]) -> None:
-    print("tether:", _figures(mission))
-    assert mission["converged"], _figures(mission)
-    assert mission["max_state_violation"] == 0.0
-    assert mission["max_input_violation"] == 0.0
-    assert mission["truth_steps"] >= mission["steps"] - 1
-    assert mission["plans_lost"] == 0
-    assert all(code == 0 for code in mission["exit_codes"].values()), mission["exit_codes"]
+def test_the_documented_deployment_flies_the_mission_and_ends_it_with_a_summary(
+    documented: dict[str, Any],
+) -> None:
+    veh, top = documented["summary-vehicle"], documented["summary-topside"]
+    print("documented deployment, vehicle's view:", _figures(veh))
+    print("topside's view:", _figures(top), f"; {documented['elapsed_s']:.0f} s in all")
+    assert documented["exit_codes"] == {"launch-vehicle": 0, "launch-topside": 0}
+    for s in (veh, top):
+        assert s["ended"] == "duration" and s["ground_truth"], s["ended"]
+        assert s["converged"], _figures(s)
+        assert s["estimate"]["converged"], s["estimate"]
+        assert s["max_state_violation"] == 0.0 and s["max_input_violation"] == 0.0
+        assert s["truth_steps"] >= s["steps"] - 1
+    assert veh["plans_lost"] == 0
+    for name in ("launch-vehicle", "launch-topside"):
+        assert "mission over:" in documented["logs"][name], documented["logs"][name][-3000:]
+        assert "router: TLS link up" in documented["logs"][name]
 
 
-def test_routers_refuse_clients_without_a_valid_certificate(mission: dict[str, Any]) -> None:
-    probes = mission["probes"]
+def test_each_host_runs_as_the_documented_user_with_the_documented_files(
+    hosts: Hosts, documented: dict[str, Any]
+) -> None:
+    assert documented["owner-vehicle"] == documented["owner-topside"] == hosts.user
+    assert documented["key_mode"] == 0o640
+    assert {"config.toml", "logs", "summary.json"} <= set(documented["files-vehicle"])
+    assert {"config.toml", "logs", "summary.json", "recording.rrd"} <= set(
+        documented["files-topside"]
+    )
+
+
+def test_the_status_step_shows_the_mission_as_it_flies(documented: dict[str, Any]) -> None:
+    line = documented["status"].strip().splitlines()[-1]
+    print("seaservo status:", line)
+    for part in ("step ", "error ", "(estimate)", "(truth)", "solves ", "vehicle armed"):
+        assert part in line, (part, line)
+    assert "seaservo launch: step " in documented["logs"]["launch-topside"]  # periodic line
+
+
+def test_adding_an_identity_leaves_the_ca_and_the_hosts_certificates_untouched(
+    hosts: Hosts,
+) -> None:
+    before, after = hosts.digests["before"], hosts.digests["after"]
+    assert set(after) - set(before) == {"laptop.pem", "laptop.key"}
+    assert {k: after[k] for k in before} == before
+
+
+def test_routers_refuse_clients_without_a_valid_certificate_and_say_so(
+    documented: dict[str, Any],
+) -> None:
+    probes = documented["probes"]
     for router in ("vehicle", "topside"):
         for kind in ("no-cert", "foreign-ca", "clear-tcp", "clear-tcp-7447"):
             assert not probes[f"{router}/{kind}"]["connected"], (router, kind, probes)
         # the positive control: a certificate of our CA connects (and is then filtered)
         assert probes[f"{router}/valid-cert"]["connected"], probes[f"{router}/valid-cert"]
+    log = documented["logs"]["launch-vehicle"]
+    for said in (
+        "refused a TLS connection: no client certificate",
+        "refused a TLS connection: a certificate of another CA",
+        "refused a TLS connection: not TLS",
+        "certificate 'laptop' from tls/192.168.2.1:",
+        "denied Put (ingress) on seaservo/rov1/actuator/command from certificate 'topside'",
+    ):
+        assert said in log, (said, log[-4000:])
+    counters = documented["summary-topside"]["router_counters"]["router-vehicle"]
+    print("the vehicle router's refusals, as the topside saw them:", counters)
+    assert counters["tls_refused.no_certificate"] >= 1 and counters["tls_refused.unknown_ca"] >= 1
+    assert counters["tls_refused.not_tls"] >= 1 and counters["acl_unlisted"] >= 1
+    assert counters["acl_denied.put"] == documented["probes"]["vehicle/denied-key"]["put"]
+    # the mission's own traffic is never denied (the probes denied nothing on the topside)
+    topside_router = documented["summary-vehicle"]["router_counters"]["router-topside"]
+    assert topside_router["acl_denied"] == 0, topside_router
+
+
+# -- the same hosts with the test's own configs: a rogue certificate, an impaired link -------
+
+
+def _role_config(h: Hosts, role: str, out: Path, t0: float, **extra: Any) -> list[Path]:
+    """Return the config files of ``role``: the shipped role config (and the simulated-
+    vehicle overlay on the vehicle), then this test's overlay: the trusted machine's
+    certificates, the mission clock and ``extra``."""
+    out.mkdir(parents=True, exist_ok=True)
+    over: dict[str, Any] = {
+        "scenario": {"t0": t0},
+        "deploy": {"certs_dir": str(h.certs), "start_timeout_s": 20.0},
+    }
+    for key, value in extra.items():
+        over[key] = {**over.get(key, {}), **value}
+    files = [REPO / "deploy" / f"{role}.toml"]
+    if role == "vehicle":
+        files.append(REPO / "deploy" / "sim-vehicle.toml")
+    return [*files, write_toml(out / f"{role}-test.toml", over)]
+
+
+def _launch_spec(h: Hosts, role: str, files: list[Path], run_dir: Path) -> ServiceSpec:
+    argv = [PY, "-m", "seaservo.cli", "launch", "--role", role, "--run-dir", str(run_dir)]
+    for f in files:
+        argv += ["--config", str(f)]
+    ns = h.vehicle if role == "vehicle" else h.topside
+    return ServiceSpec(f"launch-{role}", argv=_in(ns, *argv))
+
+
+def _impair(h: Hosts, loss_pct: int) -> None:
+    """Drop ``loss_pct`` % of the packets each way on the vehicle's veth (nftables)."""
+    rules = f"""
+table inet ssv_impair {{
+  chain in {{ type filter hook input priority 0; policy accept;
+    iifname "{h.veth_vehicle}" numgen random mod 100 < {loss_pct} drop; }}
+  chain out {{ type filter hook output priority 0; policy accept;
+    oifname "{h.veth_vehicle}" numgen random mod 100 < {loss_pct} drop; }}
+}}
+"""
+    res = subprocess.run(
+        _in(h.vehicle, "nft", "-f", "-"), input=rules, capture_output=True, text=True, check=False
+    )
+    assert res.returncode == 0, f"nft: {res.stderr}"
+
+
+def _unimpair(h: Hosts) -> None:
+    subprocess.run(
+        _in(h.vehicle, "nft", "delete", "table", "inet", "ssv_impair"),
+        capture_output=True,
+        check=False,
+    )
+
+
+@pytest.fixture(scope="module")
+def impaired_mission(
+    hosts: Hosts, documented: dict[str, Any], tmp_path_factory: pytest.TempPathFactory
+) -> dict[str, Any]:
+    """The reference mission across a tether with 20 ms delay and 5 % loss each way (after
+    the documented one: the two must not share the hosts' ports)."""
+    if shutil.which("nft") is None:
+        pytest.skip("nft (Debian package nftables) is not installed; .ci/run installs it")
+    h = hosts
+    out = tmp_path_factory.mktemp("impaired")
+    t0 = now() + STARTUP
+    scenario = {"duration_s": IMPAIRED_S}
+    veh = _role_config(h, "vehicle", out, t0, scenario=scenario)
+    top = _role_config(
+        h, "topside", out, t0, scenario=scenario,
+        bus={"router": {"connect": [f"tls/{VEH_ADDR}:{RELAY_PORT}"]}},
+        deploy={"roles": {"topside": ["planner"]}},
+    )  # fmt: skip
+    relay = _in(
+        h.vehicle, PY, str(REPO / "tests" / "tether_relay.py"),
+        "--listen", f"{VEH_ADDR}:{RELAY_PORT}", "--to", f"{VEH_ADDR}:{TLS_PORT}",
+        "--delay-ms", "20",
+    )  # fmt: skip
+    specs = [
+        ServiceSpec("relay", argv=relay),
+        _launch_spec(h, "vehicle", veh, out / "run-vehicle"),
+        _launch_spec(h, "topside", top, out / "run-topside"),
+    ]
+    group = ProcessGroup(specs, log_dir=out / "logs")
+    try:
+        _impair(h, 5)
+        for spec in specs:
+            group.start_one(spec.name)
+        deadline = time.monotonic() + STARTUP + IMPAIRED_S + 60.0
+        while any(group.poll(n) is None for n in ("launch-vehicle", "launch-topside")):
+            for name in ("relay", "launch-vehicle", "launch-topside"):
+                code = group.poll(name)
+                assert code in (None, 0), f"{name} exited with {code}:\n{group.log_tail(name)}"
+            assert time.monotonic() < deadline, "the launchers did not end the mission"
+            time.sleep(0.5)
+        results = group.stop()
+    finally:
+        group.stop()
+        _unimpair(h)
+    summary = json.loads((out / "run-vehicle" / "summary.json").read_text(encoding="utf-8"))
+    summary["exit_codes"] = {n: r.returncode for n, r in results.items() if n != "relay"}
+    (out / "result.json").write_text(json.dumps(summary, indent=2, default=str))
+    return summary
 
 
 def test_mission_over_an_impaired_tether_converges_or_stops_safely(
@@ -332,6 +551,7 @@ def test_mission_over_an_impaired_tether_converges_or_stops_safely(
     print("impaired tether (20 ms each way, 5 % loss each way):", _figures(s))
     assert s["max_state_violation"] == 0.0
     assert s["max_input_violation"] == 0.0
+    assert s["ended"] == "duration"
     assert all(code == 0 for code in s["exit_codes"].values()), s["exit_codes"]
     # converged, or stopped safely: the actuator fell back to neutral (underrun, planner
     # lost) instead of flying stale plans, and no constraint was violated (above)
@@ -340,20 +560,20 @@ def test_mission_over_an_impaired_tether_converges_or_stops_safely(
 
 
 def test_valid_but_unlisted_certificate_cannot_move_the_actuator(
-    tether: Tether, tmp_path_factory: pytest.TempPathFactory
+    hosts: Hosts, documented: dict[str, Any], tmp_path_factory: pytest.TempPathFactory
 ) -> None:
+    h = hosts
     out = tmp_path_factory.mktemp("rogue")
     t0 = now() + 6.0
     start = t0 + 1.5  # the first round: the actuator streams from t0
-    veh_cfg = _role_config(tether, "vehicle", out, t0)
-    spec = _launch_spec(tether, "vehicle", veh_cfg, out / "run-vehicle")
+    spec = _launch_spec(h, "vehicle", _role_config(h, "vehicle", out, t0), out / "run-vehicle")
     endpoint = f"tls/{VEH_ADDR}:{TLS_PORT}"
-    certs = str(tether.certs)
+    certs = str(h.certs)
     with ProcessGroup([spec], log_dir=out / "logs") as group:
         results = {}
-        for cert in ("intruder", "topside"):  # the topside run is the positive control
+        for cert in ("laptop", "topside"):  # the topside run is the positive control
             watcher = subprocess.Popen(
-                _in(tether.vehicle, PY, str(REPO / "tests" / "deploy_probe.py"), "watch",
+                _in(h.vehicle, PY, str(REPO / "tests" / "deploy_probe.py"), "watch",
                     "--endpoint", "tcp/127.0.0.1:7447", "--duration", "5"),
                 stdout=subprocess.PIPE, text=True, cwd=REPO,
             )  # fmt: skip
@@ -361,7 +581,7 @@ def test_valid_but_unlisted_certificate_cannot_move_the_actuator(
                 while now() < start:
                     time.sleep(0.1)
                 rogue = _probe(
-                    tether.topside, "rogue", "--endpoint", endpoint, "--certs", certs,
+                    h.topside, "rogue", "--endpoint", endpoint, "--certs", certs,
                     "--cert", cert, "--t0", str(t0), "--dt", "0.15", "--duration", "3",
                 )  # fmt: skip
                 stdout, _ = watcher.communicate(timeout=60)
@@ -372,11 +592,13 @@ def test_valid_but_unlisted_certificate_cannot_move_the_actuator(
             assert group.poll(spec.name) is None, group.log_tail(spec.name)
             results[cert] = (rogue, json.loads(stdout.strip().splitlines()[-1]))
             start = now() + 1.0  # the next round; the mission clock t0 stays
+        log = group.log_tail(spec.name, 20000)
     print("rogue rounds:", results)
-    intruder, control = results["intruder"][1], results["topside"][1]
-    assert intruder["actuator_alive"] and control["actuator_alive"]
-    assert results["intruder"][0]["published"] > 10
-    assert intruder["reasons"].get("plan", 0) == 0, intruder
-    assert intruder["max_u"] == 0.0, intruder
+    unlisted, control = results["laptop"][1], results["topside"][1]
+    assert unlisted["actuator_alive"] and control["actuator_alive"]
+    assert results["laptop"][0]["published"] > 10
+    assert unlisted["reasons"].get("plan", 0) == 0, unlisted
+    assert unlisted["max_u"] == 0.0, unlisted
     assert control["reasons"].get("plan", 0) > 5, control  # the same plans, allowed identity
     assert control["max_u"] > 0.1, control
+    assert "certificate 'laptop'" in log and "is in no ACL subject" in log, log[-3000:]
