@@ -45,6 +45,7 @@ __all__ = [
     "Water",
     "default_config",
     "load_config",
+    "read_table",
 ]
 
 
@@ -572,20 +573,29 @@ def build_config(
     return cfg
 
 
+def read_table(path: str | Path) -> dict[str, Any]:
+    """Return the TOML table of the file at ``path`` (not merged, not checked).
+
+    Raises ConfigError naming the file when it is missing, unreadable (e.g. by the user
+    that runs the service) or malformed.
+    """
+    p = Path(path)
+    try:
+        return tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise ConfigError(f"config file not found: {p}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: malformed TOML: {exc}") from exc
+    except OSError as exc:
+        raise ConfigError(f"config file {p}: {exc.strerror}") from exc
+
+
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:
     """Load the TOML file at ``path`` (or only the defaults) and return a validated Config.
 
     Raises ConfigError with the file name and the key or constraint at fault.
     """
-    table: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        try:
-            table = tomllib.loads(p.read_text(encoding="utf-8"))
-        except FileNotFoundError as exc:
-            raise ConfigError(f"config file not found: {p}") from exc
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{p}: malformed TOML: {exc}") from exc
+    table: dict[str, Any] = read_table(path) if path is not None else {}
     try:
         return build_config(table, overrides)
     except ConfigError as exc:

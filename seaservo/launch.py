@@ -40,7 +40,6 @@ import logging
 import sys
 import threading
 import time
-import tomllib
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -50,7 +49,7 @@ from typing import Any
 from common import keys
 from common.bus import Bus, BusError, Router, open_router, open_session
 from common.clock import now
-from common.config import Config, ConfigError, build_config
+from common.config import Config, ConfigError, build_config, read_table
 from common.messages import Health
 from common.procs import ProcessGroup, ServiceSpec, write_toml
 from seaservo.observe import MissionMonitor
@@ -122,14 +121,7 @@ def _resolved_table(config_file: Path) -> dict[str, Any]:
     (``deploy.certs_dir``, ``deploy.router_zenoh_config``, ``bus.zenoh_config``) made
     absolute against the file's directory. Raises ConfigError for a missing or malformed
     file."""
-    try:
-        table = tomllib.loads(config_file.read_text(encoding="utf-8"))
-    except FileNotFoundError as exc:
-        raise ConfigError(f"config file not found: {config_file}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{config_file}: malformed TOML: {exc}") from exc
-    except OSError as exc:  # e.g. not readable by this user
-        raise ConfigError(f"config file {config_file}: {exc.strerror}") from exc
+    table = read_table(config_file)
     base_dir = config_file.resolve().parent
     deploy = table.get("deploy")
     if isinstance(deploy, dict):

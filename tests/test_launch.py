@@ -3,6 +3,7 @@ tests/test_deploy_netns.py): supervision, restart policies, refusals, certificat
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import stat
@@ -10,6 +11,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -373,6 +375,32 @@ def _probe(*args: str) -> dict:
     return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
 
 
+@contextlib.contextmanager
+def _launched(role: str, configs: list[Path], run_dir: Path) -> Iterator[subprocess.Popen[str]]:
+    """Run ``seaservo launch --role ROLE --config ...`` (stderr piped); kill it at the end
+    if it still runs."""
+    argv = [PY, "-m", "seaservo.cli", "launch", "--role", role, "--run-dir", str(run_dir)]
+    for config in configs:
+        argv += ["--config", str(config)]
+    proc = subprocess.Popen(
+        argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO
+    )
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def _interrupt(proc: subprocess.Popen[str]) -> tuple[int, str]:
+    """Stop the launcher with SIGINT; return its exit code and the rest of its stderr."""
+    proc.send_signal(signal.SIGINT)
+    code = proc.wait(timeout=30.0)
+    assert proc.stderr is not None
+    return code, proc.stderr.read()
+
+
 def _wait_line(proc: subprocess.Popen[str], needle: str, timeout: float) -> list[str]:
     """Read ``proc``'s stderr until a line holds ``needle``; return the lines read."""
     assert proc.stderr is not None
@@ -425,43 +453,32 @@ def test_a_tether_over_loopback_is_judged_by_its_certificate_and_every_refusal_i
         },
     )
     run_dir = tmp_path / "run"
-    proc = subprocess.Popen(
-        [PY, "-m", "seaservo.cli", "launch", "--role", "vehicle", "--config",
-         str(REPO / "deploy" / "vehicle.toml"), "--config", str(over), "--run-dir", str(run_dir)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO,
-    )  # fmt: skip
     cfg = build_config({"bus": {"mode": "client", "connect": [f"tcp/127.0.0.1:{local}"]}})
-    try:
+    with _launched("vehicle", [REPO / "deploy" / "vehicle.toml", over], run_dir) as proc:
         _wait_line(proc, "up: vision", 30.0)
-        bus = open_session(cfg, "observer", alive=False)
-        plans: Inbox[Plan] = Inbox()
-        health: Inbox[Health] = Inbox()
-        bus.subscribe(plan_key("rov1"), Plan, plans.put)
-        bus.subscribe(health_key("rov1", "router-vehicle"), Health, health.put)
-        ep = f"tls/127.0.0.1:{tether}"
-        assert not _probe("connect", "--endpoint", ep, "--certs", str(certs))["connected"]
-        foreign = _probe("connect", "--endpoint", ep, "--certs", str(tmp_path / "foreign"),
-                         "--cert", "topside")  # fmt: skip
-        assert not foreign["connected"]
-        assert not _probe("connect", "--endpoint", f"tcp/127.0.0.1:{tether}")["connected"]
-        rogue = ("rogue", "--endpoint", ep, "--certs", str(certs), "--duration", "1.0")
-        assert _probe(*rogue, "--cert", "laptop")["published"] > 3
-        assert first_match(plans, lambda p: True, timeout=1.0) is None  # not trusted on lo
-        assert _probe(*rogue, "--cert", "topside")["published"] > 3  # the positive control
-        assert first_match(plans, lambda p: True, timeout=2.0) is not None
-        _probe("put", "--endpoint", ep, "--certs", str(certs), "--cert", "topside",
-               "--key", "seaservo/rov1/actuator/command")  # fmt: skip
-        counted = first_match(health, lambda h: h.counters.get("acl_denied", 0) >= 3, timeout=5.0)
-        assert counted is not None
-        bus.close()
-        proc.send_signal(signal.SIGINT)
-        code = proc.wait(timeout=30.0)
-        assert proc.stderr is not None
-        err = proc.stderr.read()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        with open_session(cfg, "observer", alive=False) as bus:
+            plans: Inbox[Plan] = Inbox()
+            health: Inbox[Health] = Inbox()
+            bus.subscribe(plan_key("rov1"), Plan, plans.put)
+            bus.subscribe(health_key("rov1", "router-vehicle"), Health, health.put)
+            ep = f"tls/127.0.0.1:{tether}"
+            assert not _probe("connect", "--endpoint", ep, "--certs", str(certs))["connected"]
+            foreign = _probe("connect", "--endpoint", ep, "--certs", str(tmp_path / "foreign"),
+                             "--cert", "topside")  # fmt: skip
+            assert not foreign["connected"]
+            assert not _probe("connect", "--endpoint", f"tcp/127.0.0.1:{tether}")["connected"]
+            rogue = ("rogue", "--endpoint", ep, "--certs", str(certs), "--duration", "1.0")
+            assert _probe(*rogue, "--cert", "laptop")["published"] > 3
+            assert first_match(plans, lambda p: True, timeout=1.0) is None  # not trusted on lo
+            assert _probe(*rogue, "--cert", "topside")["published"] > 3  # the positive control
+            assert first_match(plans, lambda p: True, timeout=2.0) is not None
+            _probe("put", "--endpoint", ep, "--certs", str(certs), "--cert", "topside",
+                   "--key", "seaservo/rov1/actuator/command")  # fmt: skip
+            counted = first_match(
+                health, lambda h: h.counters.get("acl_denied", 0) >= 3, timeout=5.0
+            )
+            assert counted is not None
+        code, err = _interrupt(proc)
     assert code == 0, err
     for said in (
         "refused a TLS connection: no client certificate",
@@ -496,22 +513,10 @@ def test_the_shipped_topside_role_records_into_its_run_directory(tmp_path: Path)
         },
     )  # fmt: skip
     run_dir = tmp_path / "run"
-    proc = subprocess.Popen(
-        [PY, "-m", "seaservo.cli", "launch", "--role", "topside", "--config",
-         str(REPO / "deploy" / "topside.toml"), "--config", str(over), "--run-dir", str(run_dir)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO,
-    )  # fmt: skip
-    try:
+    with _launched("topside", [REPO / "deploy" / "topside.toml", over], run_dir) as proc:
         _wait_line(proc, "up: planner, recorder", 60.0)
         _wait_line(proc, "waiting for step 0", 10.0)  # the status line before any plan
-        proc.send_signal(signal.SIGINT)
-        code = proc.wait(timeout=30.0)
-        assert proc.stderr is not None
-        err = proc.stderr.read()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        code, err = _interrupt(proc)
     assert code == 0, err
     assert (run_dir / "recording.rrd").is_file()
     assert "recorder stopped (SIGINT, exit 0)" in err
