@@ -196,7 +196,8 @@ def _is_loopback(host: str) -> bool:
 def router_tls(cfg: Config) -> dict[str, Any]:
     """Return the Zenoh ``transport/link/tls`` settings of this host's router (mutual TLS
     with the certificates of ``deploy.identity`` in ``deploy.certs_dir``), or {} without an
-    identity. Raises ConfigError naming a missing certificate file."""
+    identity. Raises ConfigError naming a missing certificate file, or one this process's
+    user cannot read (the key's mode and group: docs/deploy.md, step 3)."""
     dep = cfg.deploy
     if not dep.identity:
         return {}
@@ -209,10 +210,19 @@ def router_tls(cfg: Config) -> dict[str, Any]:
         "connect_private_key": d / f"{dep.identity}.key",
     }
     for key, path in files.items():
-        if not path.is_file():
+        try:
+            path.open("rb").close()
+        except FileNotFoundError:
             raise ConfigError(
                 f"deploy: {key} {path} not found (make it with: seaservo certs --out {d})"
-            )
+            ) from None
+        except OSError as exc:
+            import getpass
+
+            raise ConfigError(
+                f"deploy: {key} {path}: {exc.strerror} for user {getpass.getuser()!r} (the"
+                " user that runs the role must read it: docs/deploy.md, step 3)"
+            ) from None
     tls: dict[str, Any] = {k: str(v) for k, v in files.items()}
     tls["enable_mtls"] = True
     return {"transport/link/tls": tls}
@@ -256,11 +266,13 @@ def service_specs(names: Sequence[str], run_dir: Path, config_path: Path) -> lis
 TETHER_PROTOCOLS = frozenset({"tls", "quic"})
 
 
-def check_acl(zenoh_file: str) -> None:
+def check_acl(zenoh_file: str) -> list[str]:
     """Refuse (ConfigError) a router json5 whose access control trusts a link for its
     interface (or zid, user name) alone on a tether protocol: a subject without
     ``cert_common_names`` must name ``link_protocols`` and none of TLS / QUIC, or a tether
-    over that interface (one machine: over lo) would bypass the certificate checks."""
+    over that interface (one machine: over lo) would bypass the certificate checks.
+
+    Returns the ids of the access control's subjects ([] when it is off)."""
     import zenoh
 
     try:
@@ -269,8 +281,9 @@ def check_acl(zenoh_file: str) -> None:
     except (zenoh.ZError, ValueError) as exc:
         raise ConfigError(f"deploy.router_zenoh_config {zenoh_file}: {exc}") from exc
     if not isinstance(acl, dict) or not acl.get("enabled"):
-        return
-    for subject in acl.get("subjects") or []:
+        return []
+    subjects = acl.get("subjects") or []
+    for subject in subjects:
         if subject.get("cert_common_names"):
             continue
         protocols = subject.get("link_protocols")
@@ -282,6 +295,7 @@ def check_acl(zenoh_file: str) -> None:
                 " that interface would bypass the certificate checks; give it link_protocols:"
                 ' ["tcp"] (docs/deploy.md, "Security on the tether")'
             )
+    return [str(subject.get("id")) for subject in subjects]
 
 
 @dataclass
@@ -564,8 +578,7 @@ def launch(
     zfile = cfg.deploy.router_zenoh_config
     if zfile and not Path(zfile).is_file():
         raise ConfigError(f"deploy.router_zenoh_config file not found: {zfile}")
-    if zfile:
-        check_acl(zfile)
+    subjects = check_acl(zfile) if zfile else []
     watch = RouterWatch(report)
     capture = ZenohLogCapture(cfg.deploy.zenoh_log, watch.on_line)
     try:
@@ -574,7 +587,8 @@ def launch(
         except BusError as exc:
             raise LaunchError(str(exc)) from exc
         try:
-            return _run_role(cfg, role, names, router, watch, cfg_path, run_dir, stop, report)
+            acl = f"access control subjects {', '.join(subjects)}" if subjects else "no ACL"
+            return _run_role(cfg, role, names, router, watch, cfg_path, run_dir, stop, report, acl)
         finally:
             router.close()
     finally:
@@ -591,13 +605,16 @@ def _run_role(
     run_dir: Path,
     stop: threading.Event,
     report: Callable[[str], None],
+    acl: str,
 ) -> int:
-    """Supervise the role's services over ``router``; return the exit code (see launch)."""
+    """Supervise the role's services over ``router``; return the exit code (see launch).
+    ``acl`` says what the router's access control is, for the first line."""
     links = router.session.info.declare_link_events_listener(watch.on_link_event, history=True)
     report(
         f"seaservo launch: role {role}, router on {', '.join(router.listen)}"
         + (f" -> {', '.join(cfg.bus.router.connect)}" if cfg.bus.router.connect else "")
         + (f", identity {cfg.deploy.identity}" if cfg.deploy.identity else ", no TLS")
+        + f", {acl}"
         + (f", t0 {cfg.scenario.t0:.3f}" if cfg.scenario.t0 >= 0 else "")
         + f", mission {cfg.scenario.duration_s:g} s"
     )

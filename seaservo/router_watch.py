@@ -6,8 +6,9 @@ Owns:
   (fd 1), with the filter given to ``zenoh.init_log_from_env_or`` (the ``RUST_LOG``
   variable wins). The capture puts a pipe in fd 1's place before the router opens; a
   thread copies every line back to the real standard output, except the access control's
-  per-message "is authorized" and per-key "caching permissions" trace lines (they would
-  flood it), and hands each line to a callback. :meth:`ZenohLogCapture.close` puts fd 1 back.
+  "is authorized" and "caching permissions" trace lines (they would flood it) and its
+  per-session "Access control is enabled / disabled" (the launcher says it once), and
+  hands each line to a callback. :meth:`ZenohLogCapture.close` puts fd 1 back.
 - :class:`RouterWatch`: the lines that say the router refused someone, and the router's
   links, turned into report lines and counters (the launcher's Health ``router-<role>``):
 
@@ -125,6 +126,8 @@ class RouterWatch:
                     self._caching[where] = c["key"]
                 return False
             if level == "TRACE" and " is authorized to " in msg:
+                return False
+            if msg.startswith("Access control is "):  # per session: the launcher says it once
                 return False
             if (u := _UNLISTED.match(msg)) is not None:
                 self._unlisted(u["zid"])

@@ -314,13 +314,13 @@ def documented(hosts: Hosts) -> dict[str, Any]:
     h = hosts
     for host in ("vehicle", "topside"):
         h.run_step(f"{host}:configure", host)
+    out: dict[str, Any] = {"refused": _refused_unreadable_key(h)}
     logs = h.root / "launch-logs"
     specs = [
         ServiceSpec(f"launch-{host}", argv=h.step_argv(step, host))
         for host, step in (("vehicle", "vehicle:launch-sim"), ("topside", "topside:launch"))
     ]
     group = ProcessGroup(specs, log_dir=logs, cwd=h.root)
-    out: dict[str, Any] = {}
     try:
         t_start = time.monotonic()
         for spec in specs:
@@ -348,8 +348,34 @@ def documented(hosts: Hosts) -> dict[str, Any]:
         out[f"owner-{host}"] = pwd.getpwuid(var.stat().st_uid).pw_name
     key = h.root / "vehicle" / "etc" / "certs" / "vehicle.key"
     out["key_mode"] = stat.S_IMODE(key.stat().st_mode)
+    service_logs = h.root / "vehicle" / "var" / "vehicle" / "logs"
+    out["actuator_clock"] = [
+        ln for ln in (service_logs / "actuator.log").read_text().splitlines() if "t0 taken" in ln
+    ]
+    out["zenoh_lines"] = {
+        n: sum(" zenoh" in ln and "Z " in ln[:40] for ln in text.splitlines())
+        for n, text in out["logs"].items()
+    }
     (h.root / "documented.json").write_text(json.dumps(out, indent=2, default=str))
     return out
+
+
+def _refused_unreadable_key(h: Hosts) -> dict[str, Any]:
+    """Run the vehicle's documented launch with its key unreadable by the service user
+    (mode 0600, root's): the launcher must refuse the config (exit 2, the file named)
+    before anything opens, which the systemd unit then does not restart. Returns its exit
+    code and output; the key's mode is put back."""
+    key = h.root / "vehicle" / "etc" / "certs" / "vehicle.key"
+    mode = stat.S_IMODE(key.stat().st_mode)
+    key.chmod(0o600)
+    try:
+        proc = subprocess.run(
+            h.step_argv("vehicle:launch-sim", "vehicle"),
+            cwd=h.root, capture_output=True, text=True, timeout=60, check=False,
+        )  # fmt: skip
+    finally:
+        key.chmod(mode)
+    return {"code": proc.returncode, "stderr": proc.stderr}
 
 
 def _figures(s: dict[str, Any]) -> str:
@@ -382,9 +408,19 @@ def test_the_documented_deployment_flies_the_mission_and_ends_it_with_a_summary(
         assert s["max_state_violation"] == 0.0 and s["max_input_violation"] == 0.0
         assert s["truth_steps"] >= s["steps"] - 1
     assert veh["plans_lost"] == 0
+    print("actuator's clock:", documented["actuator_clock"], "; Zenoh log lines in each"
+          " launcher's output:", documented["zenoh_lines"])  # fmt: skip
     for name in ("launch-vehicle", "launch-topside"):
         assert "mission over:" in documented["logs"][name], documented["logs"][name][-3000:]
         assert "router: TLS link up" in documented["logs"][name]
+
+
+def test_a_key_the_service_user_cannot_read_is_a_refused_config(
+    documented: dict[str, Any],
+) -> None:
+    refused = documented["refused"]
+    assert refused["code"] == 2, refused
+    assert "vehicle.key" in refused["stderr"] and "Permission denied" in refused["stderr"]
 
 
 def test_each_host_runs_as_the_documented_user_with_the_documented_files(
