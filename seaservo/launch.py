@@ -8,7 +8,8 @@ Owns what ``seaservo launch --role {vehicle,topside,sim}`` does on a host:
   mission clock (``scenario.t0``) fixed, written to ``<run-dir>/config.toml``;
 - the safety checks before anything listens: a router endpoint on a non-loopback address
   must be ``tls/`` with this host's identity and certificates (nothing listens in the
-  clear beyond 127.0.0.1), and every certificate file must exist;
+  clear beyond 127.0.0.1), every certificate file must exist and be readable by this
+  user, and no access-control subject may trust an interface for a TLS link;
 - the router: opened from Python in router mode (:func:`common.bus.open_router`) with the
   role's json5 (access control) and mutual TLS from ``deploy.certs_dir``; the services are
   clients of it (``bus.mode = "client"``) and the routers meet over the tether;
@@ -34,6 +35,7 @@ Nothing here does I/O at import time.
 
 from __future__ import annotations
 
+import getpass
 import ipaddress
 import json
 import logging
@@ -45,6 +47,8 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import zenoh
 
 from common import keys
 from common.bus import Bus, BusError, Router, open_router, open_session
@@ -217,8 +221,6 @@ def router_tls(cfg: Config) -> dict[str, Any]:
                 f"deploy: {key} {path} not found (make it with: seaservo certs --out {d})"
             ) from None
         except OSError as exc:
-            import getpass
-
             raise ConfigError(
                 f"deploy: {key} {path}: {exc.strerror} for user {getpass.getuser()!r} (the"
                 " user that runs the role must read it: docs/deploy.md, step 3)"
@@ -273,8 +275,6 @@ def check_acl(zenoh_file: str) -> list[str]:
     over that interface (one machine: over lo) would bypass the certificate checks.
 
     Returns the ids of the access control's subjects ([] when it is off)."""
-    import zenoh
-
     try:
         zc = zenoh.Config.from_file(zenoh_file)
         acl = json.loads(zc.get_json("access_control"))
@@ -520,9 +520,12 @@ class _MissionWatch:
         return self.monitor.ended()
 
 
-def write_summary(monitor: MissionMonitor, run_dir: Path, *, ended: bool) -> dict[str, Any]:
-    """Write ``run_dir/summary.json`` (the mission as this host saw it); return it."""
-    summary = monitor.summary(ended=ended)
+def write_summary(
+    monitor: MissionMonitor, run_dir: Path, *, ended: bool, failed: bool = False
+) -> dict[str, Any]:
+    """Write ``run_dir/summary.json`` (the mission as this host saw it); return it.
+    ``ended``: it flew its duration; ``failed``: a required service gave up."""
+    summary = monitor.summary(ended=ended, failed=failed)
     (run_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
     return summary
 
@@ -637,7 +640,9 @@ def _run_role(
             if sup.up:
                 time.sleep(0.2)  # the services' last Health messages
                 tick.publish_health("stopped")
-                summary = write_summary(monitor, run_dir, ended=sup.finished)
+                summary = write_summary(
+                    monitor, run_dir, ended=sup.finished, failed=sup.failure is not None
+                )
                 how = "over" if sup.finished else "stopped"
                 report(
                     f"seaservo launch: mission {how}: {_summary_line(summary)};"

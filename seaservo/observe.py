@@ -325,9 +325,10 @@ class MissionMonitor:
             parts.append("refused " + ", ".join(f"{n} {c}" for n, c in sorted(refusals.items())))
         return " | ".join(parts)
 
-    def summary(self, *, ended: bool) -> dict[str, Any]:
+    def summary(self, *, ended: bool, failed: bool = False) -> dict[str, Any]:
         """Return the mission's summary (see the module docstring); ``ended``: it flew its
-        duration (else it was stopped before, or never began)."""
+        duration (else it was stopped before, or never began; ``failed``: by a service that
+        gave up)."""
         cfg = self.cfg
         dt = cfg.scenario.dt
         k_last, t0, k0 = self.step(), self.t0(), self.k0()
@@ -341,7 +342,7 @@ class MissionMonitor:
             plans = [p for p in mrec.plans if 0 <= p.k_start < max(steps, 1)]
             status = self.rec.status
             out: dict[str, Any] = {
-                "ended": "duration" if ended else "stopped",
+                "ended": "duration" if ended else ("failed" if failed else "stopped"),
                 "steps": steps,
                 "duration_s": cfg.scenario.duration_s,
                 "policy": cfg.trigger.policy,
