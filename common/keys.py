@@ -11,6 +11,7 @@ simplant/frame              Frame           simplant   vision
 simplant/truth              Truth           simplant   tests, telemetry (never control)
 vision/estimate             Estimate        vision     planner
 vision/camera               PowerCommand    vision     simplant (the camera source)
+vision/frame                Frame (jpeg)    vision     recorder (the frame of each wake)
 planner/plan                Plan            planner    actuator
 planner/power               PowerCommand    planner    vision
 actuator/command            Command         actuator   tests, telemetry
@@ -58,6 +59,7 @@ __all__ = [
     "status_key",
     "subscribed_keys",
     "truth_key",
+    "wake_frame_key",
 ]
 
 ROOT: Final = "seaservo"
@@ -92,6 +94,12 @@ def truth_key(vehicle_id: str) -> str:
 def estimate_key(vehicle_id: str) -> str:
     """Return the key of pose estimates: vision -> planner; :class:`Estimate`."""
     return _key(vehicle_id, "vision", "estimate")
+
+
+def wake_frame_key(vehicle_id: str) -> str:
+    """Return the key of the frame vision processed at a wake (JPEG, for the pilot and the
+    recorder): vision -> recorder; :class:`Frame`."""
+    return _key(vehicle_id, "vision", "frame")
 
 
 def camera_key(vehicle_id: str) -> str:
@@ -155,6 +163,7 @@ _TOPIC_TYPES: Final[dict[tuple[str, str], type[Message]]] = {
     ("simplant", "truth"): Truth,
     ("vision", "estimate"): Estimate,
     ("vision", "camera"): PowerCommand,
+    ("vision", "frame"): Frame,
     ("planner", "plan"): Plan,
     ("planner", "power"): PowerCommand,
     ("actuator", "command"): Command,
@@ -177,11 +186,15 @@ def message_type_of(key: str) -> type[Message]:
     raise ValueError(f"not a seaservo data key: {key!r}")
 
 
-def subscribed_keys(vehicle_id: str, service: str) -> list[str]:
-    """Return the data keys ``service`` subscribes to (for fault-injection tests and docs)."""
+def subscribed_keys(vehicle_id: str, service: str, *, zenoh_frames: bool = False) -> list[str]:
+    """Return the data keys ``service`` subscribes to (for fault-injection tests and docs).
+
+    ``zenoh_frames``: vision takes simplant's raw frames over Zenoh (``vision.source =
+    "sim"``); by default its frames come as a camera stream, off the bus.
+    """
     table: dict[str, list[str]] = {
         "simplant": [camera_key(vehicle_id)],
-        "vision": [frame_key(vehicle_id), power_key(vehicle_id)],
+        "vision": [power_key(vehicle_id)] + ([frame_key(vehicle_id)] if zenoh_frames else []),
         "planner": [estimate_key(vehicle_id)],  # not actuator/status: unused there
         "actuator": [plan_key(vehicle_id)],
     }

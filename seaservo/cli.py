@@ -25,6 +25,7 @@ COMMANDS: dict[str, str] = {
     "status": "status",
     "view": "view",
     "plots": "plots",
+    "calibrate": "calibrate",
 }
 
 _HELP: dict[str, str] = {
@@ -38,6 +39,7 @@ _HELP: dict[str, str] = {
     "status": "the mission as this host sees it: step, error, triggers, vehicle state",
     "view": "open the recording(s) of a finished run in the Rerun viewer",
     "plots": "draw the PNG figures of a run's recording(s), all runs side by side",
+    "calibrate": "calibrate the camera (intrinsics, lens distortion) from a ChArUco board",
 }
 
 

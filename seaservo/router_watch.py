@@ -47,6 +47,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import zenoh
@@ -58,8 +59,9 @@ _LINE = re.compile(r"^\S+\s+(?P<level>TRACE|DEBUG|INFO|WARN|ERROR)\s+(?P<rest>.*
 _TARGET = re.compile(r"(?P<target>zenoh(?:_\w+)?(?:::\w+)+): (?P<msg>.*)$")
 _ACL = "zenoh::net::routing::interceptor::access_control"
 _UNLISTED = re.compile(r"^(?P<zid>[0-9a-f]+) did not match any configured ACL subject")
-_DENIED = re.compile(
-    r"^(?P<zid>[0-9a-f]+) on (?P<subject>\S+) is unauthorized to (?P<action>.+?) on (?P<key>\S+)$"
+_JUDGED = re.compile(
+    r"^(?P<zid>[0-9a-f]+) on (?P<subject>\S+) is (?P<verdict>un)?authorized to (?P<action>.+?)"
+    r" on (?P<key>\S+)$"
 )
 _CACHING = re.compile(r"^ACL \((?P<flow>\w+)\): caching permissions for `(?P<key>[^`]*)`")
 _THREAD = re.compile(r"ThreadId\((?P<id>\d+)\)")
@@ -104,7 +106,7 @@ class RouterWatch:
         self._links: dict[str, tuple[str, str]] = {}  # zid -> (remote locator, cert name)
         self._pending: dict[str, float] = {}  # unlisted zids not yet named, since (monotonic s)
         self._recent: list[tuple[float, str]] = []  # (monotonic s, alarm text)
-        self._caching: dict[str, str] = {}  # thread -> the key whose permissions it caches
+        self._caching: dict[str, _Judging] = {}  # thread -> the key whose permissions it caches
 
     # -- input ------------------------------------------------------------------------
 
@@ -123,20 +125,19 @@ class RouterWatch:
             where = thread["id"] if thread else ""
             if (c := _CACHING.match(msg)) is not None:
                 with self._lock:
-                    self._caching[where] = c["key"]
-                return False
-            if level == "TRACE" and " is authorized to " in msg:
+                    self._caching[where] = _Judging(c["key"])
                 return False
             if msg.startswith("Access control is "):  # per session: the launcher says it once
                 return False
+            if (j := _JUDGED.match(msg)) is not None:
+                if self._judging_a_key(where, j["key"], j["subject"], j["action"]):
+                    return False  # a key expression declared: its permissions, not a message
+                if j["verdict"] is None:
+                    return False  # an allowed message
+                self._denied(j["zid"], j["subject"], j["action"], j["key"])
+                return True
             if (u := _UNLISTED.match(msg)) is not None:
                 self._unlisted(u["zid"])
-            elif (d := _DENIED.match(msg)) is not None:
-                with self._lock:
-                    judged_once = self._caching.get(where) == d["key"]
-                if judged_once:  # a key expression declared: its permissions, not a message
-                    return False
-                self._denied(d["zid"], d["subject"], d["action"], d["key"])
             return True
         if target.startswith("zenoh_link_tls") and level == "WARN":
             name, words = tls_reason(msg)
@@ -191,6 +192,24 @@ class RouterWatch:
 
     # -- internals --------------------------------------------------------------------
 
+    def _judging_a_key(self, thread: str, key: str, subject: str, action: str) -> bool:
+        """Return whether this verdict belongs to the judgement of a declared key that
+        ``thread`` began with its "caching permissions" line: the lines that follow it at
+        once, on that key, for one subject, each action once. Anything else ends it."""
+        with self._lock:
+            judging = self._caching.get(thread)
+            if (
+                judging is not None
+                and judging.key == key
+                and judging.subject in ("", subject)
+                and action not in judging.actions
+            ):
+                judging.subject = subject
+                judging.actions.add(action)
+                return True
+            self._caching.pop(thread, None)
+            return False
+
     def _count(self, *names: str) -> None:
         with self._lock:
             for name in names:
@@ -230,6 +249,15 @@ class RouterWatch:
         who = f"certificate {cn[1]!r}" if cn else f"zid {zid[:8]}"
         where = f" on {face[1]}" if face else ""
         self._once(("denied", who, action, key), f"denied {action} on {key} from {who}{where}")
+
+
+@dataclass
+class _Judging:
+    """The access control judging every action on ``key`` once (a key just declared)."""
+
+    key: str
+    subject: str = ""
+    actions: set[str] = field(default_factory=set)
 
 
 _INIT_LOCK = threading.Lock()

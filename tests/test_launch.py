@@ -594,3 +594,50 @@ def test_systemd_units_run_the_documented_launch_as_the_documented_user() -> Non
         assert unit["StateDirectory"] == [run_dir.removeprefix("/var/lib/")]
         assert unit["WorkingDirectory"] == [run_dir]
         assert f"seaservo-{role}.service" in steps[f"{role}:systemd"]
+
+
+# -- what the router refused, from Zenoh's log lines -------------------------------------------
+
+
+def test_router_watch_counts_denied_messages_not_the_judgement_of_a_declared_key() -> None:
+    from types import SimpleNamespace
+
+    import zenoh
+
+    from seaservo.router_watch import RouterWatch
+
+    said: list[str] = []
+    watch = RouterWatch(said.append)
+    acl = "zenoh::net::routing::interceptor::access_control"
+    head = f"2026-12-14T23:12:32.852258Z TRACE rx-0 ThreadId(09) {acl}:"
+    zid, sub = "c21b8596", "Interface(veth0)+CertCommonName(topside)+Transport(Tls)+c21b8596"
+    key = "seaservo/rov1/actuator/command"
+    lines = [f"{head} ACL (ingress): caching permissions for `{key}` ..."]
+    for action, verdict in (("Query", "un"), ("Put", "un"), ("Delete", "un"),
+                            ("Declare/Undeclare Subscriber", "")):  # fmt: skip
+        lines.append(f"{head} {zid} on {sub} is {verdict}authorized to {action} (ingress) on {key}")
+    shown = [watch.on_line(line) for line in lines]
+    assert shown == [False] * len(lines)  # the judgement of a declared key: not shown
+    assert watch.counters()["acl_denied"] == 0
+    other = sub.replace(zid, "99aa77ee")  # another peer's put, judged per message
+    for _ in range(3):
+        assert watch.on_line(
+            f"{head} 99aa77ee on {other} is unauthorized to Put (ingress) on {key}"
+        )
+    assert watch.counters()["acl_denied"] == 3 and watch.counters()["acl_denied.put"] == 3
+    assert sum("denied Put (ingress) on seaservo/rov1/actuator/command" in s for s in said) == 1
+    tls = "2026-12-14T23:12:33Z  WARN acc-0 ThreadId(04) zenoh_link_tls::unicast:"
+    watch.on_line(f"{tls} peer sent no certificates. Hint: increase the system open file limit.")
+    watch.on_line(
+        f"{tls} received fatal alert: UnknownCA. Hint: increase the system open file limit."
+    )
+    info = f"2026-12-14T23:12:34Z  INFO acc-0 ThreadId(04) rt{{zid=3fa7}}: {acl}:"
+    watch.on_line(f"{info} 38585586aa did not match any configured ACL subject. Default permission")
+    assert not any("laptop" in s for s in said)  # its link is not known yet
+    link = SimpleNamespace(zid="38585586aa", dst="tls/192.168.2.1:52028", auth_identifier="laptop")
+    watch.on_link_event(SimpleNamespace(link=link, kind=zenoh.SampleKind.PUT))
+    c = watch.counters()
+    assert c["tls_refused.no_certificate"] == 1 and c["tls_refused.unknown_ca"] == 1
+    assert c["acl_unlisted"] == 1
+    assert any("certificate 'laptop' from tls/192.168.2.1:52028" in s for s in said), said
+    assert any("no client certificate" in a for a in watch.alarms())

@@ -84,7 +84,7 @@ def test_sim_recording_carries_a_blueprint(sim_run: tuple[Path, object]) -> None
 
 @pytest.fixture(scope="module")
 def distributed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
-    """A short periodic mission: vision awake at every step, frames at every step."""
+    """A short periodic mission: vision awake at every step, a frame of each wake."""
     out = tmp_path_factory.mktemp("distributed")
     summary = run_distributed({}, out, "periodic", duration_s=DIST_DURATION, startup_s=8.0)
     return out / "recording.rrd", summary
@@ -105,8 +105,10 @@ def test_recorder_drops_nothing_and_logs_one_row_per_message(
     assert rows[input_entity("u")] == received["Command"]
     assert rows[ENTITY["vehicle"]] == received["Truth"] >= summary["truth_steps"]
     assert rows[ENTITY["image"]] == received["Frame"] > 0
-    # frames travel with congestion control DROP: Zenoh may drop one on a busy link
-    assert received["Frame"] >= 0.9 * summary["frames_rendered"]
+    # the frame of each wake (vision/frame, JPEG): one per ok estimate, and the first one
+    # of a wake that gave none; frames travel with congestion control DROP: Zenoh may drop
+    # one on a busy link
+    assert 0.9 * summary["estimates_ok"] <= received["Frame"] <= summary["estimates"]
     # one row per ok estimate: a frame may legitimately give none (e.g. "poor_fit")
     assert rows[ENTITY["estimate"]] == summary["estimates_ok"] >= 0.9 * summary["estimates"]
     power_rows = rows[power_entity("vision")] + rows.get(power_entity("camera"), 0)
@@ -124,3 +126,45 @@ def test_distributed_recording_gives_back_the_summary(distributed: tuple[Path, d
     assert back["policy"] == "periodic"
     assert back["solves"] == summary["solves"]
     assert back["triggers"] == summary["triggers"]
+
+
+def test_recorder_shows_the_pilot_the_live_camera_at_a_low_rate(tmp_path: Path) -> None:
+    """``recorder.camera_stream``: the topside recorder reads the camera stream itself and
+    logs only its keyframes (1 s GOP), at most ``recorder.camera_hz``."""
+    import json
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from common.procs import free_udp_port, nested, peer_port_overrides, write_toml
+    from tests._camera_support import Sender, streamer
+
+    port = free_udp_port()
+    overrides = {
+        **peer_port_overrides(),
+        "recorder.camera_stream": f"rtp://127.0.0.1:{port}",
+        "recorder.camera_hz": 4.0,
+    }
+    cfg_file = write_toml(tmp_path / "r.toml", nested(overrides))
+    rrd = tmp_path / "live.rrd"
+    sender = Sender(streamer(rtp_to=[f"127.0.0.1:{port}"])).start()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.recorder", "--config", str(cfg_file), "--rrd", str(rrd)],
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        time.sleep(6.0)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=20.0) == 0, proc.stderr.read() if proc.stderr else ""
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        sender.close()
+    stats = json.loads(Path(f"{rrd}.stats.json").read_text())
+    live = stats["received"].get("live_frames", 0)
+    # ~5 s of keyframes at 1 per s (the GOP) although 4 per s were allowed: keyframes only
+    assert 3 <= live <= 7, stats
+    assert stats["logged"]["Frame"] == live
+    assert entity_rows(rrd)[ENTITY["image"]] == live
