@@ -6,9 +6,10 @@ Owns:
   (fd 1), with the filter given to ``zenoh.init_log_from_env_or`` (the ``RUST_LOG``
   variable wins). The capture puts a pipe in fd 1's place before the router opens; a
   thread copies every line back to the real standard output, except the access control's
-  "is authorized" and "caching permissions" trace lines (they would flood it) and its
-  per-session "Access control is enabled / disabled" (the launcher says it once), and
-  hands each line to a callback. :meth:`ZenohLogCapture.close` puts fd 1 back.
+  trace lines of allowed messages (one per message routed: they would flood it) and of a
+  declared key's judgement, and its per-session "Access control is enabled / disabled"
+  (the launcher says it once), and hands each line to a callback.
+  :meth:`ZenohLogCapture.close` puts fd 1 back.
 - :class:`RouterWatch`: the lines that say the router refused someone, and the router's
   links, turned into report lines and counters (the launcher's Health ``router-<role>``):
 
@@ -21,19 +22,20 @@ Owns:
   ``acl_unlisted``      ``...interceptor::access_control``      the certificate's name and
                         INFO "<zid> did not match any           address (from the router's
                         configured ACL subject"                 link of that zid)
-  ``acl_denied.<act>``  ``...access_control`` TRACE "<zid> on   the subject (interface,
-                        <subject> is unauthorized to <action>   certificate name) and the key
-                        on <key>" (a message denied)
+  ``acl_denied.<act>``  ``...access_control`` TRACE "<zid> on   the certificate name (from
+                        <subject> is unauthorized to <action>   the subject, or the link of
+                        on <key>", or "Using cached result:     that zid) and the key
+                        <zid> is unauthorized to ..." (a
+                        message denied)
   ====================  ======================================  =============================
 
   Each distinct refusal (kind, who, what) is reported once; repeats are only counted. A
   TLS link being added or removed (the tether, and any certificate connecting) is
-  reported too, with its certificate's name. What Zenoh 1.10 cannot tell: when a peer
-  declares a key expression (a publisher's or a subscriber's), the access control judges
-  every action on it once ("caching permissions for `<key>`", then one line per action,
-  denied ones included, whether the peer ever tries them or not) and then drops that
-  key's denied messages without a word; those lines are not messages and are not counted.
-  A denied message is seen only on a key the peer did not declare.
+  reported too, with its certificate's name. Not counted: when a peer declares a key
+  expression (a publisher's or a subscriber's), the access control judges every action
+  on it once ("caching permissions for `<key>`", then one line per action, denied ones
+  included, whether the peer ever tries them or not): those lines are its policy, not
+  messages; each message on that key then gets its own "Using cached result" line.
 
 Nothing here does I/O at import time.
 """
@@ -62,6 +64,10 @@ _UNLISTED = re.compile(r"^(?P<zid>[0-9a-f]+) did not match any configured ACL su
 _JUDGED = re.compile(
     r"^(?P<zid>[0-9a-f]+) on (?P<subject>\S+) is (?P<verdict>un)?authorized to (?P<action>.+?)"
     r" on (?P<key>\S+)$"
+)
+_CACHED = re.compile(
+    r"^Using cached result: (?P<zid>[0-9a-f]+) is (?P<verdict>un)?authorized to"
+    r" (?P<action>.+?) on (?P<key>\S+)$"
 )
 _CACHING = re.compile(r"^ACL \((?P<flow>\w+)\): caching permissions for `(?P<key>[^`]*)`")
 _THREAD = re.compile(r"ThreadId\((?P<id>\d+)\)")
@@ -129,6 +135,11 @@ class RouterWatch:
                 return False
             if msg.startswith("Access control is "):  # per session: the launcher says it once
                 return False
+            if (j := _CACHED.match(msg)) is not None:  # a message on a declared key
+                if j["verdict"] is None:
+                    return False  # allowed
+                self._denied(j["zid"], "", j["action"], j["key"])
+                return True
             if (j := _JUDGED.match(msg)) is not None:
                 if self._judging_a_key(where, j["key"], j["subject"], j["action"]):
                     return False  # a key expression declared: its permissions, not a message
@@ -242,12 +253,20 @@ class RouterWatch:
         )
 
     def _denied(self, zid: str, subject: str, action: str, key: str) -> None:
+        """Count a denied message; report it once per (who, action, key). ``subject``: the
+        ACL's words for the peer ("" when Zenoh gave only its zid: named from its link)."""
         act = action.split(" ", 1)[0].lower()
         self._count("acl_denied", f"acl_denied.{act}")
         cn = re.search(r"CertCommonName\(([^)]*)\)", subject)
         face = re.search(r"Interface\(([^)]*)\)", subject)
-        who = f"certificate {cn[1]!r}" if cn else f"zid {zid[:8]}"
-        where = f" on {face[1]}" if face else ""
+        with self._lock:
+            link = self._links.get(zid) or next(
+                (v for z, v in self._links.items() if z.startswith(zid) or zid.startswith(z)),
+                None,
+            )
+        name = cn[1] if cn else (link[1] if link else "")
+        who = f"certificate {name!r}" if name else f"zid {zid[:8]}"
+        where = f" on {face[1]}" if face else (f" from {link[0]}" if link else "")
         self._once(("denied", who, action, key), f"denied {action} on {key} from {who}{where}")
 
 

@@ -641,3 +641,12 @@ def test_router_watch_counts_denied_messages_not_the_judgement_of_a_declared_key
     assert c["acl_unlisted"] == 1
     assert any("certificate 'laptop' from tls/192.168.2.1:52028" in s for s in said), said
     assert any("no client certificate" in a for a in watch.alarms())
+    # a message on a key the peer declared: judged from the cache, named from its link
+    cached = f"{head} Using cached result: 38585586aa is unauthorized to Put (ingress) on {key}"
+    assert watch.on_line(cached)
+    assert not watch.on_line(cached.replace("unauthorized", "authorized"))  # allowed: hidden
+    assert watch.counters()["acl_denied.put"] == 4
+    assert any(
+        f"denied Put (ingress) on {key} from certificate 'laptop' from tls/192.168.2.1" in s
+        for s in said
+    ), said
