@@ -48,6 +48,7 @@ __all__ = [
     "Water",
     "default_config",
     "load_config",
+    "read_table",
 ]
 
 
@@ -550,7 +551,8 @@ class Deploy(_Section):
     the config file that names them), and the supervision: a service must be alive within
     ``start_timeout_s`` (s); at most ``max_restarts`` restarts within ``restart_window_s``
     (s), ``restart_delay_s`` (s) apart; a service in ``optional`` may fail for good without
-    stopping the others."""
+    stopping the others; a status line of the mission every ``status_period_s`` (s, 0 =
+    none); ``zenoh_log``, the Rust log filter of the router's own messages (refusals)."""
 
     identity: str
     certs_dir: str
@@ -560,6 +562,8 @@ class Deploy(_Section):
     restart_window_s: float
     restart_delay_s: float
     optional: list[str]
+    status_period_s: float
+    zenoh_log: str
     roles: DeployRoles
     restart: DeployRestart
 
@@ -572,6 +576,10 @@ class Deploy(_Section):
             value = getattr(self, name)
             if not (math.isfinite(value) and 0.0 <= value <= 3600.0):
                 raise ValueError(f"deploy.{name} = {value} outside [0, 3600] s")
+        if not (math.isfinite(self.status_period_s) and 0.0 <= self.status_period_s <= 3600.0):
+            raise ValueError(f"deploy.status_period_s = {self.status_period_s} outside [0, 3600] s")
+        if not self.zenoh_log.strip():
+            raise ValueError("deploy.zenoh_log is empty (a Rust log filter such as 'warn')")
         if self.start_timeout_s <= 0.0:
             raise ValueError("deploy.start_timeout_s must be > 0")
         if not 0 <= self.max_restarts <= 1000:
@@ -682,20 +690,29 @@ def build_config(
     return cfg
 
 
+def read_table(path: str | Path) -> dict[str, Any]:
+    """Return the TOML table of the file at ``path`` (not merged, not checked).
+
+    Raises ConfigError naming the file when it is missing, unreadable (e.g. by the user
+    that runs the service) or malformed.
+    """
+    p = Path(path)
+    try:
+        return tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise ConfigError(f"config file not found: {p}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: malformed TOML: {exc}") from exc
+    except OSError as exc:
+        raise ConfigError(f"config file {p}: {exc.strerror}") from exc
+
+
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:
     """Load the TOML file at ``path`` (or only the defaults) and return a validated Config.
 
     Raises ConfigError with the file name and the key or constraint at fault.
     """
-    table: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        try:
-            table = tomllib.loads(p.read_text(encoding="utf-8"))
-        except FileNotFoundError as exc:
-            raise ConfigError(f"config file not found: {p}") from exc
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{p}: malformed TOML: {exc}") from exc
+    table: dict[str, Any] = read_table(path) if path is not None else {}
     try:
         return build_config(table, overrides)
     except ConfigError as exc:
