@@ -120,21 +120,26 @@ def _resolve(path: str, base_dir: Path) -> str:
     return str(p if p.is_absolute() else (base_dir / p).resolve())
 
 
+#: The config keys that name files: relative paths in a role config or an overlay are
+#: taken from that file's directory.
+PATH_KEYS: tuple[tuple[str, str], ...] = (
+    ("deploy", "certs_dir"),
+    ("deploy", "router_zenoh_config"),
+    ("bus", "zenoh_config"),
+    ("camera", "calibration_file"),
+)
+
+
 def _resolved_table(config_file: Path) -> dict[str, Any]:
-    """Return the TOML table of ``config_file`` with its relative paths
-    (``deploy.certs_dir``, ``deploy.router_zenoh_config``, ``bus.zenoh_config``) made
-    absolute against the file's directory. Raises ConfigError for a missing or malformed
-    file."""
+    """Return the TOML table of ``config_file`` with its relative paths (:data:`PATH_KEYS`)
+    made absolute against the file's directory. Raises ConfigError for a missing or
+    malformed file."""
     table = read_table(config_file)
     base_dir = config_file.resolve().parent
-    deploy = table.get("deploy")
-    if isinstance(deploy, dict):
-        for key in ("certs_dir", "router_zenoh_config"):
-            if key in deploy:
-                deploy[key] = _resolve(str(deploy[key]), base_dir)
-    bus = table.get("bus")
-    if isinstance(bus, dict) and bus.get("zenoh_config"):
-        bus["zenoh_config"] = _resolve(str(bus["zenoh_config"]), base_dir)
+    for section, key in PATH_KEYS:
+        sub = table.get(section)
+        if isinstance(sub, dict) and sub.get(key):
+            sub[key] = _resolve(str(sub[key]), base_dir)
     return table
 
 
@@ -149,9 +154,9 @@ def prepare_run_config(
     and its path.
 
     The user's TOML files (or only the defaults) are merged in order, each over the ones
-    before (a role config, then overlays), after the paths ``deploy.certs_dir``,
-    ``deploy.router_zenoh_config`` and ``bus.zenoh_config`` of each were resolved against
-    its own directory; then ``overrides`` (a nested table) and ``scenario.t0 = t0``
+    before (a role config, then overlays), after the paths of each (:data:`PATH_KEYS`:
+    certificates, json5 files, the camera calibration) were resolved against its own
+    directory; then ``overrides`` (a nested table) and ``scenario.t0 = t0``
     (monotonic s) when given. Raises ConfigError for a missing, malformed or refused file.
     """
     if config_files is None:

@@ -315,7 +315,8 @@ class MissionMonitor:
         if status is not None:
             link = "link ok" if status.link_ok else f"LINK LOST {status.heartbeat_age_s:.0f} s"
             armed = "armed" if status.armed else "disarmed"
-            parts.append(f"vehicle {armed} {status.mode}, {link}")
+            engaged = "engaged" if status.engaged else "not engaged (the pilot's)"
+            parts.append(f"vehicle {armed} {status.mode}, {engaged}, {link}")
         else:
             parts.append("vehicle: no status")
         if actuator is not None:
@@ -365,6 +366,7 @@ class MissionMonitor:
                 "truth_steps": sum(0 <= k <= steps for k in mrec.truth),
                 "vehicle": {
                     "armed": status.armed,
+                    "engaged": status.engaged,
                     "mode": status.mode,
                     "link_ok": status.link_ok,
                     "depth": status.depth,

@@ -543,12 +543,13 @@ def test_monitor_reports_the_mission_from_the_actuators_steps_and_ends_at_its_du
     rec.on_estimate(Estimate(stamp=1.0, k=41, ok=True, frame_stamp=1.0,
                              state=[-0.66, 0.0, 0.0, 0.0], covariance=[1e-4] * 4))  # fmt: skip
     rec.on_status(VehicleStatus(stamp=1.0, k=45, armed=True, mode="GUIDED",
-                                attitude=[0.0, 0.0, 0.0], depth=3.0, link_ok=True))  # fmt: skip
+                                attitude=[0.0, 0.0, 0.0], depth=3.0, link_ok=True,
+                                engaged=True))  # fmt: skip
     rec.on_health(Health(stamp=1.0, k=45, service="planner", state="ok", counters={"solves": 7}))
     line = mon.status_line()
     assert mon.step() == 5  # the first plan command (step 40) is mission step 0
     for part in ("step 5/10", "error 0.060 m (estimate)", "solves 7", "open loop 1 steps left",
-                 "vehicle armed GUIDED, link ok"):  # fmt: skip
+                 "vehicle armed GUIDED, engaged, link ok"):  # fmt: skip
         assert part in line, (part, line)
     assert "truth" not in line and not mon.ended()
     for k in range(46, 52):

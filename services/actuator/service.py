@@ -35,6 +35,7 @@ import logging
 import math
 import threading
 from collections import Counter
+from dataclasses import dataclass
 from typing import Final
 
 from common import keys
@@ -77,6 +78,15 @@ class _Stop:
 _STOP: Final = _Stop()
 
 
+@dataclass(frozen=True, slots=True)
+class _Arrived:
+    """A plan and when it arrived (monotonic s), stamped in Zenoh's callback: a plan that
+    waited in the inbox (during the handshake) still starts the clock when it came."""
+
+    plan: Plan
+    t: float
+
+
 class ActuatorService:
     """The actuator's loop over one bus and one vehicle link.
 
@@ -94,7 +104,7 @@ class ActuatorService:
         self.buffer = PlanBuffer(
             cfg.scenario.dt, lim.u_bar, lim.w_bar, lim.r_bar, cfg.actuator.box_tolerance
         )
-        self.inbox: Inbox[Plan | PeerChange | _Stop] = Inbox(maxsize=64)
+        self.inbox: Inbox[_Arrived | PeerChange | _Stop] = Inbox(maxsize=64)
         self.stop_event = threading.Event()
         self.clock: StepClock | None = (
             StepClock(cfg.scenario.t0, cfg.scenario.dt) if cfg.scenario.t0 >= 0 else None
@@ -139,7 +149,7 @@ class ActuatorService:
         handshake), EXIT_LINK_FAILED (3) if the link failed to start.
         """
         vid = self.cfg.bus.vehicle_id
-        self.bus.subscribe(keys.plan_key(vid), Plan, self.inbox.put)
+        self.bus.subscribe(keys.plan_key(vid), Plan, lambda p: self.inbox.put(_Arrived(p, now())))
         self.bus.watch_liveliness("planner", self.inbox.put)
         try:
             self.link.start()
@@ -159,8 +169,8 @@ class ActuatorService:
                 item = self.inbox.get(timeout=self._wait_s())
                 if isinstance(item, _Stop):
                     break
-                if isinstance(item, Plan):
-                    self._on_plan(item)
+                if isinstance(item, _Arrived):
+                    self._on_plan(item.plan, item.t)
                 elif isinstance(item, PeerChange):
                     self._on_planner(item)
                 self._send_due()
@@ -410,9 +420,10 @@ class ActuatorService:
             self.counters["publish_errors"] += 1
             self._log_once("publish", f"actuator: cannot publish a Command: {exc}")
 
-    def _on_plan(self, plan: Plan) -> None:
-        """Take ``plan`` into the buffer (or count why not); a plan for the running step
-        that was already commanded is sent at once."""
+    def _on_plan(self, plan: Plan, arrived: float) -> None:
+        """Take ``plan``, which arrived at ``arrived`` (monotonic s), into the buffer (or
+        count why not); a plan for the running step that was already commanded is sent at
+        once. Without a configured t0 the first plan's ``k_start`` began when it arrived."""
         if self._planner_lost:
             self._reject("planner_lost", f"plan {plan.plan_id} while the planner is gone")
             return
@@ -420,8 +431,9 @@ class ActuatorService:
             self._reject("stale", f"plan {plan.plan_id} made before the vehicle came back")
             return
         if self.clock is None:
-            # No configured t0: the plan's first step starts now.
-            self.clock = StepClock(now() - plan.k_start * plan.dt, self.cfg.scenario.dt)
+            # No configured t0: the plan's first step began when it arrived (not when it
+            # left the inbox: it may have waited there for the handshake).
+            self.clock = StepClock(arrived - plan.k_start * plan.dt, self.cfg.scenario.dt)
             self._k_next = plan.k_start
             log.info("actuator: t0 taken from plan %d (k_start %d)", plan.plan_id, plan.k_start)
         k_now = self.clock.step_now()
