@@ -18,7 +18,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-__all__ = ["StepClock", "now", "sleep_until"]
+__all__ = ["StepClock", "now", "process_cpu_ms", "sleep_until"]
 
 #: Tolerance (in steps) of the floor in :meth:`StepClock.step_at`, so that
 #: ``step_at(time_of(k)) == k`` despite rounding.
@@ -28,6 +28,12 @@ _EPS_STEPS = 1e-9
 def now() -> float:
     """Return the monotonic clock, s (the ``stamp`` of every message)."""
     return time.monotonic()
+
+
+def process_cpu_ms() -> int:
+    """Return the CPU time this process has used (user + system, all threads), ms: the
+    ``cpu_ms`` counter of every service's Health (the recorder plots its rate)."""
+    return round(1e3 * time.process_time())
 
 
 def sleep_until(

@@ -64,9 +64,10 @@ def read_columns(path: Path | str, entity: str, names: Sequence[str]) -> dict[st
     """Return the temporal rows of ``entity``: {"step": [...], name: [...]} sorted by step.
 
     ``names`` are the column names (e.g. ``"Scalars:scalars"`` or an AnyValues field);
-    rows without one of them are skipped. Ties in step keep the logging order.
+    rows without one of them are skipped. Ties in step are ordered by the ``wall`` time
+    line (the message's stamp), then as stored (rows sent as columns have no log time).
     """
-    rows: list[tuple[int, int, list[Any]]] = []
+    rows: list[tuple[int, float, int, list[Any]]] = []
     want = "/" + entity.lstrip("/")
     for chunk in _store(path).stream():
         if chunk.is_static or str(chunk.entity_path) != want:
@@ -75,15 +76,21 @@ def read_columns(path: Path | str, entity: str, names: Sequence[str]) -> dict[st
         if any(n not in batch.schema.names for n in names):
             continue
         steps = batch.column("step").to_pylist()
-        order = batch.column("log_time").cast("int64").to_pylist()
-        cols = [batch.column(n).to_pylist() for n in names]
-        rows.extend(
-            (s, t, [c[i] for c in cols]) for i, (s, t) in enumerate(zip(steps, order, strict=True))
+        wall = (
+            batch.column("wall").cast("int64").to_pylist()
+            if "wall" in batch.schema.names
+            else [0] * len(steps)
         )
-    rows.sort(key=lambda r: (r[0], r[1]))
+        cols = [batch.column(n).to_pylist() for n in names]
+        base = len(rows)
+        rows.extend(
+            (s, t, base + i, [c[i] for c in cols])
+            for i, (s, t) in enumerate(zip(steps, wall, strict=True))
+        )
+    rows.sort(key=lambda r: (r[0], r[1], r[2]))
     out: dict[str, list[Any]] = {"step": [r[0] for r in rows]}
     for j, n in enumerate(names):
-        out[n] = [r[2][j] for r in rows]
+        out[n] = [r[3][j] for r in rows]
     return out
 
 

@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -20,7 +18,6 @@ __all__ = [
     "SPAWN",
     "add_recording_arguments",
     "has_display",
-    "rerun_executable",
     "spawn_viewer",
     "viewer_url",
 ]
@@ -45,14 +42,6 @@ def add_recording_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def rerun_executable() -> str:
-    """Return the ``rerun`` command next to this Python (the venv's) or on PATH."""
-    local = Path(sys.executable).with_name("rerun")
-    if local.exists():
-        return str(local)
-    return shutil.which("rerun") or "rerun"
-
-
 def has_display() -> bool:
     """Return True when a native window can open (X11 or Wayland display set)."""
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
@@ -72,6 +61,8 @@ def spawn_viewer(port: int = DEFAULT_PORT, *rrd: Path) -> subprocess.Popen[bytes
         raise RuntimeError(
             "no display (DISPLAY / WAYLAND_DISPLAY unset): cannot open the Rerun viewer here"
         )
+    from services.recorder.telemetry import rerun_executable
+
     argv = [rerun_executable(), "--bind", "127.0.0.1", "--port", str(port)]
     argv += [str(p) for p in rrd]
     proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, start_new_session=True)

@@ -1,11 +1,13 @@
 """The whole distributed mission: four processes over Zenoh and MAVLink on loopback, the
 camera streamed as a BlueROV2 streams it (H.264 over RTP from simplant to vision).
 
-Slow by nature (a real-time mission): one self-triggered run of 45 s mission time.
+Slow by nature (a real-time mission): one self-triggered run of 45 s mission time, whose
+recording Rerun's own command line checks.
 """
 
 from __future__ import annotations
 
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -15,15 +17,20 @@ from common.procs import free_tcp_ports
 from seaservo.demo import run_distributed
 from seaservo.report import build_summary
 from seaservo.sim import run_mission
+from services.recorder.telemetry import Telemetry, open_stream, rerun_executable
 from services.vision.pipeline import VisionMeasurer
 
 DURATION = 45.0
 
 
 @pytest.fixture(scope="module")
-def mission(tmp_path_factory: pytest.TempPathFactory) -> dict:
-    out: Path = tmp_path_factory.mktemp("distributed")
-    return run_distributed({}, out, "selftriggered", duration_s=DURATION, startup_s=8.0)
+def mission_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("distributed")
+
+
+@pytest.fixture(scope="module")
+def mission(mission_dir: Path) -> dict:
+    return run_distributed({}, mission_dir, "selftriggered", duration_s=DURATION, startup_s=8.0)
 
 
 def test_distributed_mission_converges_without_violation(mission: dict) -> None:
@@ -85,3 +92,37 @@ def test_manual_control_mode_flies_the_reference_mission(tmp_path: Path) -> None
     assert s["mavlink_commands"] >= s["steps"] * 0.9
     assert s["camera"]["transport"] == "rtsp" and s["camera"]["stream_losses"] == 0, s["camera"]
     assert s["vision_frames"] == s["estimates"] <= 0.5 * s["steps"]
+
+
+def _rerun_rrd(*argv: str) -> str:
+    """Run ``rerun rrd ARGV``; return its stdout and stderr, failing the test on a non-zero
+    exit or on any line that warns or errs (Rerun's log levels, its ``⚠️`` advice)."""
+    done = subprocess.run(
+        [rerun_executable(), "rrd", *argv],
+        stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    text = done.stdout + done.stderr
+    assert done.returncode == 0, text
+    bad = [ln for ln in text.splitlines() if any(w in ln for w in (" WARN ", " ERROR ", "\u26a0"))]
+    assert not bad, bad
+    return text
+
+
+def test_the_recording_passes_rerun_verify_and_stats_sorted_compact_and_small(
+    mission: dict, mission_dir: Path, tmp_path: Path
+) -> None:
+    """Rerun's own tools on the mission's recording (the file ``seaservo demo`` writes):
+    it verifies, every timeline of every chunk is sorted, ``rrd stats`` sees no excess
+    chunks to optimize, and it grows by at most 1.5 MB per mission minute (wake frames
+    included) over the recording of the static scene and blueprint alone."""
+    rrd = mission_dir / "recording.rrd"
+    assert "verified without error" in _rerun_rrd("verify", str(rrd))
+    stats = _rerun_rrd("stats", str(rrd))
+    assert "every timeline on every chunk is sorted" in stats
+    assert "UNSORTED" not in stats and "may be unoptimized" not in stats
+    empty = tmp_path / "empty.rrd"
+    Telemetry(default_config(), open_stream(str(empty), None)).close()
+    per_minute = (rrd.stat().st_size - empty.stat().st_size) / (DURATION / 60.0)
+    print(f"recording: {rrd.stat().st_size} B, {per_minute / 1e6:.2f} MB per mission minute")
+    assert mission["recorder"]["logged"]["Frame"] >= 0.9 * mission["wakes"]
+    assert per_minute <= 1.5e6

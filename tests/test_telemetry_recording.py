@@ -16,7 +16,6 @@ from services.recorder.simlog import SimTelemetry
 from services.recorder.telemetry import (
     ENTITY,
     Telemetry,
-    fov_entity,
     input_entity,
     open_stream,
     power_entity,
@@ -52,12 +51,11 @@ def test_sim_recording_has_one_row_per_message(sim_run: tuple[Path, object]) -> 
     assert plans >= 2
     assert rows[ENTITY["vehicle"]] == steps + 1  # truth at k = 0..steps
     assert rows[state_entity("psi", "true")] == steps + 1
-    assert rows[fov_entity("8c")] == steps + 1
+    assert rows[ENTITY["fov"]] == steps + 1  # the 7 margins in one row
     assert rows[ENTITY["plan"]] == plans  # one predicted trajectory per trigger
     assert rows[ENTITY["d_i"]] == plans
     assert rows[ENTITY["solve_ms"]] == plans
-    assert rows[input_entity("r")] == steps  # one command per step
-    assert rows[input_entity("r", "max")] == steps
+    assert rows[input_entity("r")] == steps  # one command per step, with the box (9)
     assert rows[ENTITY["mavlink"]] == steps
     assert rows[ENTITY["estimate"]] == len(result.measured)  # type: ignore[attr-defined]
     assert rows[power_entity("vision")] == 2 * plans  # awake, then asleep, at each trigger

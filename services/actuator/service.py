@@ -40,7 +40,7 @@ from typing import Final
 
 from common import keys
 from common.bus import Bus, BusError, Inbox, PeerChange
-from common.clock import StepClock, now
+from common.clock import StepClock, now, process_cpu_ms
 from common.config import Config
 from common.messages import Command, Health, Plan, VehicleStatus
 from services.actuator.buffer import PlanBuffer
@@ -324,6 +324,7 @@ class ActuatorService:
         counters = {k: int(v) for k, v in self.counters.items()}
         counters["inbox_dropped"] = self.inbox.dropped  # plans / peer changes lost to a flood
         counters.update({f"bus.{k}": v for k, v in self.bus.counters().items()})
+        counters["cpu_ms"] = process_cpu_ms()
         try:
             self.bus.publish(
                 keys.health_key(self.cfg.bus.vehicle_id, "actuator"),

@@ -45,7 +45,7 @@ import numpy as np
 
 from common import keys
 from common.bus import Bus, Inbox
-from common.clock import StepClock, now, sleep_until
+from common.clock import StepClock, now, process_cpu_ms, sleep_until
 from common.config import Config
 from common.messages import CAMERA_UNAVAILABLE, Estimate, Health, Plan, PowerCommand, VehicleStatus
 from common.model import constants_from_config, deviation_bounds, nominal_step
@@ -137,6 +137,7 @@ class PlannerService:
             out.update(self._counts)
         out["estimates_dropped"] = self.estimates.dropped
         out.update({f"bus.{name}": n for name, n in self.bus.counters().items()})
+        out["cpu_ms"] = process_cpu_ms()
         return out
 
     def health(self, state: str | None = None) -> Health:

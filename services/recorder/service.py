@@ -38,7 +38,7 @@ import cv2
 
 from common import keys
 from common.bus import Bus, Inbox, open_session
-from common.clock import StepClock, now
+from common.clock import StepClock, now, process_cpu_ms
 from common.config import Config, ConfigError, load_config
 from common.messages import (
     Command,
@@ -161,6 +161,7 @@ class RecorderService:
         counters |= {f"logged.{k}": v for k, v in s["logged"].items()}
         counters |= {f"dropped.{k}": v for k, v in s["dropped"].items()}
         counters |= self.bus.counters()
+        counters["cpu_ms"] = process_cpu_ms()
         self.bus.publish(
             keys.health_key(self.cfg.bus.vehicle_id, SERVICE),
             Health(stamp=t, k=-1, service=SERVICE, state="ok", counters=counters),

@@ -29,7 +29,7 @@ import numpy as np
 
 from common import keys
 from common.bus import Bus, Inbox
-from common.clock import StepClock, now
+from common.clock import StepClock, now, process_cpu_ms
 from common.config import Config
 from common.messages import Frame, Health, PowerCommand, Truth
 from common.model import current_step, nominal_step
@@ -176,6 +176,7 @@ class SimplantService:
             if self.streamer.rtsp is not None:
                 counters["stream.rtsp_playing"] = self.streamer.rtsp.playing
         counters.update({f"bus.{k}": v for k, v in self.bus.counters().items()})
+        counters["cpu_ms"] = process_cpu_ms()
         self.bus.publish(
             keys.health_key(self.vid, SERVICE),
             Health(stamp=t, k=max(-1, self.k), service=SERVICE, state="ok", counters=counters),

@@ -41,7 +41,7 @@ import numpy.typing as npt
 
 from common import keys
 from common.bus import Bus, Inbox
-from common.clock import StepClock, now
+from common.clock import StepClock, now, process_cpu_ms
 from common.config import Config
 from common.messages import CAMERA_UNAVAILABLE, Estimate, Frame, Health, PowerCommand
 from common.service_main import StopEvent, serve
@@ -337,6 +337,7 @@ class VisionService:
             counters.update({f"stream.{k}": v for k, v in self.stream.counters.items()})
             counters["stream.connected"] = int(self.stream.connected)
         counters.update({f"bus.{k}": v for k, v in self.bus.counters().items()})
+        counters["cpu_ms"] = process_cpu_ms()
         return counters
 
     def _alarms(self) -> list[str]:
