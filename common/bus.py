@@ -9,9 +9,12 @@ Owns:
   ``[bus.ports]`` and connects to the other three), so one machine needs no router;
   client mode connects to a router; :func:`open_router` opens such a router;
 - :class:`Bus`, the only object a service talks to: :meth:`Bus.publish` encodes a
-  message, :meth:`Bus.subscribe` decodes, counts and drops bad payloads (logged once per
-  key and kind) and never lets an exception or a slow consumer into Zenoh's dispatch
-  thread, :meth:`Bus.watch_liveliness` reports peers appearing and disappearing;
+  message (and stamps it with Zenoh's source info: the session and publisher it came
+  from, a sequence number per publisher), :meth:`Bus.subscribe` decodes, counts and drops
+  bad payloads (logged once per key and kind) and never lets an exception or a slow
+  consumer into Zenoh's dispatch thread (:meth:`Bus.subscribe_with_source` also hands
+  over the sender's session id), :meth:`Bus.watch_liveliness` reports peers appearing
+  and disappearing;
 - :class:`Inbox`, the bounded queue that hands messages from Zenoh's thread to the
   service's own loop without ever blocking the producer.
 
@@ -246,6 +249,7 @@ class Bus:
         self._lock = threading.Lock()
         self._closed = False
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._sn: collections.Counter[str] = collections.Counter()
         self._subscriptions: list[Subscription] = []
         self._token: zenoh.LivelinessToken | None = None
         self._counts: collections.Counter[str] = collections.Counter()
@@ -258,15 +262,19 @@ class Bus:
     # -- publishing ----------------------------------------------------------------
 
     def publish(self, key: str, msg: Message) -> None:
-        """Encode ``msg`` (msgpack) and put it on ``key``.
+        """Encode ``msg`` (msgpack) and put it on ``key``, with the source info of this
+        session's publisher and its sequence number (:meth:`subscribe_with_source`).
 
         Raises BusError when the bus is closed or Zenoh refuses the put, and DecodeError
         ("size") for a message above its type's size limit.
         """
         data = encode(msg)
         pub = self._publisher(key, type(msg))
+        with self._lock:
+            self._sn[key] += 1
+            sn = self._sn[key]
         try:
-            pub.put(data)
+            pub.put(data, source_info=zenoh.SourceInfo(pub.id, sn))
         except zenoh.ZError as exc:
             raise BusError(f"publish on {key}: {exc}") from exc
         self._count("tx")
@@ -303,6 +311,21 @@ class Bus:
         ``callback`` is counted as ``callback_errors`` and logged once per key.
         Returns the :class:`Subscription` (undeclared by :meth:`close` at the latest).
         """
+        return self._subscribe(key, cls, lambda msg, _sample: callback(msg))
+
+    def subscribe_with_source(
+        self, key: str, cls: type[M], callback: Callable[[M, str | None], None]
+    ) -> Subscription:
+        """As :meth:`subscribe`, and hand ``callback`` the Zenoh session id (hex) of the
+        sender too (None when the message carries no source info: a peer that is not a
+        seaservo :class:`Bus`). It tells one publisher's messages from another's: a
+        service's own record (its Health) names its session."""
+        return self._subscribe(key, cls, lambda msg, sample: callback(msg, _source_of(sample)))
+
+    def _subscribe(
+        self, key: str, cls: type[M], deliver: Callable[[M, zenoh.Sample], None]
+    ) -> Subscription:
+        """Declare the subscriber of :meth:`subscribe`: decode, count, then ``deliver``."""
 
         def on_sample(sample: zenoh.Sample) -> None:
             try:
@@ -321,7 +344,7 @@ class Bus:
                 return
             self._count("rx")
             try:
-                callback(msg)
+                deliver(msg, sample)
             except Exception:
                 self._count("callback_errors")
                 self._log_once(key, "callback", f"callback for {key} raised", exc_info=True)
@@ -495,6 +518,12 @@ class Bus:
                 self._alive_watch = watch
                 return
         watch.undeclare()
+
+
+def _source_of(sample: zenoh.Sample) -> str | None:
+    """Return the Zenoh session id (hex) of ``sample``'s publisher, or None if unknown."""
+    info = sample.source_info
+    return None if info is None else str(info.source_id.zid)
 
 
 def open_session(cfg: Config, service: str, *, alive: bool = True) -> Bus:

@@ -9,6 +9,14 @@ publish (truth, plans, commands, estimates, power commands, health) from an obse
 session, stopping them all cleanly (also on Ctrl-C or when one of them dies), and turning
 the record into the same summary as the one-process ``seaservo sim`` plus the figures that
 only a distributed run has (frames, MAVLink commands, CPU seconds per process).
+
+Counts come from the source of truth, not from whatever decodes on a key: the observer
+notes the Zenoh session each plan, command and Health came from (its source info), the
+planner's and the actuator's sessions are those their Health came from, and only the
+planner's plans make the mission's solves and triggers, only the actuator's commands its
+controls; plans applied are the planner's plan ids in the actuator's commands. Plans or
+commands from any other session (a foreign publisher on the mesh) and the plans the
+actuator refused are reported apart (:func:`plan_counts`).
 """
 
 from __future__ import annotations
@@ -29,6 +37,7 @@ from common import keys
 from common.bus import PeerChange, open_session
 from common.clock import now
 from common.config import Config, ConfigError, build_config
+from common.config_layers import dotted
 from common.messages import Command, Estimate, Health, Plan, PowerCommand, Truth
 from common.procs import (
     ProcessGroup,
@@ -51,6 +60,7 @@ __all__ = [
     "awake_windows",
     "estimates_outside_wake",
     "free_udp_port",
+    "plan_counts",
     "run_config",
     "run_distributed",
     "trigger_latency_ms",
@@ -71,12 +81,19 @@ PILOTLESS: dict[str, Any] = {"mavlink.engage": "auto", "vehicle.fs_pilot_input":
 
 @dataclass
 class DistributedRecord:
-    """What the observer saw, by message type (appended from Zenoh's threads)."""
+    """What the observer saw, by message type (appended from Zenoh's threads).
+
+    ``*_sources``: the Zenoh session id each plan / command came from (None: unknown),
+    parallel to ``plans`` / ``command_log``; ``sessions``: service -> the session ids its
+    Health came from (a restarted service has a new one)."""
 
     truth: dict[int, list[float]] = field(default_factory=dict)
     commands: dict[int, Command] = field(default_factory=dict)
     command_log: list[Command] = field(default_factory=list)  # every Command, in order
+    command_sources: list[str | None] = field(default_factory=list)
     plans: list[Plan] = field(default_factory=list)
+    plan_sources: list[str | None] = field(default_factory=list)
+    sessions: dict[str, set[str]] = field(default_factory=dict)
     estimates: list[Estimate] = field(default_factory=list)
     power: list[PowerCommand] = field(default_factory=list)
     health: dict[str, Health] = field(default_factory=dict)
@@ -89,14 +106,16 @@ class DistributedRecord:
         with self.lock:
             self.truth[m.k] = list(m.state)
 
-    def on_command(self, m: Command) -> None:
+    def on_command(self, m: Command, source: str | None = None) -> None:
         with self.lock:
             self.commands[m.k] = m
             self.command_log.append(m)
+            self.command_sources.append(source)
 
-    def on_plan(self, m: Plan) -> None:
+    def on_plan(self, m: Plan, source: str | None = None) -> None:
         with self.lock:
             self.plans.append(m)
+            self.plan_sources.append(source)
 
     def on_estimate(self, m: Estimate) -> None:
         with self.lock:
@@ -106,27 +125,71 @@ class DistributedRecord:
         with self.lock:
             self.power.append(m)
 
-    def on_health(self, m: Health) -> None:
+    def on_health(self, m: Health, source: str | None = None) -> None:
         with self.lock:
             self.health[m.service] = m
             self.health_log.append(m)
+            if source is not None:
+                self.sessions.setdefault(m.service, set()).add(source)
 
     def on_peer(self, change: PeerChange) -> None:
         with self.lock:
             self.liveliness.append((now(), change.service, change.alive))
 
+    def own_plans(self) -> tuple[list[Plan], list[Plan]]:
+        """Return (the planner's plans, the others) in arrival order: the planner's are
+        those from a session its Health came from; all of them while none is known."""
+        return _split(self.plans, self.plan_sources, self.sessions.get("planner"))
 
-def _dotted(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    """Return the leaves of the TOML ``table`` as dotted keys (``{"a": {"b": 1}}`` ->
-    ``{"a.b": 1}``)."""
-    out: dict[str, Any] = {}
-    for key, value in table.items():
-        where = f"{prefix}{key}"
-        if isinstance(value, dict):
-            out |= _dotted(value, where + ".")
-        else:
-            out[where] = value
-    return out
+    def own_commands(self) -> tuple[list[Command], list[Command]]:
+        """Return (the actuator's commands, the others), as :meth:`own_plans`."""
+        return _split(self.command_log, self.command_sources, self.sessions.get("actuator"))
+
+
+def _split(
+    items: list[Any], sources: list[str | None], own: set[str] | None
+) -> tuple[list[Any], list[Any]]:
+    """Return (the ``items`` whose source is in ``own``, the others); all are own when
+    ``own`` is unknown (no Health from that service: nothing to tell them apart by)."""
+    if not own:
+        return list(items), []
+    mine = [m for m, s in zip(items, sources, strict=True) if s in own]
+    return mine, [m for m, s in zip(items, sources, strict=True) if s not in own]
+
+
+def plan_counts(rec: DistributedRecord) -> dict[str, Any]:
+    """Return the summary's ``plans``, each count from its source of truth:
+
+    ``planner`` plans from the planner's session(s) (``planner_counters``: the ``solves``
+    and ``plans`` its last Health counted); ``applied`` the distinct plan ids of those in
+    the actuator's commands; ``refused`` the plans the actuator refused (its Health,
+    ``plans_rejected.<kind>``, ``refused_by`` per kind); ``foreign`` plans and
+    ``foreign_commands`` from any other session; ``seen`` every decodable plan on the key;
+    ``attributed`` whether the planner's session was known (its Health was seen)."""
+    own, foreign = rec.own_plans()
+    commands, foreign_commands = rec.own_commands()
+    own_ids = {p.plan_id for p in own}
+    applied = {c.plan_id for c in commands if c.reason == "plan" and c.plan_id in own_ids}
+    actuator = rec.health.get("actuator")
+    refused = {
+        name.split(".", 1)[1]: int(n)
+        for name, n in (actuator.counters.items() if actuator else ())
+        if name.startswith("plans_rejected.")
+    }
+    planner = rec.health.get("planner")
+    return {
+        "seen": len(rec.plans),
+        "planner": len(own),
+        "applied": len(applied),
+        "refused": sum(refused.values()),
+        "refused_by": refused,
+        "foreign": len(foreign),
+        "foreign_commands": len(foreign_commands),
+        "attributed": bool(rec.sessions.get("planner")),
+        "planner_counters": {k: int(planner.counters.get(k, 0)) for k in ("solves", "plans")}
+        if planner
+        else {},
+    }
 
 
 def run_config(
@@ -142,7 +205,7 @@ def run_config(
     ``mavlink.engage`` other than "auto" (the demo has no pilot), or only one of
     ``mavlink.url`` / ``vehicle.url`` (the demo connects the two ends).
     """
-    user = _dotted(cfg_table)
+    user = dotted(cfg_table)
     if "scenario.t0" in user:
         raise ConfigError(
             "'scenario.t0' is the demo's own: it starts the mission clock --startup s after "
@@ -204,18 +267,21 @@ def _plan_result(p: Plan) -> PlanResult:
 
 def mission_result(cfg: Config, policy: str, rec: DistributedRecord, steps: int) -> MissionResult:
     """Return the record as a MissionResult on the step grid k = 0..steps (true state
-    before each step, the control the actuator sent at each step, 1 where a plan began)."""
+    before each step, the control the actuator sent at each step, 1 where a plan of the
+    planner began): only the planner's plans and the actuator's commands count
+    (:meth:`DistributedRecord.own_plans`)."""
     states = np.empty((steps + 1, 4))
     states[0] = cfg.scenario.x_in
     for k in range(1, steps + 1):
         states[k] = rec.truth.get(k, states[k - 1])
     controls = np.zeros((steps, 3))
+    sent = {c.k: c for c in rec.own_commands()[0]}
     for k in range(steps):
-        c = rec.commands.get(k)
+        c = sent.get(k)
         if c is not None:
             controls[k] = (c.u, c.w, c.r)
     triggered = np.zeros(steps, dtype=int)
-    plans = [p for p in rec.plans if 0 <= p.k_start < steps]
+    plans = [p for p in rec.own_plans()[0] if 0 <= p.k_start < steps]
     for p in plans:
         triggered[p.k_start] = 1
     t = np.arange(steps + 1, dtype=np.float64) * cfg.scenario.dt
@@ -258,7 +324,7 @@ def trigger_latency_ms(rec: DistributedRecord) -> dict[str, dict[str, float]]:
     plan_ms: list[float] = []
     after_frame_ms: list[float] = []
     first_ms: list[float] = []
-    for p in rec.plans:
+    for p in rec.own_plans()[0]:
         if p.k_start not in by_k:
             continue
         t_wake, wake_id = by_k[p.k_start]
@@ -399,11 +465,11 @@ def run_distributed(
     vid = cfg.bus.vehicle_id
     try:
         observer.subscribe(keys.truth_key(vid), Truth, rec.on_truth)
-        observer.subscribe(keys.command_key(vid), Command, rec.on_command)
-        observer.subscribe(keys.plan_key(vid), Plan, rec.on_plan)
+        observer.subscribe_with_source(keys.command_key(vid), Command, rec.on_command)
+        observer.subscribe_with_source(keys.plan_key(vid), Plan, rec.on_plan)
         observer.subscribe(keys.estimate_key(vid), Estimate, rec.on_estimate)
         observer.subscribe(keys.power_key(vid), PowerCommand, rec.on_power)
-        observer.subscribe(keys.health_pattern(vid), Health, rec.on_health)
+        observer.subscribe_with_source(keys.health_pattern(vid), Health, rec.on_health)
         observer.watch_liveliness(None, rec.on_peer)
         specs = [ServiceSpec(n) for n in SERVICES]
         rrd = out / "recording.rrd"
@@ -458,8 +524,11 @@ def run_distributed(
                 else 0,
                 "mavlink_commands": int(sim_counters.get("vehicle.setpoints", 0))
                 + int(sim_counters.get("vehicle.manual_controls", 0)),
-                "commands_sent": len(rec.commands),
-                "neutral_commands": sum(c.neutral for c in rec.commands.values()),
+                "commands_sent": len({c.k for c in rec.own_commands()[0]}),
+                "neutral_commands": sum(
+                    c.neutral for c in {c.k: c for c in rec.own_commands()[0]}.values()
+                ),
+                "plans": plan_counts(rec),
                 "truth_steps": len(rec.truth),
                 "estimates": len(rec.estimates),
                 "estimates_ok": sum(e.ok for e in rec.estimates),

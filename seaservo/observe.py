@@ -90,14 +90,15 @@ class ObservedRecord(DistributedRecord):
             self.estimates.append(m)
             self.estimate_arrivals.append(t)
 
-    def on_plan(self, m: Plan) -> None:
-        """Record the plan and when it arrived here."""
+    def on_plan(self, m: Plan, source: str | None = None) -> None:
+        """Record the plan (and the session it came from) and when it arrived here."""
         t = now()
         with self.lock:
             self.plans.append(m)
+            self.plan_sources.append(source)
             self.plan_arrivals.append(t)
 
-    def on_command(self, m: Command) -> None:
+    def on_command(self, m: Command, source: str | None = None) -> None:
         """Record the command of step ``m.k`` and when it arrived here."""
         t = now()
         with self.lock:
@@ -106,10 +107,17 @@ class ObservedRecord(DistributedRecord):
             if m.reason == "plan" and m.k >= 0 and self.first_plan_step is None:
                 self.first_plan_step = m.k
 
-    def on_health(self, m: Health) -> None:
-        """Keep the latest Health of each service."""
+    def on_health(self, m: Health, source: str | None = None) -> None:
+        """Keep the latest Health of each service (and the sessions it came from)."""
         with self.lock:
             self.health[m.service] = m
+            if source is not None:
+                self.sessions.setdefault(m.service, set()).add(source)
+
+    def own_commands(self) -> tuple[list[Command], list[Command]]:
+        """Return (the latest command of each step, []): only those are kept here (the
+        caller holds ``lock``, as for every read of the record)."""
+        return list(self.commands.values()), []
 
     def on_status(self, m: VehicleStatus) -> None:
         """Keep the latest vehicle status."""
@@ -195,10 +203,10 @@ class MissionMonitor:
         rec = self.rec
         bus.subscribe(keys.truth_key(vid), Truth, rec.on_truth)
         bus.subscribe(keys.command_key(vid), Command, rec.on_command)
-        bus.subscribe(keys.plan_key(vid), Plan, rec.on_plan)
+        bus.subscribe_with_source(keys.plan_key(vid), Plan, rec.on_plan)
         bus.subscribe(keys.estimate_key(vid), Estimate, rec.on_estimate)
         bus.subscribe(keys.power_key(vid), PowerCommand, rec.on_power)
-        bus.subscribe(keys.health_pattern(vid), Health, rec.on_health)
+        bus.subscribe_with_source(keys.health_pattern(vid), Health, rec.on_health)
         bus.subscribe(keys.status_key(vid), VehicleStatus, rec.on_status)
 
     # -- the mission clock -------------------------------------------------------------
@@ -255,15 +263,16 @@ class MissionMonitor:
                 return rec
             dt = self.cfg.scenario.dt
             start = t0 + k0 * dt
-            out = DistributedRecord()
+            out = ObservedRecord()
             out.health = dict(rec.health)
+            out.sessions = {name: set(ids) for name, ids in rec.sessions.items()}
             out.power = list(rec.power)
             out.commands = {k - k0: c for k, c in rec.commands.items() if k >= k0}
-            out.plans = [
-                msgspec.structs.replace(p, k_start=p.k_start - k0)
-                for p in rec.plans
-                if p.k_start >= k0
+            kept = [
+                (p, s) for p, s in zip(rec.plans, rec.plan_sources, strict=True) if p.k_start >= k0
             ]
+            out.plans = [msgspec.structs.replace(p, k_start=p.k_start - k0) for p, _ in kept]
+            out.plan_sources = [s for _, s in kept]
             for t, state in rec.truth_arrivals:
                 k = math.floor((t - start) / dt)
                 if k >= 0:
@@ -340,7 +349,7 @@ class MissionMonitor:
             errs = [(e.k, self._error(e.state)) for e in ok]
             settle = [err for kk, err in errs if kk >= steps - round(SETTLE_S / dt)]
             settled = float(np.mean(settle)) if settle else math.nan
-            plans = [p for p in mrec.plans if 0 <= p.k_start < max(steps, 1)]
+            plans = [p for p in mrec.own_plans()[0] if 0 <= p.k_start < max(steps, 1)]
             status = self.rec.status
             out: dict[str, Any] = {
                 "ended": "duration" if ended else ("failed" if failed else "stopped"),
