@@ -132,9 +132,11 @@ def _toml_value(value: Any) -> str:
     raise TypeError(f"cannot write {type(value).__name__} to TOML")
 
 
-def toml_text(table: Mapping[str, Any]) -> str:
-    """Return ``table`` (nested dicts of bool/int/float/str/lists) as TOML text."""
+def toml_text(table: Mapping[str, Any], comments: Mapping[str, str] | None = None) -> str:
+    """Return ``table`` (nested dicts of bool/int/float/str/lists) as TOML text;
+    ``comments`` maps dotted keys to a comment written after their value."""
     lines: list[str] = []
+    notes = comments or {}
 
     def emit(node: Mapping[str, Any], path: str) -> None:
         scalars = {k: v for k, v in node.items() if not isinstance(v, Mapping)}
@@ -142,7 +144,9 @@ def toml_text(table: Mapping[str, Any]) -> str:
         if path and scalars:
             lines.append(f"[{path}]")
         for k, v in scalars.items():
-            lines.append(f"{k} = {_toml_value(v)}")
+            line = f"{k} = {_toml_value(v)}"
+            note = notes.get(f"{path}.{k}" if path else k)
+            lines.append(f"{line:<40}  # {note}" if note else line)
         for k, v in tables.items():
             emit(v, f"{path}.{k}" if path else k)
 

@@ -53,7 +53,8 @@ import zenoh
 from common import keys
 from common.bus import Bus, BusError, Router, open_router, open_session
 from common.clock import now
-from common.config import Config, ConfigError, build_config, read_table
+from common.config import Config, ConfigError
+from common.config_layers import Layer, build_layered, deep_merge, file_layer
 from common.messages import Health
 from common.procs import ProcessGroup, ServiceSpec, write_toml
 from seaservo.observe import MissionMonitor
@@ -102,49 +103,8 @@ def monotonic_of_wall(t_wall: float) -> float:
     return now() + (t_wall - time.time())
 
 
-def _deep_merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for key, value in over.items():
-        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
-            out[key] = _deep_merge(out[key], value)
-        else:
-            out[key] = value
-    return out
-
-
-def _resolve(path: str, base_dir: Path) -> str:
-    """Return ``path`` made absolute against ``base_dir`` ("" stays "")."""
-    if not path:
-        return path
-    p = Path(path)
-    return str(p if p.is_absolute() else (base_dir / p).resolve())
-
-
-#: The config keys that name files: relative paths in a role config or an overlay are
-#: taken from that file's directory.
-PATH_KEYS: tuple[tuple[str, str], ...] = (
-    ("deploy", "certs_dir"),
-    ("deploy", "router_zenoh_config"),
-    ("bus", "zenoh_config"),
-    ("camera", "calibration_file"),
-)
-
-
-def _resolved_table(config_file: Path) -> dict[str, Any]:
-    """Return the TOML table of ``config_file`` with its relative paths (:data:`PATH_KEYS`)
-    made absolute against the file's directory. Raises ConfigError for a missing or
-    malformed file."""
-    table = read_table(config_file)
-    base_dir = config_file.resolve().parent
-    for section, key in PATH_KEYS:
-        sub = table.get(section)
-        if isinstance(sub, dict) and sub.get(key):
-            sub[key] = _resolve(str(sub[key]), base_dir)
-    return table
-
-
 def prepare_run_config(
-    config_files: Path | Sequence[Path] | None,
+    config_files: Path | Sequence[Path | Layer] | None,
     run_dir: Path,
     *,
     t0: float | None = None,
@@ -153,29 +113,27 @@ def prepare_run_config(
     """Write the services' config of this launch to ``run_dir/config.toml``; return it loaded
     and its path.
 
-    The user's TOML files (or only the defaults) are merged in order, each over the ones
-    before (a role config, then overlays), after the paths of each (:data:`PATH_KEYS`:
-    certificates, json5 files, the camera calibration) were resolved against its own
-    directory; then ``overrides`` (a nested table) and ``scenario.t0 = t0``
-    (monotonic s) when given. Raises ConfigError for a missing, malformed or refused file.
+    ``config_files``: the user's layers in order (:mod:`common.config_layers`): TOML files
+    (a role config, then overlays), each merged over the ones before after its paths
+    (:data:`common.config_layers.PATH_KEYS`: certificates, json5 files, the camera
+    calibration) were resolved against its own directory, or layers already read (the
+    ``SEASERVO_CONFIG`` files, ``--set``); or only the defaults. Then ``overrides`` (a
+    nested table) and ``scenario.t0 = t0`` (monotonic s) when given. Raises ConfigError
+    for a missing, malformed or refused layer, naming it.
     """
     if config_files is None:
-        files: list[Path] = []
+        given: list[Path | Layer] = []
     elif isinstance(config_files, Path):
-        files = [config_files]
+        given = [config_files]
     else:
-        files = list(config_files)
-    table: dict[str, Any] = {}
-    for config_file in files:
-        table = _deep_merge(table, _resolved_table(config_file))
-    table = _deep_merge(table, overrides or {})
+        given = list(config_files)
+    layers = [c if isinstance(c, Layer) else file_layer(c) for c in given]
+    extra: dict[str, Any] = dict(overrides or {})
     if t0 is not None:
-        table["scenario"] = {**table.get("scenario", {}), "t0": float(t0)}
-    where = f"{', '.join(map(str, files))}: " if files else ""
-    try:
-        cfg = build_config(table)
-    except ConfigError as exc:
-        raise ConfigError(f"{where}{exc}") from exc
+        extra = deep_merge(extra, {"scenario": {"t0": float(t0)}})
+    if extra:
+        layers.append(Layer("launch", extra))
+    cfg, table, _ = build_layered(layers)
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         return cfg, write_toml(run_dir / "config.toml", table)
@@ -557,7 +515,7 @@ def _summary_line(summary: Mapping[str, Any]) -> str:
 
 def launch(
     role: str,
-    config_files: Path | Sequence[Path] | None,
+    config_files: Path | Sequence[Path | Layer] | None,
     run_dir: Path,
     *,
     t0: float | None = None,

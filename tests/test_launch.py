@@ -291,7 +291,7 @@ def test_certs_adds_an_identity_without_touching_the_others_and_refuses_a_reissu
     assert "laptop.pem" in after and "ACL rule" in added.stdout
     again = _certs_cli("--out", str(out))  # vehicle and topside by default: they exist
     assert again.returncode == 1
-    assert "already in" in again.stdout and "--renew vehicle" in again.stdout
+    assert "already in" in again.stderr and "--renew vehicle" in again.stderr  # an error
     assert _digests(out) == after  # nothing written
     renewed = _certs_cli("--out", str(out), "--renew", "vehicle")
     assert renewed.returncode == 0, renewed.stdout
@@ -302,7 +302,7 @@ def test_certs_adds_an_identity_without_touching_the_others_and_refuses_a_reissu
     }
     (out / "ca.key").rename(tmp_path / "ca.key.offline")  # the CA key kept offline
     lonely = _certs_cli("--out", str(out), "--identity", "spare:10.0.0.9")
-    assert lonely.returncode == 1 and "ca.key" in lonely.stdout
+    assert lonely.returncode == 1 and "ca.key" in lonely.stderr
     assert not (out / "spare.pem").exists() and (out / "ca.pem").read_bytes() == final["ca.pem"]
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 HELP = (
@@ -44,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="issue NAME again (new key) although it exists (vehicle / topside: with the"
         " addresses given, else the defaults)",
     )
-    parser.add_argument("--days", type=int, default=825, help="validity of the identities")
+    parser.add_argument("--days", type=int, default=825, help="validity of the identities, days")
 
 
 def requested_identities(args: argparse.Namespace) -> dict[str, list[str]]:
@@ -83,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
         identities = requested_identities(args)
         paths = make_certs(out, identities, days=args.days, renew=set(args.renew))
     except (CertError, ValueError) as exc:
-        print(f"seaservo certs: {exc}")
+        print(f"seaservo certs: {exc}", file=sys.stderr)
         return 1
     print(f"ca: {paths.pop('ca')} ({'kept' if had_ca else 'made'})")
     for name, path in paths.items():

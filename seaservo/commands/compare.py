@@ -5,7 +5,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from seaservo.commands._common import add_mission_arguments, config_from_args, measurer_for
+from seaservo.commands._common import (
+    Progress,
+    add_mission_arguments,
+    config_from_args,
+    measurer_for,
+    print_json,
+    say,
+)
 
 HELP = "Run the three trigger policies on the same scenario and seed, side by side."
 POLICIES = ("periodic", "paper", "selftriggered")
@@ -17,17 +24,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the three missions; return 0 when all kept the constraints."""
+    """Run the three missions; return 0 when all kept the constraints, 1 otherwise."""
+    from seaservo.commands.sim import progress_hook
     from seaservo.report import print_table, write_comparison, write_run
     from seaservo.sim import run_mission
 
     cfg = config_from_args(args)
     out = Path(args.out)
-    results = [run_mission(cfg, policy, measurer=measurer_for(args, cfg)) for policy in POLICIES]
+    results = []
+    for policy in POLICIES:
+        progress = Progress(policy, cfg.scenario.duration_s, quiet=args.quiet)
+        hook = progress_hook(cfg, progress)
+        results.append(run_mission(cfg, policy, measurer=measurer_for(args, cfg), on_step=hook))
+        progress.done()
     for res in results:
         write_run(res, out / res.policy)
     summaries = write_comparison(results, out)
-    print_table(summaries)
-    print(f"wrote {out}/comparison.json, comparison.png and one folder per policy")
     bad = [s for s in summaries if s["max_state_violation"] > 0 or s["max_input_violation"] > 0]
+    if args.json:
+        print_json(summaries)
+        return 1 if bad else 0
+    if not args.quiet:
+        print_table(summaries)
+    say(args, f"wrote {out}/comparison.json, comparison.png and one folder per policy")
     return 1 if bad else 0

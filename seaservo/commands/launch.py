@@ -19,29 +19,47 @@ HELP = (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of ``seaservo launch``."""
-    parser.add_argument("--role", required=True, choices=["vehicle", "topside", "sim"])
+    parser.add_argument(
+        "--role",
+        required=True,
+        choices=["vehicle", "topside", "sim"],
+        help="this host's role: vehicle (companion computer), topside (the pilot's computer)"
+        " or sim (every service on one host, a simulated vehicle)",
+    )
     parser.add_argument(
         "--config",
         action="append",
+        default=[],
         metavar="TOML",
         help="the role's TOML (e.g. deploy/vehicle.toml); repeat it for overlays, each merged"
-        " over the ones before (e.g. deploy/sim-vehicle.toml)",
+        " over the ones before (e.g. deploy/sim-vehicle.toml), after $SEASERVO_CONFIG's files"
+        " (default: none)",
     )
     parser.add_argument(
-        "--run-dir", help="where the run config and logs/ go (default runs/launch-<role>)"
+        "--set",
+        action="append",
+        default=[],
+        dest="set",
+        metavar="SECTION.KEY=VALUE",
+        help="one value over the files, TOML syntax; repeatable (default: none)",
+    )
+    parser.add_argument(
+        "--run-dir", help="where the run config and logs/ go (default: runs/launch-<role>)"
     )
     start = parser.add_mutually_exclusive_group()
     start.add_argument(
         "--start-in",
         type=float,
         metavar="S",
-        help="mission step 0 this many s from now (one launcher running planner and actuator)",
+        help="mission step 0 this many s from now (one launcher running planner and actuator;"
+        " default: the planner's own clock)",
     )
     start.add_argument(
         "--start-at",
         type=float,
         metavar="UNIX_S",
-        help="mission step 0 at this wall-clock time (both hosts NTP/PTP-synchronised)",
+        help="mission step 0 at this wall-clock time (both hosts NTP/PTP-synchronised;"
+        " default: the planner's own clock)",
     )
     parser.add_argument("--log-level", default="INFO", help="launcher logging level")
 
@@ -50,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
     """Run the role until its mission ends or a signal; return 0 on a clean stop, 1 when a
     service gave up or the router cannot open."""
     from common.clock import now
+    from seaservo.commands._common import config_layers
     from seaservo.launch import LaunchError, launch, monotonic_of_wall
 
     logging.basicConfig(
@@ -71,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         return launch(
             args.role,
-            [Path(c) for c in args.config or []],
+            config_layers(args),
             run_dir,
             t0=t0,
             start_in=args.start_in is not None,

@@ -8,6 +8,7 @@ Next to the video, ``<video>.states.csv`` holds the true state of every frame.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -24,33 +25,44 @@ def _state(text: str) -> list[float]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of ``seaservo record``."""
+    from seaservo.commands._common import add_config_arguments
+
     parser.add_argument("--out", required=True, help="video file (.mkv for ffv1, .avi for mjpg)")
-    parser.add_argument("--config", help="TOML file merged over the defaults")
+    add_config_arguments(parser)
     parser.add_argument("--seed", type=int, help="camera seed (default: scenario.seed)")
-    parser.add_argument("--trajectory", help="CSV with columns chi, y, z, psi (one frame each)")
-    parser.add_argument("--from", dest="x_from", type=_state, help="start state (default x_in)")
-    parser.add_argument("--to", dest="x_to", type=_state, help="end state (default x_d)")
+    parser.add_argument(
+        "--trajectory", help="CSV with columns chi, y, z, psi, one frame each (default: none)"
+    )
+    parser.add_argument(
+        "--from", dest="x_from", type=_state, help="start state (default: scenario.x_in)"
+    )
+    parser.add_argument("--to", dest="x_to", type=_state, help="end state (default: scenario.x_d)")
     parser.add_argument("--frames", type=int, default=100, help="frames of the straight path")
-    parser.add_argument("--codec", choices=["ffv1", "mjpg"], default="ffv1")
+    parser.add_argument(
+        "--codec",
+        choices=["ffv1", "mjpg"],
+        default="ffv1",
+        help="ffv1: lossless (.mkv); mjpg: Motion JPEG (.avi)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     """Render and write the video and its states CSV; return 0, or 2 on bad input."""
-    from common.config import load_config
+    from seaservo.commands._common import config_from_args
     from services.simplant.camera import UnderwaterCamera
     from services.vision.sources import VideoRecorder, read_states_csv, write_states_csv
 
-    cfg = load_config(args.config)
+    cfg = config_from_args(args)
     seed = cfg.scenario.seed if args.seed is None else args.seed
     if args.trajectory:
         try:
             states = read_states_csv(args.trajectory)
         except (OSError, ValueError) as exc:
-            print(f"seaservo record: {exc}")
+            print(f"seaservo record: {exc}", file=sys.stderr)
             return 2
     else:
         if args.frames < 1:
-            print("seaservo record: --frames must be >= 1")
+            print("seaservo record: --frames must be >= 1", file=sys.stderr)
             return 2
         a = np.asarray(args.x_from or cfg.scenario.x_in, dtype=float)
         b = np.asarray(args.x_to or cfg.scenario.x_d, dtype=float)
@@ -65,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
             for k, x in enumerate(states):
                 rec.write(camera.render(x, k))
     except OSError as exc:
-        print(f"seaservo record: {exc}")
+        print(f"seaservo record: {exc}", file=sys.stderr)
         return 2
     sidecar = out.with_name(out.name + ".states.csv")
     write_states_csv(sidecar, states.tolist(), cfg.scenario.dt)

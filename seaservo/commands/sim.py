@@ -3,22 +3,36 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from common.config import Config
-from seaservo.commands._common import add_mission_arguments, config_from_args, measurer_for
+from seaservo.commands._common import (
+    Progress,
+    add_mission_arguments,
+    config_from_args,
+    error_to,
+    measurer_for,
+    print_json,
+    say,
+    warn,
+)
 
 if TYPE_CHECKING:
     from services.recorder.simlog import SimTelemetry
 
 HELP = "Run the closed loop in one process; write summary.json, trajectory.csv and plots."
 
+StepHook = Callable[..., None]
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of ``seaservo sim``."""
     parser.add_argument(
-        "--policy", choices=["periodic", "paper", "selftriggered"], help="trigger policy"
+        "--policy",
+        choices=["periodic", "paper", "selftriggered"],
+        help="trigger policy (default: trigger.policy)",
     )
     add_mission_arguments(parser, "runs/sim")
     from seaservo.viewer import add_recording_arguments
@@ -26,8 +40,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_recording_arguments(parser)
 
 
+def progress_hook(cfg: Config, progress: Progress, then: StepHook | None = None) -> StepHook:
+    """Return an ``on_step`` hook of :func:`seaservo.sim.run_mission` that shows the
+    progress (mission time, error to x_d, triggers so far) and then calls ``then``."""
+    triggers = 0
+    dt, x_d = cfg.scenario.dt, cfg.scenario.x_d
+
+    def on_step(k: int, x_next: Any, V: Any, plan: Any) -> None:
+        nonlocal triggers
+        triggers += plan is not None
+        progress.update((k + 1) * dt, error_to(list(x_next), x_d), triggers)
+        if then is not None:
+            then(k, x_next, V, plan)
+
+    return on_step
+
+
 def run(args: argparse.Namespace) -> int:
-    """Run one mission; return 0 when it converged without any constraint violation."""
+    """Run one mission; return 0 when it converged without any constraint violation,
+    1 otherwise."""
     from seaservo.report import print_table, write_run
     from seaservo.sim import run_mission
 
@@ -35,23 +66,36 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args, **overrides)
     measurer = measurer_for(args, cfg)
     telemetry = _telemetry(args, cfg, measurer)
+    progress = Progress(cfg.trigger.policy, cfg.scenario.duration_s, quiet=args.quiet)
     if telemetry is None:
-        result = run_mission(cfg, measurer=measurer)
+        result = run_mission(cfg, measurer=measurer, on_step=progress_hook(cfg, progress))
     else:
         try:
-            result = run_mission(cfg, measurer=telemetry.measurer, on_step=telemetry.on_step)
+            result = run_mission(
+                cfg,
+                measurer=telemetry.measurer,
+                on_step=progress_hook(cfg, progress, telemetry.on_step),
+            )
         finally:
             telemetry.close()
+    progress.done()
     summary = write_run(result, Path(args.out))
-    print_table([summary])
     sk = summary["station_keeping"]
-    if not sk["feasible"]:
-        print(f"warning: x_d cannot be held against the current: {sk['reason']}")
-    print(f"wrote {args.out}/summary.json, trajectory.csv, states.png, triggers.png, inputs.png")
-    if telemetry is not None and not args.no_recording:
-        print(f"wrote {args.out}/recording.rrd (seaservo view {args.out})")
+    if not sk["feasible"] and not args.quiet:
+        warn("sim", f"x_d cannot be held against the current: {sk['reason']}")
     ok = summary["converged"] and summary["max_state_violation"] == 0.0
-    return 0 if ok and summary["max_input_violation"] == 0.0 else 1
+    ok = ok and summary["max_input_violation"] == 0.0
+    if args.json:
+        print_json(summary)
+        return 0 if ok else 1
+    if not args.quiet:
+        print_table([summary])
+    say(
+        args, f"wrote {args.out}/summary.json, trajectory.csv, states.png, triggers.png, inputs.png"
+    )
+    if telemetry is not None and not args.no_recording:
+        say(args, f"wrote {args.out}/recording.rrd (seaservo view {args.out})")
+    return 0 if ok else 1
 
 
 def _telemetry(args: argparse.Namespace, cfg: Config, measurer: Any) -> SimTelemetry | None:

@@ -22,6 +22,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     where.add_argument("--run-dir", help="the launcher's run directory (its config.toml)")
     where.add_argument("--config", help="a run config (e.g. <run-dir>/config.toml)")
     parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        dest="set",
+        metavar="SECTION.KEY=VALUE",
+        help="one value over the run config, TOML syntax; repeatable (default: none)",
+    )
+    parser.add_argument(
         "--once", action="store_true", help="print one line after --wait s and exit"
     )
     parser.add_argument(
@@ -33,11 +41,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Print status lines (one with --once); return 0, or 1 when the router is unreachable."""
     from common.bus import BusError, open_session
-    from common.config import load_config
+    from common.config_layers import build_layered, user_layers
     from seaservo.observe import MissionMonitor
 
     path = Path(args.config) if args.config else Path(args.run_dir) / "config.toml"
-    cfg = load_config(path)
+    # the run config is complete (the launcher wrote it): SEASERVO_CONFIG is not layered in
+    cfg, _, _ = build_layered(user_layers([path], args.set, use_env=False))
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import struct
+import sys
 import zlib
 from pathlib import Path
 
@@ -18,7 +19,9 @@ _SCALE_BAR_M = 0.05
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of ``seaservo target``."""
-    parser.add_argument("--config", help="TOML file merged over the defaults")
+    from seaservo.commands._common import add_config_arguments
+
+    add_config_arguments(parser)
     parser.add_argument("--out", default="runs/target", help="output directory")
     parser.add_argument("--dpi", type=int, help="PNG resolution (default: target.print_dpi)")
 
@@ -44,10 +47,10 @@ def run(args: argparse.Namespace) -> int:
     """Write ``target.png`` and ``target.svg`` into ``--out``; return 0."""
     import cv2
 
-    from common.config import load_config
     from common.target import TargetLayout
+    from seaservo.commands._common import config_from_args
 
-    cfg = load_config(args.config)
+    cfg = config_from_args(args)
     layout = TargetLayout.from_config(cfg)
     dpi = int(args.dpi or cfg.target.print_dpi)
     out = Path(args.out)
@@ -91,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     )
     ok, png = cv2.imencode(".png", img)
     if not ok:
-        print("seaservo target: PNG encoding failed")
+        print("seaservo target: PNG encoding failed", file=sys.stderr)
         return 1
     (out / "target.png").write_bytes(_png_with_dpi(png.tobytes(), dpi))
 
