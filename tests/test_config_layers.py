@@ -129,3 +129,13 @@ def test_every_command_refuses_a_broken_layer_the_same_way(tmp_path: Path) -> No
         assert done.returncode == 2, (argv, done.stderr)
         assert f"{bad}: 'trigger.sigma' must be in (0, 1)" in done.stderr, (argv, done.stderr)
         assert done.stdout == "", argv
+
+
+def test_building_a_config_leaves_the_callers_table_as_it_was() -> None:
+    """The demo builds one config per policy from the same user table: the overrides of
+    the first (its mission clock, ports) must not leak into the second."""
+    from common.config import build_config
+
+    table = {"scenario": {"seed": 3}, "bus": {"ports": {"planner": 17001}}}
+    build_config(table, {"scenario.t0": 5.0, "bus.ports.planner": 17002})
+    assert table == {"scenario": {"seed": 3}, "bus": {"ports": {"planner": 17001}}}
