@@ -59,6 +59,9 @@ EXIT_CODES: dict[int, str] = {
     130: "interrupted (Ctrl-C)",
 }
 
+#: what only the topside extra installs (pyproject.toml): a command that needs it says so
+TOPSIDE_MODULES = ("rerun", "matplotlib")
+
 _DESCRIPTION = (
     "Self-triggered visual-servoing NMPC for an under-actuated underwater vehicle: the"
     " closed loop in one process (sim, compare), the distributed system over Zenoh and"
@@ -149,6 +152,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"seaservo {argv[0]}: interrupted", file=sys.stderr)
         return 130
+    except ModuleNotFoundError as exc:
+        if exc.name not in TOPSIDE_MODULES:
+            raise
+        print(
+            f"seaservo {argv[0]}: needs {exc.name}, which this install has not: it is the"
+            " topside's (pip install 'seaservo[topside]'; README.md, Install per role)",
+            file=sys.stderr,
+        )
+        return 1
     except BrokenPipeError:  # stdout closed early (e.g. piped into head): stop quietly
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
