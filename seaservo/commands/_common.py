@@ -22,23 +22,29 @@ if TYPE_CHECKING:
     from seaservo.sim import Measurer
 
 
-def add_config_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add ``--config`` (repeatable) and ``--set`` (repeatable) to ``parser``."""
+def add_config_arguments(parser: argparse.ArgumentParser, config_help: str | None = None) -> None:
+    """Add ``--config`` (repeatable; ``config_help`` its help) and ``--set`` to ``parser``."""
     parser.add_argument(
         "--config",
         action="append",
         default=[],
         metavar="TOML",
-        help=f"a TOML file merged over the defaults (and over ${ENV_VAR}'s files); repeat it"
+        help=config_help
+        or f"a TOML file merged over the defaults (and over ${ENV_VAR}'s files); repeat it"
         " to layer several, each over the ones before (default: none)",
     )
+    add_set_argument(parser)
+
+
+def add_set_argument(parser: argparse.ArgumentParser, over: str = "the files") -> None:
+    """Add ``--set SECTION.KEY=VALUE`` (repeatable) to ``parser``: values over ``over``."""
     parser.add_argument(
         "--set",
         action="append",
         default=[],
         dest="set",
         metavar="SECTION.KEY=VALUE",
-        help="one value over the files, TOML syntax (mpc.N=20, trigger.policy=periodic);"
+        help=f"one value over {over}, TOML syntax (mpc.N=20, trigger.policy=periodic);"
         " repeatable (default: none)",
     )
 

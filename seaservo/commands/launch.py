@@ -26,22 +26,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="this host's role: vehicle (companion computer), topside (the pilot's computer)"
         " or sim (every service on one host, a simulated vehicle)",
     )
-    parser.add_argument(
-        "--config",
-        action="append",
-        default=[],
-        metavar="TOML",
-        help="the role's TOML (e.g. deploy/vehicle.toml); repeat it for overlays, each merged"
-        " over the ones before (e.g. deploy/sim-vehicle.toml), after $SEASERVO_CONFIG's files"
+    from seaservo.commands._common import add_config_arguments
+
+    add_config_arguments(
+        parser,
+        "the role's TOML (e.g. deploy/vehicle.toml); repeat it for overlays, each merged over"
+        " the ones before (e.g. deploy/sim-vehicle.toml), after $SEASERVO_CONFIG's files"
         " (default: none)",
-    )
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        dest="set",
-        metavar="SECTION.KEY=VALUE",
-        help="one value over the files, TOML syntax; repeatable (default: none)",
     )
     parser.add_argument(
         "--run-dir", help="where the run config and logs/ go (default: runs/launch-<role>)"

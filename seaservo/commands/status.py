@@ -21,14 +21,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     where = parser.add_mutually_exclusive_group(required=True)
     where.add_argument("--run-dir", help="the launcher's run directory (its config.toml)")
     where.add_argument("--config", help="a run config (e.g. <run-dir>/config.toml)")
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        dest="set",
-        metavar="SECTION.KEY=VALUE",
-        help="one value over the run config, TOML syntax; repeatable (default: none)",
-    )
+    from seaservo.commands._common import add_set_argument
+
+    add_set_argument(parser, "the run config")
     parser.add_argument(
         "--once", action="store_true", help="print one line after --wait s and exit"
     )
