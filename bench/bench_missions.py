@@ -3,8 +3,8 @@
 For each current strength (mean magnitude with its bound ``current_bar`` 1.17 x the mean,
 as in the defaults: 0.03 / 0.035 and 0.015 / 0.0175 m/s), each seed and each policy, the
 reference mission of ``common/default.toml`` (60 s, x_in -> x_d) runs in one process
-(:func:`seaservo.sim.run_mission`) with the vision pipeline in the loop
-(:class:`services.vision.pipeline.VisionMeasurer`: render the frame at the true state,
+(:func:`seaservo.loop.mission.run_mission`) with the vision pipeline in the loop
+(:class:`seaservo.loop.vision.VisionMeasurer`: render the frame at the true state,
 estimate the pose from it). Per mission: solves, frames processed, fallbacks, failed
 measurements, final error |x_end - x_d|, settled error (mean of the last 5 s), time after
 which the error stays below 5 cm, and the **in-process CPU seconds** of
@@ -44,12 +44,12 @@ from unittest import mock
 import numpy as np
 import numpy.typing as npt
 
-import seaservo.sim
+import seaservo.loop.mission
 from bench.util import load1, machine_info
 from common.config import Config, default_config
+from seaservo.loop.vision import VisionMeasurement, VisionMeasurer
 from seaservo.report import build_summary
 from services.planner.core import Planner, PlanResult
-from services.vision.pipeline import VisionMeasurement, VisionMeasurer
 
 POLICIES = ("periodic", "selftriggered")
 #: (current_mean, current_bar) in m/s
@@ -67,7 +67,7 @@ class CpuMeter:
 
     @contextlib.contextmanager
     def planner_patched(self) -> Iterator[None]:
-        """Make :func:`seaservo.sim.run_mission` build a Planner whose ``plan`` is timed."""
+        """Make :func:`seaservo.loop.mission.run_mission` build a timed Planner."""
         meter = self
 
         class TimedPlanner(Planner):
@@ -79,7 +79,7 @@ class CpuMeter:
                     meter.planner_s += time.process_time() - t0
                     meter.plans += 1
 
-        with mock.patch.object(seaservo.sim, "Planner", TimedPlanner):
+        with mock.patch.object(seaservo.loop.mission, "Planner", TimedPlanner):
             yield
 
 
@@ -133,7 +133,7 @@ def one_mission(
         measurer.meter = meter
     t_cpu = time.process_time()
     with meter.planner_patched():
-        result = seaservo.sim.run_mission(
+        result = seaservo.loop.mission.run_mission(
             cfg, policy, measurer=measurer, duration_s=duration_s, seed=seed
         )
     total_cpu = time.process_time() - t_cpu

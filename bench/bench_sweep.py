@@ -1,7 +1,7 @@
 """How the savings of self-triggering grow or shrink with the disturbance bound, sigma, N
 (and the ultimate level J_ub).
 
-One-process missions (:func:`seaservo.sim.run_mission`, 60 s from x_in to x_d) with the
+One-process missions (:func:`seaservo.loop.mission.run_mission`, 60 s from x_in to x_d) with the
 **true state as the measurement** (no rendering: the trigger rule and the OCP alone; with
 vision a frame is taken exactly at each solve, so the frame ratio equals the solve ratio),
 periodic against self-triggered on the same seeds, one parameter varied at a time from

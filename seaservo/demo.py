@@ -39,10 +39,8 @@ from common.procs import (
     stream_port_overrides,
     write_toml,
 )
+from seaservo.loop.mission import MissionResult
 from seaservo.report import build_summary
-from seaservo.sim import MissionResult
-from services.planner.core import PlanResult
-from services.planner.trigger import TriggerDecision
 
 __all__ = [
     "PILOTLESS",
@@ -186,22 +184,6 @@ def run_config(
     return build_config(cfg_table, overrides), overrides
 
 
-def _plan_result(p: Plan) -> PlanResult:
-    """Return a PlanResult view of a received Plan message (for the shared summary)."""
-    return PlanResult(
-        k_start=p.k_start,
-        controls=np.asarray(p.controls, dtype=float),
-        states=np.asarray(p.states, dtype=float),
-        d=p.d_i,
-        status=p.status,
-        solver_status="remote",
-        cost=p.J,
-        alpha_f=float("nan"),
-        solve_ms=p.solve_ms,
-        decision=TriggerDecision(p.d_i, "remote"),
-    )
-
-
 def mission_result(cfg: Config, policy: str, rec: DistributedRecord, steps: int) -> MissionResult:
     """Return the record as a MissionResult on the step grid k = 0..steps (true state
     before each step, the control the actuator sent at each step, 1 where a plan began)."""
@@ -220,7 +202,7 @@ def mission_result(cfg: Config, policy: str, rec: DistributedRecord, steps: int)
         triggered[p.k_start] = 1
     t = np.arange(steps + 1, dtype=np.float64) * cfg.scenario.dt
     result = MissionResult(cfg, policy, t, states, controls, triggered)
-    result.plans = [_plan_result(p) for p in plans]
+    result.plans = plans
     result.measured = [
         (e.k, np.asarray(e.state, dtype=float)) for e in rec.estimates if e.ok and 0 <= e.k <= steps
     ]

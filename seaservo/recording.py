@@ -4,7 +4,7 @@ Owns the way back from Rerun to numbers, with Rerun's own reader
 (``rerun.chunk.RrdReader``; ``rr.dataframe`` is gone in 0.41): the number of rows per
 entity (what the tests check against the messages of a run), the columns of one entity
 sorted by step, the run's Config (logged as the static ``config`` document), and a
-:class:`seaservo.sim.MissionResult` rebuilt from the recorded truth, commands, plans and
+:class:`seaservo.loop.mission.MissionResult` rebuilt from the recorded truth, commands, plans and
 estimates, so that the figures of ``seaservo.report`` are drawn from the recording
 (``seaservo plots DIR``). Entity paths: ``services/recorder/telemetry.py``.
 """
@@ -20,9 +20,8 @@ import msgspec
 import numpy as np
 
 from common.config import Config
-from seaservo.sim import MissionResult
-from services.planner.core import PlanResult
-from services.planner.trigger import TriggerDecision
+from common.messages import Plan
+from seaservo.loop.mission import MissionResult
 from services.recorder.telemetry import (
     ENTITY,
     INPUT_NAMES,
@@ -108,7 +107,8 @@ def mission_from_recording(path: Path | str, steps: int | None = None) -> Missio
     a few commands after the mission's end, until the actuator is stopped).
     The true state before each step (from the Truth rows, held where a step has none),
     the command sent at each step (0 where none), the triggers at the plans' ``k_start``,
-    the plans (d_i, status, cost, solve time) and the ok estimates.
+    the Plan messages (as the planner published them, stamped with the mission time of
+    their first step) and the ok estimates.
     """
     cfg = read_config(path)
     cmd_steps, _ = _scalars(path, input_entity("u"))
@@ -129,28 +129,30 @@ def mission_from_recording(path: Path | str, steps: int | None = None) -> Missio
         for k, v in zip(*_scalars(path, input_entity(name)), strict=True):
             if 0 <= k < steps:
                 controls[k, i] = v
-    fields = ["k_start", "d_i", "status", "J", "solve_ms", "controls", "states"]
+    fields = ["plan_id", "k", "k_start", "d_i", "status", "J", "solve_ms", "controls", "states"]
     cols = read_columns(path, ENTITY["plan"], fields)
     triggered = np.zeros(steps, dtype=int)
-    plans: list[PlanResult] = []
+    plans: list[Plan] = []
+    dt = cfg.scenario.dt
     for j in range(len(cols["step"])):
         k0 = int(cols["k_start"][j][0])
         if not 0 <= k0 < steps:
             continue
         triggered[k0] = 1
-        d = int(cols["d_i"][j][0])
+        plan_controls = np.asarray(cols["controls"][j], dtype=float).reshape(-1, 3)
         plans.append(
-            PlanResult(
+            Plan(
+                stamp=k0 * dt,  # the mission time of its first step (wall time: the timeline)
+                k=int(cols["k"][j][0]),
+                plan_id=int(cols["plan_id"][j][0]),
                 k_start=k0,
-                controls=np.asarray(cols["controls"][j], dtype=float).reshape(-1, 3),
-                states=np.asarray(cols["states"][j], dtype=float).reshape(-1, 4),
-                d=d,
-                status=str(cols["status"][j][0]),
-                solver_status="recorded",
-                cost=float(cols["J"][j][0]),
-                alpha_f=float("nan"),
+                dt=dt,
+                controls=plan_controls.tolist(),
+                states=np.asarray(cols["states"][j], dtype=float).reshape(-1, 4).tolist(),
+                d_i=int(cols["d_i"][j][0]),
                 solve_ms=float(cols["solve_ms"][j][0]),
-                decision=TriggerDecision(d, "recorded"),
+                status=str(cols["status"][j][0]),  # type: ignore[arg-type]
+                J=float(cols["J"][j][0]),
             )
         )
     t = np.arange(steps + 1, dtype=np.float64) * cfg.scenario.dt

@@ -1,6 +1,6 @@
 """Mission reports: summary.json, trajectory.csv and the figures of the paper (Fig. 5-7).
 
-Owns: turning a :class:`seaservo.sim.MissionResult` into the documented summary fields,
+Owns: turning a :class:`seaservo.loop.mission.MissionResult` into the documented summary fields,
 writing the run directory, and the comparison of several runs.
 """
 
@@ -18,7 +18,7 @@ import numpy as np
 from common.config import Config
 from common.constraints import FovGeometry, input_violation, state_violation
 from common.model import constants_from_config, ultimate_level
-from seaservo.sim import MissionResult
+from seaservo.loop.mission import MissionResult
 from services.planner.feasibility import station_keeping
 
 __all__ = ["build_summary", "print_table", "write_comparison", "write_run"]
@@ -107,7 +107,7 @@ def build_summary(result: MissionResult) -> dict[str, Any]:
         "max_input_violation": input_violation(result.controls, bounds),
         "solve_ms": _stats_ms([p.solve_ms for p in result.plans]),
         "triggers": [p.k_start for p in result.plans],
-        "open_loop_steps": [p.d for p in result.plans],
+        "open_loop_steps": [p.d_i for p in result.plans],
         "failed_measurements": len(result.failed_measurements),
         "vision_frames": result.frames,
         "wall_s": result.wall_s,

@@ -116,13 +116,13 @@ def test_calibrate_from_a_video_and_from_a_live_stream(
 
     from common.procs import free_udp_port
     from services.simplant.stream import CameraStreamer
-    from services.vision.sources import VideoRecorder
+    from services.vision.sources import VideoWriter
 
     images, lens = board_views
     frames = [cv2.imread(str(f)) for f in sorted(images.iterdir())]
     truth = load_calibration(lens, 640, 480)
     video = tmp_path / "board.mkv"
-    with VideoRecorder(video, 10.0, (640, 480)) as rec:
+    with VideoWriter(video, 10.0, (640, 480)) as rec:
         for f in frames:
             rec.write(f)
     out = tmp_path / "from_video.yaml"

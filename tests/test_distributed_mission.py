@@ -13,9 +13,9 @@ import pytest
 from common.config import default_config
 from common.procs import free_tcp_ports
 from seaservo.demo import run_distributed
+from seaservo.loop.mission import run_mission
+from seaservo.loop.vision import VisionMeasurer
 from seaservo.report import build_summary
-from seaservo.sim import run_mission
-from services.vision.pipeline import VisionMeasurer
 
 DURATION = 45.0
 

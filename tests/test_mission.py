@@ -10,8 +10,8 @@ import pytest
 
 from common.config import default_config
 from seaservo.cli import main
+from seaservo.loop.mission import run_mission
 from seaservo.report import build_summary
-from seaservo.sim import run_mission
 
 
 @pytest.fixture(scope="module")

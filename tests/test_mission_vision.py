@@ -7,9 +7,9 @@ from pathlib import Path
 
 from common.config import default_config
 from seaservo.cli import main
+from seaservo.loop.mission import run_mission
+from seaservo.loop.vision import VisionMeasurer
 from seaservo.report import build_summary
-from seaservo.sim import run_mission
-from services.vision.pipeline import VisionMeasurer
 
 
 def test_selftriggered_loop_through_vision_converges_with_one_frame_per_trigger() -> None:

@@ -10,9 +10,9 @@ import pytest
 
 from common.config import default_config
 from seaservo.demo import run_distributed
+from seaservo.loop.mission import run_mission
+from seaservo.loop.telemetry import SimTelemetry
 from seaservo.recording import entity_rows, mission_from_recording, read_config, write_plots
-from seaservo.sim import run_mission
-from services.recorder.simlog import SimTelemetry
 from services.recorder.telemetry import (
     ENTITY,
     Telemetry,
@@ -36,7 +36,6 @@ def sim_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object]:
         result = run_mission(
             cfg,
             "selftriggered",
-            measurer=tel.measurer,
             on_step=tel.on_step,
             duration_s=SIM_DURATION,
         )
@@ -70,7 +69,7 @@ def test_sim_recording_gives_back_the_mission(sim_run: tuple[Path, object], tmp_
     np.testing.assert_allclose(back.states, result.states, atol=1e-12)  # type: ignore[attr-defined]
     np.testing.assert_allclose(back.controls, result.controls, atol=1e-12)  # type: ignore[attr-defined]
     assert back.triggered.tolist() == result.triggered.tolist()  # type: ignore[attr-defined]
-    assert [p.d for p in back.plans] == [p.d for p in result.plans]  # type: ignore[attr-defined]
+    assert [p.d_i for p in back.plans] == [p.d_i for p in result.plans]  # type: ignore[attr-defined]
     files = write_plots([rrd, rrd], tmp_path)
     assert all(f.stat().st_size > 0 for f in files)
 

@@ -10,13 +10,13 @@ import pytest
 
 from common.config import default_config
 from seaservo.cli import main
+from seaservo.loop.frames import SimulatedSource
+from seaservo.loop.vision import VisionMeasurer
 from services.simplant.camera import UnderwaterCamera
 from services.vision.estimator import PoseEstimate, PoseEstimator
-from services.vision.pipeline import VisionMeasurer
 from services.vision.sources import (
-    SimulatedSource,
     VideoFileSource,
-    VideoRecorder,
+    VideoWriter,
     open_source,
     read_states_csv,
 )
@@ -45,7 +45,7 @@ def test_lossy_recording_stays_close_to_the_live_estimates(tmp_path: Path) -> No
     est = PoseEstimator(CFG)
     states = [[-1.0 + 0.05 * k, 0.1, 0.0, 0.05] for k in range(5)]
     video = tmp_path / "m.avi"
-    with VideoRecorder(video, 10.0, (640, 480), codec="mjpg") as rec:
+    with VideoWriter(video, 10.0, (640, 480), codec="mjpg") as rec:
         for k, x in enumerate(states):
             rec.write(cam.render(x, k))
     with open_source(f"file:{video}", CFG) as src:
@@ -61,8 +61,6 @@ def test_bad_sources_are_refused_clearly(tmp_path: Path) -> None:
         VideoFileSource(tmp_path / "missing.mkv")
     with pytest.raises(ValueError, match="unknown frame source"):
         open_source("webcam", CFG)
-    with pytest.raises(ValueError, match="needs the states"):
-        open_source("sim", CFG)
     bad = tmp_path / "t.csv"
     bad.write_text("k,chi,y\n0,1,2\n")
     with pytest.raises(ValueError, match="needs columns"):

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 from common.config import Config, load_config
 
 if TYPE_CHECKING:
-    from seaservo.sim import Measurer
+    from seaservo.loop.mission import Measurer
 
 
 def add_mission_arguments(parser: argparse.ArgumentParser, out_default: str) -> None:
@@ -28,7 +28,7 @@ def measurer_for(args: argparse.Namespace, cfg: Config) -> Measurer | None:
     """Return the vision measurer when --vision is given, else None (true state)."""
     if not getattr(args, "vision", False):
         return None
-    from services.vision.pipeline import VisionMeasurer
+    from seaservo.loop.vision import VisionMeasurer
 
     return VisionMeasurer(cfg, seed=cfg.scenario.seed)
 

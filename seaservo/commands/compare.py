@@ -18,8 +18,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the three missions; return 0 when all kept the constraints."""
+    from seaservo.loop.mission import run_mission
     from seaservo.report import print_table, write_comparison, write_run
-    from seaservo.sim import run_mission
 
     cfg = config_from_args(args)
     out = Path(args.out)

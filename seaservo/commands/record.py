@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     """Render and write the video and its states CSV; return 0, or 2 on bad input."""
     from common.config import load_config
     from services.simplant.camera import UnderwaterCamera
-    from services.vision.sources import VideoRecorder, read_states_csv, write_states_csv
+    from services.vision.sources import VideoWriter, read_states_csv, write_states_csv
 
     cfg = load_config(args.config)
     seed = cfg.scenario.seed if args.seed is None else args.seed
@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     camera = UnderwaterCamera(cfg, seed)
     size = (cfg.camera.width, cfg.camera.height)
     try:
-        with VideoRecorder(out, 1.0 / cfg.scenario.dt, size, args.codec) as rec:
+        with VideoWriter(out, 1.0 / cfg.scenario.dt, size, args.codec) as rec:
             for k, x in enumerate(states):
                 rec.write(camera.render(x, k))
     except OSError as exc:

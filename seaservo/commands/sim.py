@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from common.config import Config
 from seaservo.commands._common import add_mission_arguments, config_from_args, measurer_for
 
 if TYPE_CHECKING:
-    from services.recorder.simlog import SimTelemetry
+    from seaservo.loop.telemetry import SimTelemetry
 
 HELP = "Run the closed loop in one process; write summary.json, trajectory.csv and plots."
 
@@ -28,18 +28,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run one mission; return 0 when it converged without any constraint violation."""
+    from seaservo.loop.mission import run_mission
     from seaservo.report import print_table, write_run
-    from seaservo.sim import run_mission
 
     overrides = {"trigger.policy": args.policy} if args.policy else {}
     cfg = config_from_args(args, **overrides)
     measurer = measurer_for(args, cfg)
-    telemetry = _telemetry(args, cfg, measurer)
+    telemetry = _telemetry(args, cfg)
     if telemetry is None:
         result = run_mission(cfg, measurer=measurer)
     else:
         try:
-            result = run_mission(cfg, measurer=telemetry.measurer, on_step=telemetry.on_step)
+            result = run_mission(cfg, measurer=measurer, on_step=telemetry.on_step)
         finally:
             telemetry.close()
     summary = write_run(result, Path(args.out))
@@ -54,16 +54,16 @@ def run(args: argparse.Namespace) -> int:
     return 0 if ok and summary["max_input_violation"] == 0.0 else 1
 
 
-def _telemetry(args: argparse.Namespace, cfg: Config, measurer: Any) -> SimTelemetry | None:
+def _telemetry(args: argparse.Namespace, cfg: Config) -> SimTelemetry | None:
     """Return the step logger into OUT/recording.rrd and/or a live viewer, or None."""
     if args.no_recording and args.viewer is None:
         return None
+    from seaservo.loop.telemetry import SimTelemetry
     from seaservo.viewer import viewer_url
-    from services.recorder.simlog import SimTelemetry
     from services.recorder.telemetry import Telemetry, open_stream
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rrd = None if args.no_recording else str(out / "recording.rrd")
     stream = open_stream(rrd, viewer_url(args.viewer))
-    return SimTelemetry(cfg, Telemetry(cfg, stream), measurer)
+    return SimTelemetry(cfg, Telemetry(cfg, stream))

@@ -21,9 +21,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from common.messages import Plan
+from common.messages import Command, Plan
 
-__all__ = ["Control", "PlanBuffer", "Rejection"]
+__all__ = ["Control", "PlanBuffer", "Rejection", "command_message"]
 
 Control = tuple[float, float, float]
 """One control (u m/s, w m/s, r rad/s)."""
@@ -124,3 +124,32 @@ class PlanBuffer:
 
     def __len__(self) -> int:
         return len(self._controls)
+
+
+def command_message(
+    k: int,
+    sent: Control,
+    *,
+    neutral: bool,
+    plan_id: int,
+    reason: str,
+    mode: str,
+    stamp: float,
+) -> Command:
+    """Return the :class:`common.messages.Command` of what was sent during step ``k``:
+    ``sent`` (u m/s, w m/s, r rad/s; zero when ``neutral``), the plan it came from (-1
+    none), the ``reason`` ("plan", "underrun", "no_plan", ...), the MAVLink ``mode``
+    ("guided" or "manual"), built at ``stamp`` (s, the sender's clock). The one place the
+    actuator and the one-process loop build it."""
+    u, w, r = (0.0, 0.0, 0.0) if neutral else sent
+    return Command(
+        stamp=stamp,
+        k=max(k, -1),
+        u=u,
+        w=w,
+        r=r,
+        mode="guided" if mode == "guided" else "manual",
+        neutral=neutral,
+        plan_id=plan_id,
+        reason=reason,
+    )

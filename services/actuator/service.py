@@ -42,8 +42,8 @@ from common import keys
 from common.bus import Bus, BusError, Inbox, PeerChange
 from common.clock import StepClock, now
 from common.config import Config
-from common.messages import Command, Health, Plan, VehicleStatus
-from services.actuator.buffer import PlanBuffer
+from common.messages import Health, Plan, VehicleStatus
+from services.actuator.buffer import PlanBuffer, command_message
 from services.actuator.link import SEVERITY_INFO, SEVERITY_WARNING, LinkStatus, VehicleLink
 
 __all__ = ["ActuatorService"]
@@ -400,21 +400,11 @@ class ActuatorService:
         self, k: int, sent: tuple[float, float, float], *, neutral: bool, plan_id: int, reason: str
     ) -> None:
         """Publish what was sent during step ``k`` (a bus failure is logged, not raised)."""
-        u, w, r = sent
-        if neutral:
-            u = w = r = 0.0
         try:
-            cmd = Command(
+            cmd = command_message(
+                k, sent, neutral=neutral, plan_id=plan_id, reason=reason, mode=self.link.mode,
                 stamp=now(),
-                k=max(k, -1),
-                u=u,
-                w=w,
-                r=r,
-                mode="guided" if self.link.mode == "guided" else "manual",
-                neutral=neutral,
-                plan_id=plan_id,
-                reason=reason,
-            )
+            )  # fmt: skip
             self.bus.publish(self._command_key, cmd)
         except (BusError, ValueError) as exc:
             self.counters["publish_errors"] += 1

@@ -3,7 +3,7 @@
 Owns: the previous plan, the feasible candidate of (15) built from it (shifted plan
 completed by the terminal controller h), the adaptive terminal level alpha_f, the warm
 start, the choice between the solver's plan and the (15) fallback, and the trigger
-decision. ``services.planner`` (the process) and ``seaservo.sim`` (one process) both use
+decision. ``services.planner`` (the process) and ``seaservo.loop.mission`` (one process) both use
 :class:`Planner` the same way: ``plan(x_measured, k)`` at every trigger.
 
 Terminal controller h(x) = 0: with zero input the nominal model (3) stands still, so the

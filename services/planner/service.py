@@ -1,13 +1,16 @@
-"""The planner process: a thin Zenoh shell around :class:`services.planner.core.Planner`.
+"""The planner process: a thin Zenoh shell around :class:`services.planner.core.Planner`
+and :class:`services.planner.decisions.TriggerDecisions` (the jump gate, the retries, the
+controls in flight and the Plan message, shared with the one-process loop).
 
-Owns the trigger loop of the distributed system (the sequence of ``seaservo.sim``):
+Owns the trigger loop of the distributed system in wall time:
 
 1. sleep (on an Event, no polling) until the trigger step ``k_i`` starts (minus
    ``planner.wake_lead_s``);
 2. wake vision: ``PowerCommand(awake)`` with a new ``wake_id`` on ``planner/power``;
 3. wait up to ``planner.estimate_timeout_s`` for the first ``ok`` Estimate carrying that
    ``wake_id`` (estimates of other wakes are ignored and counted);
-4. ``Planner.plan(x, k_i)`` and publish the Plan: the open-loop controls
+4. predict the estimate forward to the step start, pass it through the jump gate, solve
+   and publish the Plan: the open-loop controls
    ``V*(k_i .. k_i + d_i - 1)``, ``k_start = k_i``, ``dt``, the predicted states, ``d_i``;
 5. send vision to sleep (``PowerCommand(asleep, until_k = k_i + d_i)``) and sleep until
    ``k_{i+1} = k_i + d_i``.
@@ -35,7 +38,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
-import math
 import threading
 import time
 from collections import Counter
@@ -47,10 +49,10 @@ from common import keys
 from common.bus import Bus, Inbox
 from common.clock import StepClock, now, sleep_until
 from common.config import Config
-from common.messages import CAMERA_UNAVAILABLE, Estimate, Health, Plan, PowerCommand, VehicleStatus
-from common.model import constants_from_config, deviation_bounds, nominal_step
+from common.messages import CAMERA_UNAVAILABLE, Estimate, Health, PowerCommand, VehicleStatus
 from common.service_main import StopEvent, serve
-from services.planner.core import Planner, PlanResult
+from services.planner.core import Planner
+from services.planner.decisions import TriggerDecisions
 
 __all__ = ["PlannerService", "main", "mission_clock"]
 
@@ -83,15 +85,11 @@ class PlannerService:
         self.clock = clock
         self.stop = stop
         self.dt = planner.ocp.dt
-        self.box = np.array([cfg.limits.u_bar, cfg.limits.w_bar, cfg.limits.r_bar])
         self.vid = cfg.bus.vehicle_id
         self.wake_id = 0
-        self.plan_id = 0
-        self.failed_wakes = 0  # consecutive
-        self.jump_rejects = 0  # consecutive estimates rejected by the consistency check
-        consts = constants_from_config(cfg)
-        self._w_bar, self._L_f = consts.w_bar_total, consts.L_f_tight
-        self.last: PlanResult | None = None
+        #: the decisions around each solve (controls in flight, jump gate, retries, the Plan
+        #: message), the same object the one-process loop runs
+        self.decide = TriggerDecisions(cfg, planner)
         self._lock = threading.Lock()
         self._counts: Counter[str] = Counter()
         self.estimates: Inbox[Estimate] = Inbox(maxsize=16)
@@ -142,16 +140,17 @@ class PlannerService:
     def health(self, state: str | None = None) -> Health:
         """Return the Health message of now: state "starting", "ok", "degraded" (last wake
         failed or last plan not optimal) or the given ``state``; counters; alarms."""
-        last = self.last
+        dec = self.decide
+        last = dec.last
         alarms = list(last.alarms) if last is not None else []
-        if self.failed_wakes >= _ALARM_FAILED_WAKES:
-            alarms.append(f"no estimate for {self.failed_wakes} wakes")
-        if self.jump_rejects:
-            alarms.append(f"{self.jump_rejects} estimate(s) in a row failed the consistency check")
+        if dec.failed_wakes >= _ALARM_FAILED_WAKES:
+            alarms.append(f"no estimate for {dec.failed_wakes} wakes")
+        if dec.jump_rejects:
+            alarms.append(f"{dec.jump_rejects} estimate(s) in a row failed the consistency check")
         if state is None:
             if last is None:
                 state = "starting"
-            elif self.failed_wakes or last.status != "optimal":
+            elif dec.failed_wakes or last.status != "optimal":
                 state = "degraded"
             else:
                 state = "ok"
@@ -222,10 +221,8 @@ class PlannerService:
         if self.stop.is_set():
             return False
         log.info("planner: vehicle engaged; triggering now from a fresh estimate")
-        self.planner.reset()
-        self.last = None
-        self.jump_rejects = 0
-        self.failed_wakes = 0
+        self.decide.reset()
+        self.decide.failed_wakes = 0
         return True
 
     def trigger(self, k: int) -> int:
@@ -238,42 +235,36 @@ class PlannerService:
         self.publish_power("awake", k, wake_id)
         self.count("wakes")
         est = self.await_estimate(wake_id, t_wake + self.cfg.planner.estimate_timeout_s)
+        dec = self.decide
         if est is None:
-            self.failed_wakes += 1
-            next_k = self.retry_step(k, t_wake)
-            if not self.stop.is_set():
-                self.publish_power("asleep", k, wake_id, until_k=next_k)
-            return next_k
+            return self._retry(k, wake_id, t_wake)
         # The plan starts at the step of the measured frame (normally k itself); a frame
-        # taken before that step starts (the wake lead) is predicted forward to its start.
+        # taken before that step starts (the wake lead, a stream's frame age) is predicted
+        # forward to its start.
         k_plan = max(k, min(est.k, self.clock.step_now()))
-        x_meas = self.advance(
-            np.asarray(est.state, dtype=float), est.frame_stamp, self.clock.time_of(k_plan)
+        x_meas = dec.advance(
+            np.asarray(est.state, dtype=float),
+            est.frame_stamp,
+            self.clock.time_of(k_plan),
+            self.clock,
         )
-        jump = self.implausible(x_meas, k_plan)
-        if jump is not None:
+        verdict = dec.judge(x_meas, k_plan)
+        if verdict.verdict != "plan":
             self.count("estimates_rejected_jump")
-            self.jump_rejects += 1
-            if self.jump_rejects <= self.cfg.planner.max_jump_rejects:
-                log.warning("wake %d: estimate rejected (%s); measuring again", wake_id, jump)
-                self.failed_wakes += 1
-                next_k = self.retry_step(k_plan, t_wake)
-                self.publish_power("asleep", k_plan, wake_id, until_k=next_k)
-                return next_k
+        if verdict.verdict == "remeasure":
+            log.warning("wake %d: estimate rejected (%s); measuring again", wake_id, verdict.reason)
+            return self._retry(k_plan, wake_id, t_wake)
+        if verdict.verdict == "afresh":
             log.warning(
                 "wake %d: %d estimates in a row disagree with the prediction (%s); "
                 "trusting this one and planning afresh",
                 wake_id,
-                self.jump_rejects,
-                jump,
+                self.cfg.planner.max_jump_rejects + 1,
+                verdict.reason,
             )
-            self.planner.reset()
-            self.last = None
-        self.jump_rejects = 0
-        result = self.planner.plan(x_meas, k_plan)
+        result = dec.plan(x_meas, k_plan)
         self.count("solves")
         self.count({"optimal": "optimal", "fallback": "fallbacks"}.get(result.status, "holds"))
-        self.last = result
         # A plan published after its first step began late is trimmed to the steps still
         # ahead (the actuator refuses a k_start in the past); none left: retry now.
         skip = max(0, self.clock.step_now() - k_plan)
@@ -281,23 +272,19 @@ class PlannerService:
             self.count("late_plans")
             log.warning("plan of step %d is %d step(s) late; trimmed", k_plan, skip)
         if skip >= result.d:
-            self.failed_wakes += 1
+            dec.failed_wakes += 1
             next_k = max(k_plan + 1, self.clock.step_now() + 1)
             self.publish_power("asleep", k_plan, wake_id, until_k=next_k)
             return next_k
         try:
-            plan = self.plan_message(result, est.k, skip)
+            plan = dec.plan_message(result, est.k, now(), skip)
         except ValueError as exc:  # a plan the peers would reject is not sent
             self.count("plans_invalid")
-            self.failed_wakes += 1
             log.error("step %d: plan not publishable (%s)", k_plan, exc)
-            next_k = self.retry_step(k_plan, t_wake)
-            self.publish_power("asleep", k_plan, wake_id, until_k=next_k)
-            return next_k
+            return self._retry(k_plan, wake_id, t_wake)
         self.bus.publish(keys.plan_key(self.vid), plan)
-        self.plan_id += 1
+        dec.published()
         self.count("plans")
-        self.failed_wakes = 0
         next_k = k_plan + result.d
         self.publish_power("asleep", k_plan, wake_id, until_k=next_k)
         log.debug(
@@ -310,58 +297,14 @@ class PlannerService:
         )
         return next_k
 
-    def control_at(self, j: int) -> np.ndarray:
-        """Return the control the actuator applies during step ``j``: the open-loop part of
-        the last plan, or zero (neutral) outside it; [u, w, r] in m/s, m/s, rad/s."""
-        last = self.last
-        if last is not None and last.k_start <= j < last.k_start + last.d:
-            return np.asarray(last.controls[j - last.k_start], dtype=float)
-        return np.zeros(3)
-
-    def advance(self, x: np.ndarray, t_from: float, t_to: float) -> np.ndarray:
-        """Return the nominal state (3) at ``t_to`` from ``x`` measured at ``t_from``
-        (monotonic s) under the controls in flight; ``x`` itself when ``t_to <= t_from``.
-        The prediction covers the wake lead, a few tens of ms."""
-        t = t_from
-        while t < t_to - 1e-9:
-            j = self.clock.step_at(t)
-            t_next = min(t_to, self.clock.time_of(j + 1))
-            x = np.asarray(nominal_step(x, self.control_at(j), t_next - t), dtype=float)
-            t = t_next
-        return x
-
-    def implausible(self, x_meas: np.ndarray, k: int) -> str | None:
-        """Return why the measured state ``x_meas`` (G, m and rad) at step ``k`` is not
-        consistent with the last plan's prediction, or None when it is (or there is none).
-
-        The prediction is the last plan's state at ``k`` (its last open-loop state once the
-        plan has run out: the actuator then holds neutral). The position may deviate by
-        Lemma 2's rho_j (sway and current over the j steps since the measurement the plan
-        came from) plus ``planner.jump_gate_m`` (vision noise, thrust lag), the heading by
-        ``planner.jump_gate_rad``.
-        """
-        last = self.last
-        if last is None or k < last.k_start:
-            return None
-        j = k - last.k_start
-        x_pred = last.states[min(j, last.d, last.states.shape[0] - 1)]
-        p = self.cfg.planner
-        rho = float(deviation_bounds(self._w_bar, self._L_f, min(j, 200))[-1])
-        dpos = float(np.linalg.norm(x_meas[:3] - x_pred[:3]))
-        dpsi = abs(math.remainder(float(x_meas[3] - x_pred[3]), 2.0 * math.pi))
-        if dpos > rho + p.jump_gate_m:
-            return f"position {dpos:.3f} m from the prediction, gate {rho + p.jump_gate_m:.3f} m"
-        if dpsi > p.jump_gate_rad:
-            return f"heading {dpsi:.3f} rad from the prediction, gate {p.jump_gate_rad:.3f} rad"
-        return None
-
-    def predicted_at(self, k: int) -> list[float]:
-        """Return the last plan's prediction of the state at step ``k`` (G, m, rad), or []
-        when the last plan does not reach that far (vision then searches the whole frame)."""
-        last = self.last
-        if last is not None and 0 <= k - last.k_start < last.states.shape[0]:
-            return [float(v) for v in last.states[k - last.k_start]]
-        return []
+    def _retry(self, k: int, wake_id: int, t_wake: float) -> int:
+        """Count a wake of step ``k`` that gave no plan, send vision to sleep until the
+        retry step and return it."""
+        self.decide.failed_wakes += 1
+        next_k = self.decide.retry_step(k, t_wake, now(), self.clock, self.cfg.planner.wake_lead_s)
+        if not self.stop.is_set():
+            self.publish_power("asleep", k, wake_id, until_k=next_k)
+        return next_k
 
     def await_estimate(self, wake_id: int, deadline: float) -> Estimate | None:
         """Return the first ok Estimate of ``wake_id`` arriving before ``deadline``
@@ -389,38 +332,6 @@ class PlannerService:
             self.count("estimates_not_ok" if not_ok else "estimate_timeouts")
         return None
 
-    def retry_step(self, k: int, t_wake: float) -> int:
-        """Return the step of the next wake after the failed wake of step ``k`` sent at
-        ``t_wake`` (monotonic s): after ``k`` and after now, no sooner than
-        ``planner.retry_period_s`` after ``t_wake``."""
-        p = self.cfg.planner
-        t_min = max(t_wake + p.retry_period_s, now())
-        k_min = math.ceil((t_min + p.wake_lead_s - self.clock.t0) / self.clock.dt - 1e-9)
-        return max(k + 1, k_min)
-
-    def plan_message(self, result: PlanResult, k_measured: int, skip: int = 0) -> Plan:
-        """Return the Plan message of ``result``: its d_i open-loop controls (clamped to the
-        input box (9), m/s and rad/s), their d_i + 1 predicted states, ``k_start``, ``dt`` (s);
-        with ``skip`` > 0 (0 <= skip < d_i) the first ``skip`` steps are left out.
-
-        Raises ValueError when the plan fails the message checks (e.g. a non-finite value).
-        """
-        d = result.d
-        controls = np.clip(result.open_loop_controls[skip:], -self.box, self.box)
-        return Plan(
-            stamp=now(),
-            k=max(-1, k_measured),
-            plan_id=self.plan_id,
-            k_start=result.k_start + skip,
-            dt=self.dt,
-            controls=controls.tolist(),
-            states=result.states[skip : d + 1].tolist(),
-            d_i=d - skip,
-            solve_ms=max(0.0, result.solve_ms),
-            status=result.status,  # type: ignore[arg-type]  # "optimal"/"fallback"/"hold"
-            J=max(0.0, result.cost),
-        )
-
     def publish_power(self, state: str, k: int, wake_id: int, until_k: int = -1) -> None:
         """Publish a PowerCommand for vision: ``state`` "awake" / "asleep" at step ``k``."""
         msg = PowerCommand(
@@ -430,7 +341,7 @@ class PlannerService:
             state="awake" if state == "awake" else "asleep",
             wake_id=wake_id,
             until_k=until_k,
-            predicted=self.predicted_at(k) if state == "awake" else [],
+            predicted=self.decide.predicted_at(k) if state == "awake" else [],
         )
         self.bus.publish(keys.power_key(self.vid), msg)
 

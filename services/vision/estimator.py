@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from common.messages import Estimate
 from common.optics import (
     R_GM,
     Intrinsics,
@@ -47,7 +48,14 @@ from common.target import TargetLayout, aruco_dictionary
 if TYPE_CHECKING:
     from common.config import Config
 
-__all__ = ["NoEstimate", "PoseEstimate", "PoseEstimator", "Reason", "use_one_opencv_thread"]
+__all__ = [
+    "NoEstimate",
+    "PoseEstimate",
+    "PoseEstimator",
+    "Reason",
+    "estimate_message",
+    "use_one_opencv_thread",
+]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -124,6 +132,37 @@ class _Candidate:
     R_CG: FloatArray
     t: FloatArray
     J4: FloatArray | None = None
+
+
+def estimate_message(
+    result: PoseEstimate | NoEstimate, *, stamp: float, k: int, wake_id: int, frame_stamp: float
+) -> Estimate:
+    """Return the wire :class:`common.messages.Estimate` of ``result`` (the state in G, m
+    and rad, its covariance, the fit; or the reason there is none): measured from the frame
+    of step ``k`` exposed at ``frame_stamp`` for the wake ``wake_id``, built at ``stamp``
+    (s, the sender's clock). The one place the vision service and the one-process loop turn
+    an estimate into the message."""
+    if isinstance(result, PoseEstimate):
+        return Estimate(
+            stamp=stamp,
+            k=k,
+            ok=True,
+            wake_id=wake_id,
+            frame_stamp=frame_stamp,
+            state=[float(v) for v in result.x],
+            covariance=[float(v) for v in np.asarray(result.covariance).ravel()],
+            reproj_px=float(result.reproj_px),
+            n_corners=int(result.n_corners),
+            range_m=float(result.range_m),
+        )
+    return Estimate(
+        stamp=stamp,
+        k=k,
+        ok=False,
+        wake_id=wake_id,
+        frame_stamp=frame_stamp,
+        reason=str(result.reason.value),
+    )
 
 
 def use_one_opencv_thread() -> None:

@@ -46,9 +46,9 @@ from common.config import Config
 from common.messages import CAMERA_UNAVAILABLE, Estimate, Frame, Health, PowerCommand
 from common.service_main import StopEvent, serve
 from services.vision.estimator import (
-    NoEstimate,
     PoseEstimate,
     PoseEstimator,
+    estimate_message,
     use_one_opencv_thread,
 )
 from services.vision.stream import StreamSettings, StreamSource, is_stream_spec
@@ -191,29 +191,11 @@ class VisionService:
         monotonic s) and return the Estimate message for the current wake."""
         self.counters["frames_processed"] += 1
         result = self.estimator.estimate(image, self.predicted)
-        if isinstance(result, PoseEstimate):
-            self.counters["estimates_ok"] += 1
-            return Estimate(
-                stamp=now(),
-                k=k,
-                ok=True,
-                wake_id=self.wake_id,
-                frame_stamp=frame_stamp,
-                state=[float(v) for v in result.x],
-                covariance=[float(v) for v in np.asarray(result.covariance).ravel()],
-                reproj_px=float(result.reproj_px),
-                n_corners=int(result.n_corners),
-                range_m=float(result.range_m),
-            )
-        assert isinstance(result, NoEstimate)
-        self.counters["estimates_failed"] += 1
-        return Estimate(
-            stamp=now(),
-            k=k,
-            ok=False,
-            wake_id=self.wake_id,
-            frame_stamp=frame_stamp,
-            reason=str(result.reason.value),
+        self.counters[
+            "estimates_ok" if isinstance(result, PoseEstimate) else "estimates_failed"
+        ] += 1
+        return estimate_message(
+            result, stamp=now(), k=k, wake_id=self.wake_id, frame_stamp=frame_stamp
         )
 
     def _handle_frame(self, frame: Frame) -> None:

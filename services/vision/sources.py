@@ -1,20 +1,20 @@
 """Frame sources behind one interface, and the video writer that records them.
 
-Owns: :class:`FrameSource` (``read() -> Frame | None``, ``close()``), its three kinds —
-the simulated camera along a list of states (:class:`SimulatedSource`), a video file
-(:class:`VideoFileSource`) and a camera device through ``cv2.VideoCapture``
-(:class:`CameraDeviceSource`) — the ``"sim" | "file:PATH" | "device:N"`` spec of
-:func:`open_source`, and :class:`VideoRecorder`, which writes frames losslessly (FFV1 in
+Owns: :class:`FrameSource` (``read() -> CapturedFrame | None``, ``close()``), its OpenCV
+kinds — a video file (:class:`VideoFileSource`) and a camera device through
+``cv2.VideoCapture`` (:class:`CameraDeviceSource`) — the ``"file:PATH" | "device:N"`` spec
+of :func:`open_source`, and :class:`VideoWriter`, which writes frames losslessly (FFV1 in
 Matroska) so that the estimator gives the same estimates on the file as on the live frames.
 
-Every source yields the same :class:`Frame` (BGR uint8, its index and time), so the
-estimator cannot tell a recorded tank run from the simulation.
+Every source yields the same :class:`CapturedFrame` (BGR uint8, its index and time), as
+does the one-process loop's rendered source (``seaservo.loop.frames``), so the estimator
+cannot tell a recorded tank run from the simulation.
 """
 
 from __future__ import annotations
 
 import csv
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -26,15 +26,14 @@ import numpy.typing as npt
 
 if TYPE_CHECKING:
     from common.config import Config
-    from services.simplant.camera import UnderwaterCamera
 
 __all__ = [
     "CameraDeviceSource",
-    "Frame",
+    "CapturedFrame",
     "FrameSource",
-    "SimulatedSource",
+    "SourceBase",
     "VideoFileSource",
-    "VideoRecorder",
+    "VideoWriter",
     "open_source",
     "read_states_csv",
     "write_states_csv",
@@ -43,12 +42,12 @@ __all__ = [
 U8Array = npt.NDArray[np.uint8]
 FloatArray = npt.NDArray[np.float64]
 
-#: Codecs :class:`VideoRecorder` can use: FourCC and whether it is lossless.
+#: Codecs :class:`VideoWriter` can use: FourCC and whether it is lossless.
 CODECS: dict[str, tuple[str, bool]] = {"ffv1": ("FFV1", True), "mjpg": ("MJPG", False)}
 
 
 @dataclass(frozen=True)
-class Frame:
+class CapturedFrame:
     """One image: ``image`` BGR uint8 (height, width, 3), its ``index`` in the source and
     time ``t_s`` (s from the source's start); ``truth`` the true state (simulation only)."""
 
@@ -61,7 +60,7 @@ class Frame:
 class FrameSource(Protocol):
     """Anything that yields frames: ``read()`` returns the next one or None at the end."""
 
-    def read(self) -> Frame | None:
+    def read(self) -> CapturedFrame | None:
         """Return the next frame, or None when the source is exhausted or failed."""
         ...
 
@@ -70,20 +69,21 @@ class FrameSource(Protocol):
         ...
 
 
-class _SourceBase:
-    """Context-manager and iterator support for the sources."""
+class SourceBase:
+    """Context-manager and iterator support for the sources (a subclass gives ``read``
+    and, when it holds something, ``close``)."""
 
-    def read(self) -> Frame | None:  # pragma: no cover - overridden
+    def read(self) -> CapturedFrame | None:  # pragma: no cover - overridden
         raise NotImplementedError
 
     def close(self) -> None:
         """Release the source (idempotent)."""
 
-    def __iter__(self) -> Iterator[Frame]:
+    def __iter__(self) -> Iterator[CapturedFrame]:
         while (frame := self.read()) is not None:
             yield frame
 
-    def __enter__(self) -> _SourceBase:
+    def __enter__(self) -> SourceBase:
         return self
 
     def __exit__(
@@ -95,38 +95,7 @@ class _SourceBase:
         self.close()
 
 
-class SimulatedSource(_SourceBase):
-    """Frames rendered by the simulated camera along ``states`` (one frame per state).
-
-    Frame k is ``camera.render(states[k], first_index + k)`` at time k * dt.
-    """
-
-    def __init__(
-        self,
-        camera: UnderwaterCamera,
-        states: Iterable[Sequence[float]],
-        dt: float,
-        first_index: int = 0,
-    ) -> None:
-        self.camera = camera
-        self._states = iter(states)
-        self.dt = float(dt)
-        self._k = 0
-        self._first = int(first_index)
-
-    def read(self) -> Frame | None:
-        """Return the next rendered frame with its true state, or None after the last."""
-        x = next(self._states, None)
-        if x is None:
-            return None
-        truth = (float(x[0]), float(x[1]), float(x[2]), float(x[3]))
-        k = self._k
-        self._k += 1
-        image = self.camera.render(truth, self._first + k)
-        return Frame(index=k, t_s=k * self.dt, image=image, truth=truth)
-
-
-class _CaptureSource(_SourceBase):
+class _CaptureSource(SourceBase):
     """A ``cv2.VideoCapture`` read frame by frame (file or device)."""
 
     def __init__(self, capture: cv2.VideoCapture, what: str) -> None:
@@ -138,7 +107,7 @@ class _CaptureSource(_SourceBase):
         self.dt = 1.0 / fps if fps > 0 else 0.0
         self._k = 0
 
-    def read(self) -> Frame | None:
+    def read(self) -> CapturedFrame | None:
         """Return the next decoded frame (BGR uint8), or None at the end / on a failure."""
         if self._cap is None:
             return None
@@ -147,7 +116,7 @@ class _CaptureSource(_SourceBase):
             return None
         k = self._k
         self._k += 1
-        return Frame(index=k, t_s=k * self.dt, image=np.asarray(image, dtype=np.uint8))
+        return CapturedFrame(index=k, t_s=k * self.dt, image=np.asarray(image, dtype=np.uint8))
 
     def close(self) -> None:
         """Release the capture (idempotent)."""
@@ -177,24 +146,13 @@ class CameraDeviceSource(_CaptureSource):
         super().__init__(cap, f"camera device {device!r}")
 
 
-def open_source(
-    spec: str,
-    cfg: Config,
-    *,
-    seed: int = 0,
-    states: Iterable[Sequence[float]] | None = None,
-) -> FrameSource:
-    """Return the source named by ``spec``: ``"sim"`` (the simulated camera along
-    ``states``), ``"file:PATH"`` or ``"device:N"`` (index) / ``"device:/dev/video0"``.
+def open_source(spec: str, cfg: Config) -> FrameSource:
+    """Return the OpenCV source named by ``spec``: ``"file:PATH"`` or ``"device:N"``
+    (index) / ``"device:/dev/video0"``. (A camera stream is ``services.vision.stream``;
+    rendered frames are the one-process loop's, ``seaservo.loop.frames``.)
 
     Raises ValueError for an unknown spec, OSError if a file or device cannot be opened.
     """
-    if spec == "sim":
-        from services.simplant.camera import UnderwaterCamera
-
-        if states is None:
-            raise ValueError("the 'sim' source needs the states to render")
-        return SimulatedSource(UnderwaterCamera(cfg, seed), states, cfg.scenario.dt)
     if spec.startswith("file:"):
         return VideoFileSource(spec[len("file:") :])
     if spec.startswith("device:"):
@@ -202,10 +160,10 @@ def open_source(
         return CameraDeviceSource(
             int(dev) if dev.isdigit() else dev, cfg.camera.width, cfg.camera.height
         )
-    raise ValueError(f"unknown frame source {spec!r}: use 'sim', 'file:PATH' or 'device:N'")
+    raise ValueError(f"unknown frame source {spec!r}: use 'file:PATH' or 'device:N'")
 
 
-class VideoRecorder:
+class VideoWriter:
     """Writes BGR uint8 frames of one size to a video file.
 
     ``codec="ffv1"`` (default) is lossless (use a ``.mkv`` name); ``"mjpg"`` is lossy but
@@ -238,7 +196,7 @@ class VideoRecorder:
         """Finish the file (idempotent)."""
         self._writer.release()
 
-    def __enter__(self) -> VideoRecorder:
+    def __enter__(self) -> VideoWriter:
         return self
 
     def __exit__(

@@ -1,11 +1,12 @@
-"""Render-then-estimate, for the single-process closed loop (``seaservo sim --vision``).
+"""Render-then-estimate, for the one-process closed loop (``seaservo sim --vision``).
 
-Owns: :class:`VisionMeasurer`, which renders the simulated camera's frame at the true
-state and returns what the estimator makes of it — the planner sees only that, never the
-truth — and keeps the count of frames processed and the estimate errors (estimate vs
-truth) for the mission summary. It has the shape of ``seaservo.sim.Measurer``:
-an attribute ``frames`` and ``measure(x_true, x_pred, k)`` returning an object with
-``state`` (array or None) and ``reason``.
+Owns: :class:`VisionMeasurer`, which renders simplant's camera frame at the true state and
+returns what vision's estimator makes of it — the planner sees only that, never the truth —
+and keeps the count of frames processed and the estimate errors (estimate vs truth) for
+the mission summary. It has the shape of :class:`seaservo.loop.mission.Measurer`: an
+attribute ``frames`` and ``measure(x_true, x_pred, k)`` returning an object with ``state``
+(array or None), ``reason`` and ``estimate`` (the estimator's result, from which
+:func:`seaservo.loop.mission.estimate_of` takes vision's own Estimate message).
 """
 
 from __future__ import annotations
