@@ -15,23 +15,17 @@ Whole suite (``make bench``) on the 2-core machine: about 5-6 minutes. Heavier v
 from __future__ import annotations
 
 import argparse
-import contextlib
-import fcntl
-import hashlib
 import importlib
 import json
 import os
 import pkgutil
 import sys
-import tempfile
 import time
 import traceback
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-BENCH_DIR = Path(__file__).resolve().parent
-RESULTS = BENCH_DIR / "results.json"
+from bench.util import BENCH_DIR, RESULTS, merge_results
 
 
 def discover() -> list[str]:
@@ -39,42 +33,6 @@ def discover() -> list[str]:
     return sorted(
         m.name for m in pkgutil.iter_modules([str(BENCH_DIR)]) if m.name.startswith("bench_")
     )
-
-
-@contextlib.contextmanager
-def _locked(path: Path) -> Iterator[None]:
-    """Hold an exclusive lock tied to ``path`` (other bench runs wait for it).
-
-    The lock file lives in the system temp directory, not next to the results.
-    """
-    digest = hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:16]
-    lock = Path(tempfile.gettempdir()) / f"seaservo-bench-{digest}.lock"
-    with open(lock, "w") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
-
-
-def merge_results(path: Path, new: dict[str, Any]) -> dict[str, Any]:
-    """Merge ``new`` (module name -> result) into the JSON file ``path`` and return all.
-
-    The file is rewritten atomically under a lock, so concurrent runs of different
-    modules keep each other's entries.
-    """
-    with _locked(path):
-        merged: dict[str, Any] = {}
-        if path.exists():
-            try:
-                merged = json.loads(path.read_text())
-            except (OSError, ValueError):
-                merged = {}
-        merged.update(new)
-        tmp = path.with_suffix(path.suffix + f".{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(merged, indent=1, sort_keys=True) + "\n")
-        tmp.replace(path)
-    return merged
 
 
 def run_module(name: str, command: str = "python -m bench") -> tuple[dict[str, Any], str]:

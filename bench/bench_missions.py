@@ -335,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
     result["command"] = " ".join(["python -m bench.bench_missions", *(argv or sys.argv[1:])])
     print(report(result))
     if not args.no_save:
-        from bench.__main__ import RESULTS, merge_results
+        from bench.util import RESULTS, merge_results
 
         key = f"bench_missions_{args.key}" if args.key else "bench_missions"
         merge_results(RESULTS, {key: result})

@@ -404,7 +404,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = ap.parse_args(argv)
     if args.markdown:
-        from bench.__main__ import RESULTS
+        from bench.util import RESULTS
 
         key = "bench_nmpc_variants" if args.all else "bench_nmpc"
         print(markdown(json.loads(RESULTS.read_text())[key]))
@@ -419,7 +419,7 @@ def main(argv: list[str] | None = None) -> int:
     result["command"] = "python -m bench.bench_nmpc " + " ".join(argv or sys.argv[1:])
     print(report(result))
     if not args.no_save:
-        from bench.__main__ import RESULTS, merge_results
+        from bench.util import RESULTS, merge_results
 
         merge_results(RESULTS, {"bench_nmpc_variants" if args.all else "bench_nmpc": result})
         print(f"wrote {RESULTS}")

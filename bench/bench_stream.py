@@ -4,7 +4,7 @@
 A sender process streams simplant's camera as a BlueROV2 does (rendered frames of the
 target at 0.9 m, H.264 by libx264 ``ultrafast``, RTP over UDP on loopback, 15 fps, a
 keyframe every 15 frames = a 1 s GOP), each frame numbered in a corner patch, and prints
-its capture times. In this process vision's stream source (services/vision/stream.py) and
+its capture times. In this process vision's stream source (common/video.py) and
 the pose estimator read it as the vision service does:
 
 - **asleep**: nothing is asked of the source for ``--asleep`` s; the receiver thread keeps
@@ -96,8 +96,8 @@ def _cpu_rate(fn: Any, seconds: float) -> float:
 
 def run(asleep_s: float = 10.0, awake_s: float = 10.0, wakes: int = 60) -> dict[str, Any]:
     """Run the benchmark and return its figures (see the module docstring)."""
+    from common.video import StreamSettings, StreamSource
     from services.vision.estimator import PoseEstimate, PoseEstimator, use_one_opencv_thread
-    from services.vision.stream import StreamSettings, StreamSource
 
     use_one_opencv_thread()
     cfg = default_config()

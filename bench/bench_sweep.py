@@ -227,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     result["command"] = " ".join(["python -m bench.bench_sweep", *(argv or sys.argv[1:])])
     print(report(result))
     if not args.no_save:
-        from bench.__main__ import RESULTS, merge_results
+        from bench.util import RESULTS, merge_results
 
         merge_results(RESULTS, {"bench_sweep": result})
     else:

@@ -1,13 +1,19 @@
-"""Helpers shared by the benchmark modules: machine description and robust statistics.
+"""Helpers shared by the benchmark modules: machine description, robust statistics, and the
+results file of record (:data:`RESULTS`, :func:`merge_results`).
 
 Not a benchmark itself (the runner only runs ``bench_*`` modules).
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import hashlib
+import json
 import os
 import platform
-from collections.abc import Sequence
+import tempfile
+from collections.abc import Iterator, Sequence
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
@@ -15,7 +21,21 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["cpu_model", "load1", "machine_info", "stats", "versions"]
+__all__ = [
+    "BENCH_DIR",
+    "RESULTS",
+    "cpu_model",
+    "load1",
+    "machine_info",
+    "merge_results",
+    "stats",
+    "versions",
+]
+
+BENCH_DIR = Path(__file__).resolve().parent
+#: The results of record (``python -m bench`` merges into it; docs/performance.md's tables
+#: are generated from it).
+RESULTS = BENCH_DIR / "results.json"
 
 #: distributions whose versions go into every result (those the figures depend on)
 _DISTRIBUTIONS = (
@@ -90,3 +110,39 @@ def stats(values: Sequence[float], digits: int = 3) -> dict[str, float]:
         "mean": round(float(np.mean(a)), digits),
         "n": len(values),
     }
+
+
+@contextlib.contextmanager
+def _locked(path: Path) -> Iterator[None]:
+    """Hold an exclusive lock tied to ``path`` (other bench runs wait for it).
+
+    The lock file lives in the system temp directory, not next to the results.
+    """
+    digest = hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:16]
+    lock = Path(tempfile.gettempdir()) / f"seaservo-bench-{digest}.lock"
+    with open(lock, "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def merge_results(path: Path, new: dict[str, Any]) -> dict[str, Any]:
+    """Merge ``new`` (module name -> result) into the JSON file ``path`` and return all.
+
+    The file is rewritten atomically under a lock, so concurrent runs of different
+    modules keep each other's entries.
+    """
+    with _locked(path):
+        merged: dict[str, Any] = {}
+        if path.exists():
+            try:
+                merged = json.loads(path.read_text())
+            except (OSError, ValueError):
+                merged = {}
+        merged.update(new)
+        tmp = path.with_suffix(path.suffix + f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(merged, indent=1, sort_keys=True) + "\n")
+        tmp.replace(path)
+    return merged

@@ -39,14 +39,8 @@ from common import keys
 from common.config import Bus as BusConfig
 from common.config import Config
 from common.messages import (
-    Command,
     DecodeError,
-    Estimate,
-    Frame,
     Message,
-    Plan,
-    PowerCommand,
-    VehicleStatus,
     decode,
     encode,
 )
@@ -212,22 +206,19 @@ class Subscription:
                 log.debug("undeclare %s: %s", self.key, exc)
 
 
-# Publication QoS per message type: (priority, congestion control, express).
-# Frames may be dropped when the link is congested (a fresher one follows); every other
-# message blocks the publisher until Zenoh's TX queue has room: with "drop", a message
-# queued behind a burst on a busy 2-core host was seen dropped after Zenoh's 1 ms
-# wait_before_drop. A dead link closes its transport, so "block" does not block forever.
-# Express sends at once instead of batching (lower latency for small messages).
-_DROP, _BLOCK = zenoh.CongestionControl.DROP, zenoh.CongestionControl.BLOCK
-_QOS: dict[type[Message], tuple[zenoh.Priority, zenoh.CongestionControl, bool]] = {
-    Frame: (zenoh.Priority.DATA, _DROP, False),
-    Estimate: (zenoh.Priority.INTERACTIVE_HIGH, _BLOCK, True),
-    Plan: (zenoh.Priority.INTERACTIVE_HIGH, _BLOCK, True),
-    PowerCommand: (zenoh.Priority.INTERACTIVE_HIGH, _BLOCK, True),
-    Command: (zenoh.Priority.INTERACTIVE_LOW, _BLOCK, True),
-    VehicleStatus: (zenoh.Priority.DATA, _BLOCK, True),
+# Publication QoS, per topic from the topic table (``keys.TOPICS``): frames may be dropped
+# when the link is congested (a fresher one follows); every other message blocks the
+# publisher until Zenoh's TX queue has room: with "drop", a message queued behind a burst
+# on a busy 2-core host was seen dropped after Zenoh's 1 ms wait_before_drop. A dead link
+# closes its transport, so "block" does not block forever. Express sends at once instead
+# of batching (lower latency for small messages).
+_PRIORITY = {
+    "interactive_high": zenoh.Priority.INTERACTIVE_HIGH,
+    "interactive_low": zenoh.Priority.INTERACTIVE_LOW,
+    "data": zenoh.Priority.DATA,
+    "data_low": zenoh.Priority.DATA_LOW,
 }
-_DEFAULT_QOS = (zenoh.Priority.DATA_LOW, _BLOCK, True)
+_CONGESTION = {"block": zenoh.CongestionControl.BLOCK, "drop": zenoh.CongestionControl.DROP}
 
 
 class Bus:
@@ -280,15 +271,19 @@ class Bus:
         return bool(getattr(status, "matching", status))
 
     def _publisher(self, key: str, cls: type[Message]) -> zenoh.Publisher:
-        """Return the publisher of ``key``, declared with ``cls``'s QoS on first use."""
+        """Return the publisher of ``key`` (messages of type ``cls``), declared on first use
+        with the topic's QoS (``keys.qos_of``)."""
         with self._lock:
             if self._closed:
                 raise BusError(f"publish on {key} after close")
             pub = self._publishers.get(key)
             if pub is None:
-                priority, congestion, express = _QOS.get(cls, _DEFAULT_QOS)
+                priority, congestion, express = keys.qos_of(key)
                 pub = self.session.declare_publisher(
-                    key, priority=priority, congestion_control=congestion, express=express
+                    key,
+                    priority=_PRIORITY[priority],
+                    congestion_control=_CONGESTION[congestion],
+                    express=express,
                 )
                 self._publishers[key] = pub
             return pub

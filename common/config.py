@@ -20,6 +20,8 @@ from typing import Any, Literal
 
 import msgspec
 
+from common.constraints import state_constraint_values
+
 __all__ = [
     "COMPANION_COMPID",
     "GCS_COMPID",
@@ -148,7 +150,7 @@ class Water(_Section):
 class Vision(_Section):
     """Frame source of the vision service (``source``: "sim", "device:N", "file:PATH",
     "rtsp://...", "rtp://HOST:PORT" or "sdp:PATH"), how a network stream is read
-    (``stream_*`` and ``rtsp_transport``, services/vision/stream.py), the frames it shows the
+    (``stream_*`` and ``rtsp_transport``, common/video.py), the frames it shows the
     pilot (``wake_frames``), and the pose estimator settings (services/vision/estimator.py,
     docs/vision.md)."""
 
@@ -856,7 +858,6 @@ def validate(cfg: Config) -> None:
 
     Raises ConfigError naming the key, or the constraint of (8a)-(8c) / (9) that fails.
     """
-    from common.constraints import state_constraint_values  # local: avoid an import cycle
 
     sc, lim, cost = cfg.scenario, cfg.limits, cfg.cost
     _validate_mavlink(cfg)

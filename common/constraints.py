@@ -21,16 +21,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
 
-if TYPE_CHECKING:
-    from common.config import Config
-
 __all__ = [
     "CONSTRAINT_NAMES",
+    "FovConfig",
     "FovGeometry",
     "input_violation",
     "psi_limit",
@@ -51,6 +49,27 @@ def psi_limit(a: float) -> float:
     return math.pi / 2 - a / 2 - PSI_MARGIN
 
 
+class _TargetLike(Protocol):
+    y_T: float
+    z_T: float
+    R_max: float
+
+
+class FovConfig(Protocol):
+    """What the constraints read of a config (``common.config.Config`` is one): the angles
+    of view ``a``, ``b`` (rad) and ``target`` (y_T, z_T, R_max, m). A Protocol, so that this
+    module needs nothing of the config module (which checks the start against it)."""
+
+    @property
+    def a(self) -> float: ...
+
+    @property
+    def b(self) -> float: ...
+
+    @property
+    def target(self) -> _TargetLike: ...
+
+
 class FovGeometry:
     """The numbers the constraints need, taken once from a Config.
 
@@ -64,7 +83,7 @@ class FovGeometry:
         self.psi_max = psi_limit(a)
 
     @classmethod
-    def from_config(cls, cfg: Config) -> FovGeometry:
+    def from_config(cls, cfg: FovConfig) -> FovGeometry:
         """Return the geometry of ``cfg`` (camera angles, target half-sizes, R_max)."""
         return cls(cfg.a, cfg.b, cfg.target.y_T, cfg.target.z_T, cfg.target.R_max)
 
@@ -96,7 +115,7 @@ def state_constraints(x: Any, geo: FovGeometry, rho: Any = 0.0, m: Any = np) -> 
     return [g_8a_1, g_8a_2, g_8b_1, g_8b_2, g_8c, g_psi_1, g_psi_2]
 
 
-def state_constraint_values(x: Sequence[float], cfg: Config) -> dict[str, float]:
+def state_constraint_values(x: Sequence[float], cfg: FovConfig) -> dict[str, float]:
     """Return {constraint name: value} of the untightened constraints at ``x`` (numpy)."""
     geo = FovGeometry.from_config(cfg)
     vals = state_constraints([float(v) for v in x], geo)

@@ -50,18 +50,38 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
 
-if TYPE_CHECKING:
-    from common.config import Config
+
+class _CameraSection(Protocol):
+    width: int
+    height: int
+    calibration_file: str
+
+
+class CameraConfig(Protocol):
+    """What the optics read of a config (``common.config.Config`` is one): the angles of
+    view ``a``, ``b`` (rad) and the ``camera`` section. A Protocol, so that this module
+    needs nothing of the config module (which checks a calibration file with it)."""
+
+    @property
+    def a(self) -> float: ...
+
+    @property
+    def b(self) -> float: ...
+
+    @property
+    def camera(self) -> _CameraSection: ...
+
 
 __all__ = [
     "R_BC",
     "R_GM",
     "CalibrationError",
+    "CameraConfig",
     "Intrinsics",
     "Vector",
     "calibrated_fov_deg",
@@ -130,7 +150,7 @@ class Intrinsics:
         )
 
     @classmethod
-    def from_config(cls, cfg: Config) -> Intrinsics:
+    def from_config(cls, cfg: CameraConfig) -> Intrinsics:
         """Return the intrinsics of ``cfg.camera``: those of ``calibration_file`` (read
         here; raises CalibrationError), or the pinhole of the angles a, b and image size."""
         cam = cfg.camera

@@ -7,7 +7,8 @@ import json
 from pathlib import Path
 
 from bench import bench_missions, bench_nmpc, bench_stream, bench_sweep, report
-from bench.__main__ import discover, merge_results
+from bench.__main__ import discover
+from bench.util import merge_results
 
 
 def test_every_bench_module_is_discovered() -> None:

@@ -19,6 +19,7 @@ import pytest
 
 from bench.bench_stream import index_of
 from common.procs import free_tcp_ports, free_udp_port
+from common.video import StreamSettings, StreamSource, rtp_sdp
 from services.simplant.stream import (
     CameraStreamer,
     RtpPacketizer,
@@ -26,7 +27,6 @@ from services.simplant.stream import (
     parse_hostport,
 )
 from services.vision.estimator import NoEstimate, PoseEstimate, PoseEstimator, Reason
-from services.vision.stream import StreamSettings, StreamSource, rtp_sdp
 from tests._camera_support import CFG, FPS, GOP, Sender, X, streamer, wait_for
 
 

@@ -107,8 +107,8 @@ def _video(path: Path, every_s: float) -> Iterator[np.ndarray]:
 def _live(
     spec: str, every_s: float, duration_s: float, width: int, height: int
 ) -> Iterator[np.ndarray]:
+    from common.video import StreamSettings, StreamSource, is_stream_spec
     from services.vision.sources import open_source
-    from services.vision.stream import StreamSettings, StreamSource, is_stream_spec
 
     deadline = time.monotonic() + duration_s
     if is_stream_spec(spec):

@@ -18,7 +18,7 @@ from collections.abc import Callable
 from common.bus import Bus
 from common.config import Config
 from common.service_main import StopEvent, serve
-from services.actuator.link import open_link
+from services.actuator.mavlink_link import open_link
 from services.actuator.service import ActuatorService
 
 

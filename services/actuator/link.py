@@ -1,10 +1,10 @@
-"""The actuator's vehicle link: the protocol the service drives, and its implementations.
+"""The actuator's vehicle link: the protocol the service drives, and the link that logs.
 
 Owns :class:`VehicleLink` (what the service needs of a vehicle: start / arm, one velocity
-or neutral command per step, housekeeping, stop / disarm), :class:`LoggingLink` (records
-what it would send: tests and dry runs) and :func:`open_link`, which picks the link named
-by ``[actuator] link``. The MAVLink implementation is
-:class:`services.actuator.mavlink_link.MavlinkLink`, wrapped by :class:`MavlinkVehicleLink`.
+or neutral command per step, housekeeping, stop / disarm), :class:`LinkStatus`, the
+severities of what the pilot is told, and :class:`LoggingLink` (records what it would
+send: tests and dry runs). The MAVLink implementation, and :func:`open_link` which picks
+the link named by ``[actuator] link``, are in ``services.actuator.mavlink_link``.
 
 Nothing here does I/O at import time.
 """
@@ -19,17 +19,16 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Protocol
 
-from common.config import Config, Limits
+from common.config import Limits
 
 __all__ = [
     "SEVERITY_INFO",
     "SEVERITY_NOTICE",
     "SEVERITY_WARNING",
+    "LinkStatus",
     "LoggingLink",
-    "MavlinkVehicleLink",
     "SentCommand",
     "VehicleLink",
-    "open_link",
 ]
 
 log = logging.getLogger("seaservo.actuator.link")
@@ -176,77 +175,3 @@ class LoggingLink:
 
     def send_named_values(self, values: Mapping[str, float]) -> None:
         """Nothing to send them to."""
-
-
-class MavlinkVehicleLink:
-    """:class:`VehicleLink` over :class:`services.actuator.mavlink_link.MavlinkLink`."""
-
-    def __init__(self, cfg: Config) -> None:
-        from services.actuator.mavlink_link import MavlinkLink  # pymavlink only when used
-
-        self.link = MavlinkLink(cfg.mavlink, cfg.limits)
-        self.mode = "guided" if cfg.mavlink.command_mode == "guided_velocity" else "manual"
-
-    def start(self) -> None:
-        """Handshake: wait for the vehicle, set up telemetry, engage (``engage = "auto"``:
-        set the mode and arm; "pilot": only if the pilot armed it); raises HandshakeError."""
-        self.link.handshake()
-
-    def reconnect(self) -> None:
-        """Handshake again after a vehicle loss or a hand-back (raises HandshakeError)."""
-        self.link.handshake()
-
-    def interrupt(self) -> None:
-        """End a handshake in progress at once (HandshakeInterruptedError)."""
-        self.link.interrupt()
-
-    def send_velocity(self, u: float, w: float, r: float) -> tuple[float, float, float]:
-        """Send one velocity set-point; return what left after clamping."""
-        return self.link.send_velocity(u, w, r)
-
-    def send_neutral(self) -> None:
-        """Send zero velocity."""
-        self.link.send_neutral()
-
-    def poll(self) -> None:
-        """Read telemetry, send the heartbeat when due; never blocks."""
-        self.link.poll(timeout_s=0.0)
-
-    def close(self) -> None:
-        """Disarm (if configured) and close the socket."""
-        self.link.close()
-
-    def status(self) -> LinkStatus | None:
-        """Return the vehicle's status from its telemetry (None before its first HEARTBEAT)."""
-        tel = self.link.telemetry
-        if tel.last_heartbeat is None:
-            return None
-        attitude = None
-        if tel.roll is not None and tel.pitch is not None and tel.yaw is not None:
-            attitude = (float(tel.roll), float(tel.pitch), float(tel.yaw))
-        return LinkStatus(
-            armed=bool(tel.armed),
-            mode=tel.mode_name,
-            attitude=attitude,
-            depth=None if tel.depth_m is None else float(tel.depth_m),
-            battery_v=-1.0 if tel.battery_v is None else float(tel.battery_v),
-            link_ok=not self.link.vehicle_lost,
-            heartbeat_age_s=max(0.0, time.monotonic() - tel.last_heartbeat),
-            taken_over=self.link.taken_over,
-            engaged=self.link.active,
-        )
-
-    def notify(self, text: str, severity: int) -> None:
-        """Queue STATUSTEXT ``text`` for the pilot's GCS (rate-limited by the link)."""
-        self.link.notify(text, severity)
-
-    def send_named_values(self, values: Mapping[str, float]) -> None:
-        """Send NAMED_VALUE_FLOAT figures for the pilot's GCS."""
-        self.link.send_named_values(values)
-
-
-def open_link(cfg: Config) -> VehicleLink:
-    """Return the link named by ``cfg.actuator.link`` ("mavlink" or "log"), not started."""
-    if cfg.actuator.link == "log":
-        return LoggingLink(cfg.limits)
-    return MavlinkVehicleLink(cfg)

@@ -17,7 +17,9 @@ link-side failsafes (a stale command becomes neutral; no vehicle HEARTBEAT for
 by a pilot, a failsafe or a reboot; switched out of our mode) and then sending nothing but
 our HEARTBEAT, what the pilot's GCS shows (STATUSTEXT on every change of state,
 rate-limited; NAMED_VALUE_FLOAT figures), disarming (``engage = "auto"`` only), and parsing
-telemetry into :class:`VehicleTelemetry`.
+telemetry into :class:`VehicleTelemetry`. :class:`MavlinkVehicleLink` is the service's
+:class:`services.actuator.link.VehicleLink` over it; :func:`open_link` picks the link
+``[actuator] link`` names (this one, or the logging link).
 
 Mapping between the paper and MAVLink: common/vehicle_frame.py and docs/vehicle.md.
 Not thread-safe by itself beyond one lock: :meth:`MavlinkLink.send_velocity` and
@@ -35,7 +37,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from common.config import Limits, Mavlink
+from common.config import Config, Limits, Mavlink
 from common.mavlink_io import MavlinkEndpoint, load_signing_key
 from common.vehicle_frame import (
     MANUAL_Z_NEUTRAL,
@@ -43,14 +45,23 @@ from common.vehicle_frame import (
     paper_to_body,
     paper_to_manual_control,
 )
-from services.actuator.link import SEVERITY_INFO, SEVERITY_NOTICE, SEVERITY_WARNING
+from services.actuator.link import (
+    SEVERITY_INFO,
+    SEVERITY_NOTICE,
+    SEVERITY_WARNING,
+    LinkStatus,
+    LoggingLink,
+    VehicleLink,
+)
 
 __all__ = [
     "GUIDED_VELOCITY_TYPE_MASK",
     "HandshakeError",
     "HandshakeInterruptedError",
     "MavlinkLink",
+    "MavlinkVehicleLink",
     "VehicleTelemetry",
+    "open_link",
 ]
 
 log = logging.getLogger(__name__)
@@ -819,3 +830,75 @@ class MavlinkLink:
     def _result_name(self, result: int) -> str:
         entry = self.mavlink.enums["MAV_RESULT"].get(result)
         return entry.name if entry is not None else str(result)
+
+
+class MavlinkVehicleLink:
+    """:class:`VehicleLink` over :class:`services.actuator.mavlink_link.MavlinkLink`."""
+
+    def __init__(self, cfg: Config) -> None:
+        self.link = MavlinkLink(cfg.mavlink, cfg.limits)
+        self.mode = "guided" if cfg.mavlink.command_mode == "guided_velocity" else "manual"
+
+    def start(self) -> None:
+        """Handshake: wait for the vehicle, set up telemetry, engage (``engage = "auto"``:
+        set the mode and arm; "pilot": only if the pilot armed it); raises HandshakeError."""
+        self.link.handshake()
+
+    def reconnect(self) -> None:
+        """Handshake again after a vehicle loss or a hand-back (raises HandshakeError)."""
+        self.link.handshake()
+
+    def interrupt(self) -> None:
+        """End a handshake in progress at once (HandshakeInterruptedError)."""
+        self.link.interrupt()
+
+    def send_velocity(self, u: float, w: float, r: float) -> tuple[float, float, float]:
+        """Send one velocity set-point; return what left after clamping."""
+        return self.link.send_velocity(u, w, r)
+
+    def send_neutral(self) -> None:
+        """Send zero velocity."""
+        self.link.send_neutral()
+
+    def poll(self) -> None:
+        """Read telemetry, send the heartbeat when due; never blocks."""
+        self.link.poll(timeout_s=0.0)
+
+    def close(self) -> None:
+        """Disarm (if configured) and close the socket."""
+        self.link.close()
+
+    def status(self) -> LinkStatus | None:
+        """Return the vehicle's status from its telemetry (None before its first HEARTBEAT)."""
+        tel = self.link.telemetry
+        if tel.last_heartbeat is None:
+            return None
+        attitude = None
+        if tel.roll is not None and tel.pitch is not None and tel.yaw is not None:
+            attitude = (float(tel.roll), float(tel.pitch), float(tel.yaw))
+        return LinkStatus(
+            armed=bool(tel.armed),
+            mode=tel.mode_name,
+            attitude=attitude,
+            depth=None if tel.depth_m is None else float(tel.depth_m),
+            battery_v=-1.0 if tel.battery_v is None else float(tel.battery_v),
+            link_ok=not self.link.vehicle_lost,
+            heartbeat_age_s=max(0.0, time.monotonic() - tel.last_heartbeat),
+            taken_over=self.link.taken_over,
+            engaged=self.link.active,
+        )
+
+    def notify(self, text: str, severity: int) -> None:
+        """Queue STATUSTEXT ``text`` for the pilot's GCS (rate-limited by the link)."""
+        self.link.notify(text, severity)
+
+    def send_named_values(self, values: Mapping[str, float]) -> None:
+        """Send NAMED_VALUE_FLOAT figures for the pilot's GCS."""
+        self.link.send_named_values(values)
+
+
+def open_link(cfg: Config) -> VehicleLink:
+    """Return the link named by ``cfg.actuator.link`` ("mavlink" or "log"), not started."""
+    if cfg.actuator.link == "log":
+        return LoggingLink(cfg.limits)
+    return MavlinkVehicleLink(cfg)

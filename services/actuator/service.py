@@ -104,7 +104,9 @@ class ActuatorService:
         self.buffer = PlanBuffer(
             cfg.scenario.dt, lim.u_bar, lim.w_bar, lim.r_bar, cfg.actuator.box_tolerance
         )
-        self.inbox: Inbox[_Arrived | PeerChange | _Stop] = Inbox(maxsize=64)
+        self.inbox: Inbox[_Arrived | PeerChange | _Stop] = Inbox(
+            maxsize=keys.inbox_depth("planner", "plan", "actuator")
+        )
         self.stop_event = threading.Event()
         self.clock: StepClock | None = (
             StepClock(cfg.scenario.t0, cfg.scenario.dt) if cfg.scenario.t0 >= 0 else None

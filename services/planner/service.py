@@ -92,7 +92,9 @@ class PlannerService:
         self.decide = TriggerDecisions(cfg, planner)
         self._lock = threading.Lock()
         self._counts: Counter[str] = Counter()
-        self.estimates: Inbox[Estimate] = Inbox(maxsize=16)
+        self.estimates: Inbox[Estimate] = Inbox(
+            maxsize=keys.inbox_depth("vision", "estimate", "planner")
+        )
         bus.subscribe(keys.estimate_key(self.vid), Estimate, self.estimates.put)
         #: the actuator's last word on the engagement (None: never heard, as with no actuator)
         self.engaged: bool | None = None

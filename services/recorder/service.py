@@ -74,8 +74,10 @@ class RecorderService:
         self.stop = stop or threading.Event()
         self.received: Counter[str] = Counter()
         self._lock = threading.Lock()
-        self.inbox: Inbox[Message] = Inbox(maxsize=100_000)
-        self.frames: Inbox[Frame] = Inbox(maxsize=64)
+        self.inbox: Inbox[Message] = Inbox(
+            maxsize=keys.inbox_depth("simplant", "truth", "recorder")
+        )
+        self.frames: Inbox[Frame] = Inbox(maxsize=keys.inbox_depth("vision", "frame", "recorder"))
         self._last_health = 0.0
         vid = cfg.bus.vehicle_id
         small: list[tuple[str, type[Message]]] = [
@@ -100,7 +102,7 @@ class RecorderService:
     def _live_camera(self) -> None:
         """Log the camera stream ``recorder.camera_stream`` at ``recorder.camera_hz``:
         its keyframes only (own thread until ``stop``)."""
-        from services.vision.stream import StreamSettings, StreamSource
+        from common.video import StreamSettings, StreamSource
 
         cfg = self.cfg
         src = StreamSource(

@@ -70,7 +70,9 @@ class SimplantService:
                 rtsp=sp.stream_rtsp,
             )
         self.vehicle = ArduSubVehicle(cfg.vehicle)
-        self.requests: Inbox[PowerCommand] = Inbox(maxsize=16)
+        self.requests: Inbox[PowerCommand] = Inbox(
+            maxsize=keys.inbox_depth("vision", "camera", "simplant")
+        )
         bus.subscribe(keys.camera_key(self.vid), PowerCommand, self.requests.put)
         self.camera_on = False
         self.wake_id = 0

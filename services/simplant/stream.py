@@ -15,7 +15,7 @@ Owns the simulated vehicle's video server, the stand-in for BlueOS's camera mana
   sending every packet to the configured RTP/UDP destinations (``simplant.stream_rtp``,
   e.g. the topside's port 5600) and to the RTSP clients (``simplant.stream_rtsp``).
 
-The receiving side is FFmpeg's (services/vision/stream.py, through PyAV): an independent
+The receiving side is FFmpeg's (common/video.py, through PyAV): an independent
 implementation of the same RFCs, so that a stream vision can read from simplant is one
 it can read from a real camera. Nothing here does I/O at import time.
 """

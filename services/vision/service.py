@@ -11,7 +11,7 @@ Frame sources (``vision.source``):
 
 - a camera stream (``rtsp://...``, ``rtp://HOST:PORT``, ``sdp:PATH``): H.264 as a
   BlueROV2 sends it, one persistent connection for the whole run
-  (``services.vision.stream``). Asleep, only the compressed packets since the last
+  (``common.video``). Asleep, only the compressed packets since the last
   keyframe are kept, nothing is decoded; at a wake the newest frame is decoded from them.
   A lost stream is reconnected with a backoff; a wake while it is down is answered at once
   with ``Estimate(ok=False, reason="camera_unavailable")`` and an alarm in Health;
@@ -45,13 +45,13 @@ from common.clock import StepClock, now
 from common.config import Config
 from common.messages import CAMERA_UNAVAILABLE, Estimate, Frame, Health, PowerCommand
 from common.service_main import StopEvent, serve
+from common.video import StreamSettings, StreamSource, is_stream_spec
 from services.vision.estimator import (
     PoseEstimate,
     PoseEstimator,
     estimate_message,
     use_one_opencv_thread,
 )
-from services.vision.stream import StreamSettings, StreamSource, is_stream_spec
 
 __all__ = ["VisionService", "frame_image", "main"]
 
@@ -102,8 +102,12 @@ class VisionService:
         self.wake_id = 0
         self.predicted: list[float] | None = None
         self.done = False  # an ok estimate of this wake was sent
-        self.power: Inbox[PowerCommand] = Inbox(maxsize=16)
-        self.frames: Inbox[Frame] = Inbox(maxsize=2)  # only the newest frames matter
+        self.power: Inbox[PowerCommand] = Inbox(
+            maxsize=keys.inbox_depth("planner", "power", "vision")
+        )
+        self.frames: Inbox[Frame] = Inbox(
+            maxsize=keys.inbox_depth("simplant", "frame", "vision")
+        )  # only the newest frames matter
         self.source_kind = cfg.vision.source
         self._source: Any = None
         sc = cfg.scenario

@@ -148,7 +148,7 @@ class CameraDeviceSource(_CaptureSource):
 
 def open_source(spec: str, cfg: Config) -> FrameSource:
     """Return the OpenCV source named by ``spec``: ``"file:PATH"`` or ``"device:N"``
-    (index) / ``"device:/dev/video0"``. (A camera stream is ``services.vision.stream``;
+    (index) / ``"device:/dev/video0"``. (A camera stream is ``common.video``;
     rendered frames are the one-process loop's, ``seaservo.loop.frames``.)
 
     Raises ValueError for an unknown spec, OSError if a file or device cannot be opened.

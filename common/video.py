@@ -1,6 +1,7 @@
 """A camera that streams H.264 all the time, read so that vision can sleep between wakes.
 
-Owns :class:`StreamSource`: one persistent connection per mission to an RTSP URL
+Shared by vision (its frame source) and the recorder (the pilot's live view on the
+topside). Owns :class:`StreamSource`: one persistent connection per mission to an RTSP URL
 (``rtsp://...``, BlueOS's camera manager on the vehicle) or to an RTP/H.264 stream on a UDP
 port (``rtp://HOST:PORT``, what a BlueROV2 sends to the topside's port 5600, described by
 an SDP that is written here; or ``sdp:PATH``, a user's SDP file), through PyAV (FFmpeg's
