@@ -15,7 +15,7 @@ the pose estimator read it as the vision service does:
   between): the time from the wake to an ok estimate, keyframe wait included (a wake
   before the first keyframe waits for it), and how many packets each wake decoded.
 - **latency of a frame**: exposure (the sender's capture time) to arrival of its packet
-  here, from the numbered frames: the minimum is what ``vision.stream_latency_s`` stands
+  here, from the numbered frames: the minimum is what ``stream.latency_s`` stands
   for; and the position error through the codec against the raw rendered frame.
 
 ``python -m bench.bench_stream [--asleep 10] [--awake 10] [--wakes 60]``; nothing asserts.
@@ -107,7 +107,7 @@ def run(asleep_s: float = 10.0, awake_s: float = 10.0, wakes: int = 60) -> dict[
         [sys.executable, "-m", "bench.bench_stream", "--sender", str(port), str(total)],
         stdout=subprocess.PIPE, text=True,
     )  # fmt: skip
-    src = StreamSource(f"rtp://127.0.0.1:{port}", StreamSettings.from_config(cfg.vision), 640, 480)
+    src = StreamSource(f"rtp://127.0.0.1:{port}", StreamSettings.from_config(cfg.stream), 640, 480)
     est = PoseEstimator(cfg)
     arrivals: dict[int, float] = {}  # packet seq -> arrival, of decoded frames' indices
     decoded_index: list[tuple[int, float]] = []  # (frame index, arrival)
@@ -193,7 +193,7 @@ def run(asleep_s: float = 10.0, awake_s: float = 10.0, wakes: int = 60) -> dict[
         "exposure_to_arrival_ms": stats(delays, 2)
         | {"min": round(min(delays), 2) if delays else float("nan")},
         "position_error_mm": stats([1e3 * e for e in errors], 3),
-        "stream_latency_s_config": cfg.vision.stream_latency_s,
+        "stream_latency_s_config": cfg.stream.latency_s,
         "counters": counters,
     }
 
@@ -214,7 +214,7 @@ def report(res: dict[str, Any]) -> str:
             f" ({w['n']} wakes; packets decoded per wake median"
             f" {res['packets_decoded_per_wake']['median']:g})",
             f"exposure -> arrival min {d['min']:.1f} ms, median {d['median']:.1f}"
-            f" (vision.stream_latency_s = {res['stream_latency_s_config']:g} s)",
+            f" (stream.latency_s = {res['stream_latency_s_config']:g} s)",
             f"position error through the codec median {res['position_error_mm']['median']:.2f} mm",
         ]
     )

@@ -43,6 +43,8 @@ __all__ = [
     "PlannerService",
     "Recorder",
     "Scenario",
+    "Services",
+    "Stream",
     "Target",
     "Trigger",
     "Vehicle",
@@ -155,11 +157,6 @@ class Vision(_Section):
     docs/vision.md)."""
 
     source: str
-    stream_timeout_s: float
-    stream_reconnect_min_s: float
-    stream_reconnect_max_s: float
-    stream_latency_s: float
-    rtsp_transport: Literal["tcp", "udp"]
     wake_frames: bool
     wake_frame_quality: int
     refine: Literal["edges", "subpix", "contour", "none"]
@@ -186,14 +183,6 @@ class Vision(_Section):
                 f"vision.source = {self.source!r}: use 'sim', 'device:N', 'file:PATH', "
                 "'rtsp://HOST[:PORT]/PATH', 'rtp://HOST:PORT' or 'sdp:PATH'"
             )
-        for name in ("stream_timeout_s", "stream_reconnect_min_s", "stream_reconnect_max_s"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and 0.05 <= value <= 600.0):
-                raise ValueError(f"vision.{name} = {value} outside [0.05, 600] s")
-        if self.stream_reconnect_min_s > self.stream_reconnect_max_s:
-            raise ValueError("vision.stream_reconnect_min_s exceeds vision.stream_reconnect_max_s")
-        if not (math.isfinite(self.stream_latency_s) and 0.0 <= self.stream_latency_s <= 5.0):
-            raise ValueError(f"vision.stream_latency_s = {self.stream_latency_s} outside [0, 5] s")
         if not 1 <= self.wake_frame_quality <= 100:
             raise ValueError(
                 f"vision.wake_frame_quality = {self.wake_frame_quality} outside 1..100"
@@ -430,14 +419,12 @@ class PlannerService(_Section):
     Step 0 is ``scenario.t0``, or the moment the planner is ready when that is < 0. At a trigger
     the planner wakes vision ``wake_lead_s`` (s) before the trigger step starts, waits up to
     ``estimate_timeout_s`` (s) for the first good estimate of that wake, and after a failed
-    wake tries again no sooner than ``retry_period_s`` (s) later. ``health_period_s``: the
-    period of its Health message (s).
+    wake tries again no sooner than ``retry_period_s`` (s) later.
     """
 
     wake_lead_s: float
     estimate_timeout_s: float
     retry_period_s: float
-    health_period_s: float
     #: consistency check of an estimate against the last plan's prediction: the position
     #: may deviate by Lemma 2's rho_j plus this (m), the heading by this (rad)
     jump_gate_m: float = 0.25
@@ -449,7 +436,7 @@ class PlannerService(_Section):
     neutral_after_failures: int = 5
 
     def __post_init__(self) -> None:
-        for name in ("wake_lead_s", "estimate_timeout_s", "retry_period_s", "health_period_s"):
+        for name in ("wake_lead_s", "estimate_timeout_s", "retry_period_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and 0.0 <= value <= 60.0):
                 raise ValueError(f"planner.{name} = {value} outside [0, 60] s")
@@ -463,8 +450,8 @@ class PlannerService(_Section):
             raise ValueError(
                 f"planner.neutral_after_failures = {self.neutral_after_failures} outside [1, 1000]"
             )
-        if self.estimate_timeout_s <= 0.0 or self.health_period_s <= 0.0:
-            raise ValueError("planner.estimate_timeout_s and health_period_s must be > 0")
+        if self.estimate_timeout_s <= 0.0:
+            raise ValueError("planner.estimate_timeout_s must be > 0")
 
 
 class Vehicle(_Section):
@@ -588,6 +575,40 @@ class Deploy(_Section):
             raise ValueError(f"deploy.max_restarts = {self.max_restarts} outside [0, 1000]")
 
 
+class Services(_Section):
+    """What every service process shares: ``health_period_s``, the period of its Health
+    message (s)."""
+
+    health_period_s: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.health_period_s) and 0.0 < self.health_period_s <= 60.0):
+            raise ValueError(f"services.health_period_s = {self.health_period_s} outside (0, 60] s")
+
+
+class Stream(_Section):
+    """How a camera stream is read (common/video.py: vision's source, the recorder's live
+    view): without a packet for ``timeout_s`` it is lost and reopened with a backoff from
+    ``reconnect_min_s`` doubling to ``reconnect_max_s`` (s); ``latency_s``: the camera's
+    exposure-to-arrival delay (s); ``rtsp_transport``: "tcp" (interleaved) or "udp"."""
+
+    timeout_s: float
+    reconnect_min_s: float
+    reconnect_max_s: float
+    latency_s: float
+    rtsp_transport: Literal["tcp", "udp"]
+
+    def __post_init__(self) -> None:
+        for name in ("timeout_s", "reconnect_min_s", "reconnect_max_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.05 <= value <= 600.0):
+                raise ValueError(f"stream.{name} = {value} outside [0.05, 600] s")
+        if self.reconnect_min_s > self.reconnect_max_s:
+            raise ValueError("stream.reconnect_min_s exceeds stream.reconnect_max_s")
+        if not (math.isfinite(self.latency_s) and 0.0 <= self.latency_s <= 5.0):
+            raise ValueError(f"stream.latency_s = {self.latency_s} outside [0, 5] s")
+
+
 class Recorder(_Section):
     """The topside recorder (services/recorder): ``camera_stream``, a camera stream to
     show the pilot besides the frames of each wake (an RTSP URL or ``rtp://HOST:PORT``;
@@ -628,6 +649,8 @@ class Config(_Section):
     planner: PlannerService
     simplant: Simplant
     recorder: Recorder
+    services: Services
+    stream: Stream
     deploy: Deploy
 
     @property

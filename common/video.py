@@ -17,11 +17,11 @@ the decode of one group at most (bench/bench_stream.py measures both, and the la
 
 Capture times. RTP timestamps tell how far apart two frames were taken, not when. The
 receiver anchors them to its monotonic clock by the smallest arrival delay it has seen
-(``offset = min(arrival - pts)``, reset at every connection), and ``vision.stream_latency_s``
+(``offset = min(arrival - pts)``, reset at every connection), and ``stream.latency_s``
 is that smallest delay from exposure to arrival (encoder, network, FFmpeg's parser holding
-a frame until the next one begins): ``capture = pts + offset - stream_latency_s``.
+a frame until the next one begins): ``capture = pts + offset - stream.latency_s``.
 
-A stream that stops (no packet for ``vision.stream_timeout_s``), refuses the connection or
+A stream that stops (no packet for ``stream.timeout_s``), refuses the connection or
 sends garbage is closed and reopened with an exponential backoff between
 ``vision.reconnect_min_s`` and ``vision.reconnect_max_s``; every loss, reconnect, corrupt
 packet, decode error and frame of the wrong size is counted (``counters``) and the current
@@ -82,7 +82,7 @@ def rtp_sdp(host: str, port: int) -> str:
 
 @dataclass(frozen=True)
 class StreamSettings:
-    """How to read a stream (from ``[vision]``): ``timeout_s`` without a packet means the
+    """How to read a stream (from ``[stream]``): ``timeout_s`` without a packet means the
     stream is lost; reconnect backoff ``reconnect_min_s`` .. ``reconnect_max_s`` (s);
     ``latency_s`` the exposure-to-arrival delay (s); ``rtsp_transport`` "tcp" or "udp"."""
 
@@ -93,14 +93,14 @@ class StreamSettings:
     rtsp_transport: str = "tcp"
 
     @classmethod
-    def from_config(cls, vision: Any) -> StreamSettings:
-        """Return the settings of the ``[vision]`` section ``vision``."""
+    def from_config(cls, stream: Any) -> StreamSettings:
+        """Return the settings of the ``[stream]`` section ``stream``."""
         return cls(
-            timeout_s=vision.stream_timeout_s,
-            reconnect_min_s=vision.stream_reconnect_min_s,
-            reconnect_max_s=vision.stream_reconnect_max_s,
-            latency_s=vision.stream_latency_s,
-            rtsp_transport=vision.rtsp_transport,
+            timeout_s=stream.timeout_s,
+            reconnect_min_s=stream.reconnect_min_s,
+            reconnect_max_s=stream.reconnect_max_s,
+            latency_s=stream.latency_s,
+            rtsp_transport=stream.rtsp_transport,
         )
 
 
@@ -190,7 +190,7 @@ class StreamSource:
     def _open_args(self, spec: str) -> tuple[str, dict[str, str]]:
         """Return the URL PyAV opens and its FFmpeg options for ``spec``."""
         # FFmpeg's H.264 parser joins the RTP fragments (FU-A) into whole frames; it holds
-        # a frame until the next one begins (one frame interval, in stream_latency_s).
+        # a frame until the next one begins (one frame interval, in stream.latency_s).
         common = {"fflags": "nobuffer", "probesize": "32768", "analyzeduration": "0"}
         if spec.startswith(("rtsp://", "rtsps://")):
             return spec, {**common, "rtsp_transport": self.settings.rtsp_transport}

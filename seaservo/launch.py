@@ -516,7 +516,7 @@ class _MissionWatch:
         """Report and publish what is due; return True once the mission has ended."""
         t = now()
         if t >= self._next_health:
-            self._next_health = t + self.cfg.planner.health_period_s
+            self._next_health = t + self.cfg.services.health_period_s
             self.publish_health()
         period = self.cfg.deploy.status_period_s
         if period > 0 and t >= self._next_status:

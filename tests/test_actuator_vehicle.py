@@ -106,7 +106,7 @@ def test_actuator_leaves_a_vehicle_a_pilot_disarmed_and_takes_it_back_when_hande
     vehicle stays disarmed; the pilot arms it in GUIDED again: the actuator handshakes
     again (reconnects) and clears the alarm."""
     extra = {
-        "planner.health_period_s": 0.2,
+        "services.health_period_s": 0.2,
         # A pilot who holds the vehicle sends pilot input (a joystick); this one does not,
         # so without this the vehicle's pilot-input failsafe would disarm it 3 s after the
         # actuator's last keep-alive, on its own (the actuator sends none while taken over).

@@ -61,3 +61,41 @@ def test_only_the_loop_wing_combines_the_services() -> None:
         "vision",
         "recorder",
     }
+
+
+#: The config sections each service reads: its own, the model's (scenario, limits, ...),
+#: and the shared ones (bus, services, stream). docs/architecture.md "Config".
+SECTIONS_READ = {
+    "vision": {"vision", "camera", "target", "stream", "scenario", "bus", "services"},
+    "simplant": {
+        "simplant", "vehicle", "camera", "target", "water", "disturbance", "limits",
+        "scenario", "bus", "services",
+    },
+    "planner": {
+        "planner", "mpc", "cost", "trigger", "disturbance", "limits", "camera", "target",
+        "scenario", "bus", "services",
+    },
+    "actuator": {"actuator", "mavlink", "limits", "scenario", "bus", "services"},
+    "recorder": {
+        "recorder", "stream", "camera", "target", "cost", "limits", "scenario", "bus",
+        "services",
+    },
+}  # fmt: skip
+
+
+def test_each_service_reads_its_own_config_sections_and_the_shared_ones() -> None:
+    from common.config import Config
+
+    sections = set(Config.__struct_fields__)
+    for service, allowed in SECTIONS_READ.items():
+        read: set[str] = set()
+        for path in sorted((REPO / "services" / service).glob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+                if not (isinstance(node, ast.Attribute) and node.attr in sections):
+                    continue
+                owner = node.value
+                name = owner.id if isinstance(owner, ast.Name) else getattr(owner, "attr", "")
+                if name == "cfg":
+                    read.add(node.attr)
+        assert read <= allowed, f"{service} reads {sorted(read - allowed)} of another service"
+        assert read, service

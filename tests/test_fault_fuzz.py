@@ -165,7 +165,7 @@ def test_every_service_survives_10000_bad_payloads_per_key(tmp_path: Path) -> No
             "scenario.t0": now() + 8.0,
             "mavlink.url": f"udpin:127.0.0.1:{udp}",
             "vehicle.url": f"udpout:127.0.0.1:{relay.master_port}",
-            "planner.health_period_s": 0.3,
+            "services.health_period_s": 0.3,
         }
     )
     cfg = build_config(None, overrides)

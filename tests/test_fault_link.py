@@ -46,7 +46,7 @@ def test_link_dropped_for_5_s_then_restored(tmp_path: Path) -> None:
     overrides = peer_port_overrides() | {
         "scenario.t0": now() + 3.0,
         "mavlink.url": f"udpin:127.0.0.1:{udp}",
-        "planner.health_period_s": 0.2,
+        "services.health_period_s": 0.2,
         # no pilot: the actuator arms (auto) as the vehicle's GCS, whose neutral sticks
         # keep FS_PILOT_INPUT quiet until the outage (the companion identity with a pilot:
         # tests/test_mavlink_shared_vehicle.py)

@@ -44,7 +44,7 @@ def test_pilot_and_seaservo_share_the_vehicle_and_the_pilot_keeps_it_when_seaser
     overrides = peer_port_overrides() | {
         "scenario.t0": now() + 1.0,
         "mavlink.url": f"udpin:127.0.0.1:{udp}",
-        "planner.health_period_s": 0.5,
+        "services.health_period_s": 0.5,
     }
     cfg = build_config(None, overrides)
     assert cfg.mavlink.identity == "companion" and cfg.mavlink.engage == "pilot"

@@ -30,7 +30,7 @@ MSG_TIMEOUT_S = 5.0
 TEST_OVERRIDES = {
     "planner.estimate_timeout_s": 2.0,  # time for this test's thread to answer
     "planner.retry_period_s": 0.15,
-    "planner.health_period_s": 0.3,
+    "services.health_period_s": 0.3,
 }
 
 

@@ -51,7 +51,7 @@ def frame_msg(image: np.ndarray, wake_id: int, k: int = 0) -> Frame:
 
 
 def test_vision_estimates_once_per_wake_and_survives_bad_payloads(tmp_path: Path) -> None:
-    table = nested({**peer_port_overrides(), **ZENOH_CAMERA, "planner.health_period_s": 0.3})
+    table = nested({**peer_port_overrides(), **ZENOH_CAMERA, "services.health_period_s": 0.3})
     cfg = build_config(table)
     cfg_file = write_toml(tmp_path / "v.toml", table)
     vid = cfg.bus.vehicle_id
@@ -118,7 +118,7 @@ def test_vision_estimates_once_per_wake_and_survives_bad_payloads(tmp_path: Path
 
 
 def test_simplant_renders_only_while_asked_and_steps_the_world(tmp_path: Path) -> None:
-    table = nested({**peer_port_overrides(), **ZENOH_CAMERA, "planner.health_period_s": 0.3,
+    table = nested({**peer_port_overrides(), **ZENOH_CAMERA, "services.health_period_s": 0.3,
                     "scenario.t0": time.monotonic() + 3.0})  # fmt: skip
     cfg = build_config(table)
     cfg_file = write_toml(tmp_path / "s.toml", table)

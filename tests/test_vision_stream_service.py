@@ -37,8 +37,8 @@ def test_vision_on_a_stream_answers_at_once_while_the_camera_is_down_then_estima
     overrides = {
         **peer_port_overrides(),
         "vision.source": f"rtp://127.0.0.1:{port}",
-        "vision.stream_timeout_s": 1.0,
-        "planner.health_period_s": 0.3,
+        "stream.timeout_s": 1.0,
+        "services.health_period_s": 0.3,
     }
     cfg = build_config(None, overrides)
     cfg_file = write_toml(tmp_path / "v.toml", nested(overrides))

@@ -184,7 +184,7 @@ class ActuatorService:
 
     def _report(self) -> None:
         """Publish VehicleStatus (every STATUS_PERIOD_S, and at once when the engagement
-        changes) and Health (every planner.health_period_s); go neutral (and raise the alarm)
+        changes) and Health (every services.health_period_s); go neutral (and raise the alarm)
         when the vehicle is lost or taken from us; handshake again when it is back (and, if
         it was taken, handed over); send the pilot's figures (``mavlink.named_value_hz``)."""
         t = now()
@@ -223,7 +223,7 @@ class ActuatorService:
                 self._next_named = t + self._named_period
                 self.link.send_named_values(self.named_values())
         if t >= self._next_health:
-            self._next_health = t + self.cfg.planner.health_period_s
+            self._next_health = t + self.cfg.services.health_period_s
             taken = self._taken_over and not self._pilot  # with a pilot, not an alarm
             if self._vehicle_lost or self._planner_lost or taken:
                 state = "degraded"

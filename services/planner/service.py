@@ -19,7 +19,7 @@ Without a good estimate in time no plan is published (never one from stale data)
 actuator runs out of controls and goes neutral; the wake is retried at the next step, no
 sooner than ``planner.retry_period_s`` after the failed one. A plan that is ready only
 after its first step has passed is trimmed to the steps still ahead. A Health message with
-the counters goes out every ``planner.health_period_s``. SIGINT / SIGTERM: vision is sent to
+the counters goes out every ``services.health_period_s``. SIGINT / SIGTERM: vision is sent to
 sleep, the liveliness token undeclared and the session closed; exit code 0.
 
 While the actuator reports the vehicle not engaged (``VehicleStatus.engaged`` False: the
@@ -166,8 +166,8 @@ class PlannerService:
         )
 
     def _health_loop(self) -> None:
-        """Publish Health every ``planner.health_period_s`` until ``stop`` (own thread)."""
-        period = self.cfg.planner.health_period_s
+        """Publish Health every ``services.health_period_s`` until ``stop`` (own thread)."""
+        period = self.cfg.services.health_period_s
         while not self.stop.wait(period):
             try:
                 self.bus.publish(keys.health_key(self.vid, SERVICE), self.health())

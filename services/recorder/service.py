@@ -107,7 +107,7 @@ class RecorderService:
         cfg = self.cfg
         src = StreamSource(
             cfg.recorder.camera_stream,
-            StreamSettings.from_config(cfg.vision),
+            StreamSettings.from_config(cfg.stream),
             cfg.camera.width,
             cfg.camera.height,
         )
@@ -155,7 +155,7 @@ class RecorderService:
 
     def _health(self) -> None:
         t = now()
-        if t - self._last_health < self.cfg.planner.health_period_s:
+        if t - self._last_health < self.cfg.services.health_period_s:
             return
         self._last_health = t
         s = self.stats()

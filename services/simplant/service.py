@@ -166,7 +166,7 @@ class SimplantService:
         return [float(v) for v in current_step(speed, beta, alpha, 1.0)[:3]]
 
     def _health(self, t: float) -> None:
-        if t - self._last_health < self.cfg.planner.health_period_s:
+        if t - self._last_health < self.cfg.services.health_period_s:
             return
         self._last_health = t
         counters = dict(self.counters)

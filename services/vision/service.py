@@ -117,7 +117,7 @@ class VisionService:
         if is_stream_spec(self.source_kind):
             self.stream = StreamSource(
                 self.source_kind,
-                StreamSettings.from_config(cfg.vision),
+                StreamSettings.from_config(cfg.stream),
                 cfg.camera.width,
                 cfg.camera.height,
             )
@@ -344,7 +344,7 @@ class VisionService:
 
     def _health(self) -> None:
         t = now()
-        if t - self._last_health < self.cfg.planner.health_period_s:
+        if t - self._last_health < self.cfg.services.health_period_s:
             return
         self._last_health = t
         alarms = self._alarms()
@@ -382,7 +382,7 @@ class VisionService:
                     # health period, not per slice: each wake-up of an idle process costs
                     # ~0.3 ms of CPU on the machine of docs/performance.md).
                     # (+1 ms: wake just after the Health is due, not just before it)
-                    due = self._last_health + self.cfg.planner.health_period_s - now()
+                    due = self._last_health + self.cfg.services.health_period_s - now()
                     waited = self.power.get(timeout=min(max(due, 0.0), _ASLEEP_WAIT_MAX_S) + 1e-3)
                     if waited is not None:
                         self._apply_power(waited)
