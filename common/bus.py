@@ -36,8 +36,7 @@ from typing import Any, Generic, TypeVar
 import zenoh
 
 from common import keys
-from common.config import Bus as BusConfig
-from common.config import Config
+from common.config import BusSection, Config
 from common.messages import (
     DecodeError,
     Message,
@@ -70,7 +69,7 @@ class BusError(RuntimeError):
     """The session could not be opened, or a call was made on a closed :class:`Bus`."""
 
 
-def endpoints(bus: BusConfig, service: str) -> tuple[list[str], list[str]]:
+def endpoints(bus: BusSection, service: str) -> tuple[list[str], list[str]]:
     """Return the (listen, connect) Zenoh endpoints of ``service`` under ``bus``.
 
     In client mode the session listens nowhere and connects to ``bus.connect`` (or, if
@@ -95,7 +94,7 @@ def _insert(zc: zenoh.Config, key: str, value: Any) -> None:
     zc.insert_json5(key, json.dumps(value))
 
 
-def _base_config(bus: BusConfig, zenoh_file: str | None = None) -> zenoh.Config:
+def _base_config(bus: BusSection, zenoh_file: str | None = None) -> zenoh.Config:
     """Return the json5 file ``zenoh_file`` (default ``bus.zenoh_config``; none: Zenoh's
     defaults) with our options inserted over it."""
     path = bus.zenoh_config if zenoh_file is None else zenoh_file

@@ -26,9 +26,9 @@ __all__ = [
     "COMPANION_COMPID",
     "GCS_COMPID",
     "Actuator",
-    "Bus",
     "BusPorts",
     "BusRouter",
+    "BusSection",
     "Camera",
     "Config",
     "ConfigError",
@@ -40,7 +40,7 @@ __all__ = [
     "Limits",
     "Mavlink",
     "Mpc",
-    "PlannerService",
+    "PlannerSection",
     "Recorder",
     "Scenario",
     "Services",
@@ -317,7 +317,7 @@ class BusRouter(_Section):
     connect: list[str]
 
 
-class Bus(_Section):
+class BusSection(_Section):
     """The Zenoh session of every process (``[bus]``, see docs/messages.md).
 
     ``mode`` "peer" with empty ``listen`` / ``connect`` is the embedded one-machine mesh:
@@ -413,7 +413,7 @@ class Actuator(_Section):
             raise ValueError(f"actuator.box_tolerance = {self.box_tolerance} outside [0, 1e-3]")
 
 
-class PlannerService(_Section):
+class PlannerSection(_Section):
     """The planner service (services/planner/service.py, docs/messages.md "Mission clock").
 
     Step 0 is ``scenario.t0``, or the moment the planner is ready when that is < 0. At a trigger
@@ -644,9 +644,9 @@ class Config(_Section):
     trigger: Trigger
     mavlink: Mavlink
     vehicle: Vehicle
-    bus: Bus
+    bus: BusSection
     actuator: Actuator
-    planner: PlannerService
+    planner: PlannerSection
     simplant: Simplant
     recorder: Recorder
     services: Services
@@ -952,7 +952,7 @@ _ZENOH_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/\S+")
 
 
-def _validate_bus(bus: Bus) -> None:
+def _validate_bus(bus: BusSection) -> None:
     """Check the ``[bus]`` section: names usable in key expressions, ports, endpoints, lease."""
     _require(
         _ZENOH_NAME.fullmatch(bus.vehicle_id) is not None,
