@@ -165,8 +165,8 @@ class Topic:
     depth of its inbox (0: handled in Zenoh's callback, no inbox); a full inbox drops its
     oldest message and counts it; ``readers``: who else reads it (not a service);
     ``priority`` / ``congestion`` / ``express``: the publisher's Zenoh QoS; ``camera``:
-    "zenoh" when it flows only with the Zenoh camera (``vision.source = "sim"``, unit
-    tests), "" always; ``what``: one line for the docs.
+    "zenoh" when it is subscribed to only with the Zenoh camera (``vision.source = "sim"``,
+    unit tests), "" always; ``what``: one line for the docs.
     """
 
     publisher: str
@@ -204,8 +204,8 @@ TOPICS: Final[tuple[Topic, ...]] = (
     Topic("vision", "estimate", Estimate, (("planner", 16), ("recorder", _RECORDER)),
           priority="interactive_high", what="the pose estimate of a wake, or why none"),
     Topic("vision", "camera", PowerCommand, (("simplant", 16), ("recorder", _RECORDER)),
-          priority="interactive_high", camera="zenoh",
-          what="camera on / off requests to simplant"),
+          priority="interactive_high",
+          what="camera on / off requests to simplant (sent only with the Zenoh camera)"),
     Topic("vision", "frame", Frame, (("recorder", _FRAMES),),
           priority="data", congestion="drop", express=False,
           what="the frame of each wake, JPEG (the pilot's view)"),
