@@ -15,10 +15,10 @@ import pytest
 from common.config import default_config
 from common.procs import free_tcp_ports
 from seaservo.demo import run_distributed
+from seaservo.loop.mission import run_mission
+from seaservo.loop.vision import VisionMeasurer
 from seaservo.report import build_summary
-from seaservo.sim import run_mission
 from services.recorder.telemetry import Telemetry, open_stream, rerun_executable
-from services.vision.pipeline import VisionMeasurer
 
 DURATION = 45.0
 

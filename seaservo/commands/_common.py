@@ -19,7 +19,7 @@ from common.config import Config
 from common.config_layers import ENV_VAR, Layer, build_layered, user_layers
 
 if TYPE_CHECKING:
-    from seaservo.sim import Measurer
+    from seaservo.loop.mission import Measurer
 
 
 def add_config_arguments(parser: argparse.ArgumentParser, config_help: str | None = None) -> None:
@@ -91,7 +91,7 @@ def measurer_for(args: argparse.Namespace, cfg: Config) -> Measurer | None:
     """Return the vision measurer when --vision is given, else None (true state)."""
     if not getattr(args, "vision", False):
         return None
-    from services.vision.pipeline import VisionMeasurer
+    from seaservo.loop.vision import VisionMeasurer
 
     return VisionMeasurer(cfg, seed=cfg.scenario.seed)
 

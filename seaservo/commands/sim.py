@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -20,11 +19,10 @@ from seaservo.commands._common import (
 )
 
 if TYPE_CHECKING:
-    from services.recorder.simlog import SimTelemetry
+    from seaservo.loop.mission import StepHook
+    from seaservo.loop.telemetry import SimTelemetry
 
 HELP = "Run the closed loop in one process; write summary.json, trajectory.csv and plots."
-
-StepHook = Callable[..., None]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,17 +39,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def progress_hook(cfg: Config, progress: Progress, then: StepHook | None = None) -> StepHook:
-    """Return an ``on_step`` hook of :func:`seaservo.sim.run_mission` that shows the
-    progress (mission time, error to x_d, triggers so far) and then calls ``then``."""
+    """Return an ``on_step`` hook of :func:`seaservo.loop.mission.run_mission` that shows
+    the progress (mission time, error to x_d, triggers so far) and then calls ``then``."""
     triggers = 0
     dt, x_d = cfg.scenario.dt, cfg.scenario.x_d
 
-    def on_step(k: int, x_next: Any, V: Any, plan: Any) -> None:
+    def on_step(k: int, x_next: Any, cmd: Any, plan: Any, measurement: Any) -> None:
         nonlocal triggers
         triggers += plan is not None
         progress.update((k + 1) * dt, error_to(list(x_next), x_d), triggers)
         if then is not None:
-            then(k, x_next, V, plan)
+            then(k, x_next, cmd, plan, measurement)
 
     return on_step
 
@@ -59,23 +57,20 @@ def progress_hook(cfg: Config, progress: Progress, then: StepHook | None = None)
 def run(args: argparse.Namespace) -> int:
     """Run one mission; return 0 when it converged without any constraint violation,
     1 otherwise."""
+    from seaservo.loop.mission import run_mission
     from seaservo.report import print_table, write_run
-    from seaservo.sim import run_mission
 
     overrides = {"trigger.policy": args.policy} if args.policy else {}
     cfg = config_from_args(args, **overrides)
     measurer = measurer_for(args, cfg)
-    telemetry = _telemetry(args, cfg, measurer)
+    telemetry = _telemetry(args, cfg)
     progress = Progress(cfg.trigger.policy, cfg.scenario.duration_s, quiet=args.quiet)
     if telemetry is None:
         result = run_mission(cfg, measurer=measurer, on_step=progress_hook(cfg, progress))
     else:
         try:
-            result = run_mission(
-                cfg,
-                measurer=telemetry.measurer,
-                on_step=progress_hook(cfg, progress, telemetry.on_step),
-            )
+            hook = progress_hook(cfg, progress, telemetry.on_step)
+            result = run_mission(cfg, measurer=measurer, on_step=hook)
         finally:
             telemetry.close()
     progress.done()
@@ -98,16 +93,16 @@ def run(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
-def _telemetry(args: argparse.Namespace, cfg: Config, measurer: Any) -> SimTelemetry | None:
+def _telemetry(args: argparse.Namespace, cfg: Config) -> SimTelemetry | None:
     """Return the step logger into OUT/recording.rrd and/or a live viewer, or None."""
     if args.no_recording and args.viewer is None:
         return None
+    from seaservo.loop.telemetry import SimTelemetry
     from seaservo.viewer import viewer_url
-    from services.recorder.simlog import SimTelemetry
     from services.recorder.telemetry import Telemetry, open_stream
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rrd = None if args.no_recording else str(out / "recording.rrd")
     stream = open_stream(rrd, viewer_url(args.viewer))
-    return SimTelemetry(cfg, Telemetry(cfg, stream), measurer)
+    return SimTelemetry(cfg, Telemetry(cfg, stream))

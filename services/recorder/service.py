@@ -74,8 +74,10 @@ class RecorderService:
         self.stop = stop or threading.Event()
         self.received: Counter[str] = Counter()
         self._lock = threading.Lock()
-        self.inbox: Inbox[Message] = Inbox(maxsize=100_000)
-        self.frames: Inbox[Frame] = Inbox(maxsize=64)
+        self.inbox: Inbox[Message] = Inbox(
+            maxsize=keys.inbox_depth("simplant", "truth", "recorder")
+        )
+        self.frames: Inbox[Frame] = Inbox(maxsize=keys.inbox_depth("vision", "frame", "recorder"))
         self._last_health = 0.0
         vid = cfg.bus.vehicle_id
         small: list[tuple[str, type[Message]]] = [
@@ -100,12 +102,12 @@ class RecorderService:
     def _live_camera(self) -> None:
         """Log the camera stream ``recorder.camera_stream`` at ``recorder.camera_hz``:
         its keyframes only (own thread until ``stop``)."""
-        from services.vision.stream import StreamSettings, StreamSource
+        from common.video import StreamSettings, StreamSource
 
         cfg = self.cfg
         src = StreamSource(
             cfg.recorder.camera_stream,
-            StreamSettings.from_config(cfg.vision),
+            StreamSettings.from_config(cfg.stream),
             cfg.camera.width,
             cfg.camera.height,
         )
@@ -153,7 +155,7 @@ class RecorderService:
 
     def _health(self) -> None:
         t = now()
-        if t - self._last_health < self.cfg.planner.health_period_s:
+        if t - self._last_health < self.cfg.services.health_period_s:
             return
         self._last_health = t
         s = self.stats()

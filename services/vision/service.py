@@ -11,7 +11,7 @@ Frame sources (``vision.source``):
 
 - a camera stream (``rtsp://...``, ``rtp://HOST:PORT``, ``sdp:PATH``): H.264 as a
   BlueROV2 sends it, one persistent connection for the whole run
-  (``services.vision.stream``). Asleep, only the compressed packets since the last
+  (``common.video``). Asleep, only the compressed packets since the last
   keyframe are kept, nothing is decoded; at a wake the newest frame is decoded from them.
   A lost stream is reconnected with a backoff; a wake while it is down is answered at once
   with ``Estimate(ok=False, reason="camera_unavailable")`` and an alarm in Health;
@@ -45,13 +45,13 @@ from common.clock import StepClock, now, process_cpu_ms
 from common.config import Config
 from common.messages import CAMERA_UNAVAILABLE, Estimate, Frame, Health, PowerCommand
 from common.service_main import StopEvent, serve
+from common.video import StreamSettings, StreamSource, is_stream_spec
 from services.vision.estimator import (
-    NoEstimate,
     PoseEstimate,
     PoseEstimator,
+    estimate_message,
     use_one_opencv_thread,
 )
-from services.vision.stream import StreamSettings, StreamSource, is_stream_spec
 
 __all__ = ["VisionService", "frame_image", "main"]
 
@@ -102,8 +102,12 @@ class VisionService:
         self.wake_id = 0
         self.predicted: list[float] | None = None
         self.done = False  # an ok estimate of this wake was sent
-        self.power: Inbox[PowerCommand] = Inbox(maxsize=16)
-        self.frames: Inbox[Frame] = Inbox(maxsize=2)  # only the newest frames matter
+        self.power: Inbox[PowerCommand] = Inbox(
+            maxsize=keys.inbox_depth("planner", "power", "vision")
+        )
+        self.frames: Inbox[Frame] = Inbox(
+            maxsize=keys.inbox_depth("simplant", "frame", "vision")
+        )  # only the newest frames matter
         self.source_kind = cfg.vision.source
         self._source: Any = None
         sc = cfg.scenario
@@ -113,7 +117,7 @@ class VisionService:
         if is_stream_spec(self.source_kind):
             self.stream = StreamSource(
                 self.source_kind,
-                StreamSettings.from_config(cfg.vision),
+                StreamSettings.from_config(cfg.stream),
                 cfg.camera.width,
                 cfg.camera.height,
             )
@@ -191,29 +195,11 @@ class VisionService:
         monotonic s) and return the Estimate message for the current wake."""
         self.counters["frames_processed"] += 1
         result = self.estimator.estimate(image, self.predicted)
-        if isinstance(result, PoseEstimate):
-            self.counters["estimates_ok"] += 1
-            return Estimate(
-                stamp=now(),
-                k=k,
-                ok=True,
-                wake_id=self.wake_id,
-                frame_stamp=frame_stamp,
-                state=[float(v) for v in result.x],
-                covariance=[float(v) for v in np.asarray(result.covariance).ravel()],
-                reproj_px=float(result.reproj_px),
-                n_corners=int(result.n_corners),
-                range_m=float(result.range_m),
-            )
-        assert isinstance(result, NoEstimate)
-        self.counters["estimates_failed"] += 1
-        return Estimate(
-            stamp=now(),
-            k=k,
-            ok=False,
-            wake_id=self.wake_id,
-            frame_stamp=frame_stamp,
-            reason=str(result.reason.value),
+        self.counters[
+            "estimates_ok" if isinstance(result, PoseEstimate) else "estimates_failed"
+        ] += 1
+        return estimate_message(
+            result, stamp=now(), k=k, wake_id=self.wake_id, frame_stamp=frame_stamp
         )
 
     def _handle_frame(self, frame: Frame) -> None:
@@ -359,7 +345,7 @@ class VisionService:
 
     def _health(self) -> None:
         t = now()
-        if t - self._last_health < self.cfg.planner.health_period_s:
+        if t - self._last_health < self.cfg.services.health_period_s:
             return
         self._last_health = t
         alarms = self._alarms()
@@ -397,7 +383,7 @@ class VisionService:
                     # health period, not per slice: each wake-up of an idle process costs
                     # ~0.3 ms of CPU on the machine of docs/performance.md).
                     # (+1 ms: wake just after the Health is due, not just before it)
-                    due = self._last_health + self.cfg.planner.health_period_s - now()
+                    due = self._last_health + self.cfg.services.health_period_s - now()
                     waited = self.power.get(timeout=min(max(due, 0.0), _ASLEEP_WAIT_MAX_S) + 1e-3)
                     if waited is not None:
                         self._apply_power(waited)
