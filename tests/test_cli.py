@@ -92,3 +92,18 @@ def test_quiet_prints_nothing_but_the_exit_code_says_how_it_went(tmp_path: Path)
     assert done.stdout == "" and done.stderr == ""
     summary = json.loads((tmp_path / "s" / "summary.json").read_text())
     assert done.returncode == (0 if summary["converged"] else 1)
+
+
+def test_demo_json_is_the_summary_of_each_run_and_the_progress_is_on_stderr(
+    tmp_path: Path,
+) -> None:
+    out = tmp_path / "d"
+    done = _seaservo("demo", "--policy", "periodic", "--duration", "4", "--startup", "6",
+                     "--json", "--out", str(out))  # fmt: skip
+    shown = json.loads(done.stdout)  # nothing but the JSON on stdout
+    assert done.returncode == (0 if shown["ok"] else 1), done.stderr
+    (run,) = shown["runs"]
+    assert run["policy"] == "periodic" and run["plans"]["planner"] >= run["solves"] > 0
+    assert run["plans"]["foreign"] == 0 and shown["plots"][0].endswith("states.png")
+    lines = [ln for ln in done.stderr.splitlines() if ln.startswith("periodic: mission")]
+    assert lines and lines[-1].startswith("periodic: mission   4.0 / 4 s, error ")

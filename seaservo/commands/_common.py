@@ -123,7 +123,7 @@ def print_json(value: Any) -> None:
     """Print ``value`` as JSON on stdout (NaN -> null, arrays -> lists)."""
     from seaservo.report import _jsonable
 
-    print(json.dumps(_jsonable(value), indent=2, allow_nan=False))
+    print(json.dumps(_jsonable(value), indent=2, allow_nan=False, default=str))
 
 
 class Progress:
@@ -157,8 +157,9 @@ class Progress:
     def line(self, t_s: float, error: float | None, triggers: int) -> str:
         """Return the progress text at mission time ``t_s``."""
         err = "-" if error is None else f"{error:.3f}"
+        t = min(max(0.0, t_s), self.duration_s)  # a distributed run goes on a little
         return (
-            f"{self.label}: mission {max(0.0, t_s):5.1f} / {self.duration_s:.0f} s,"
+            f"{self.label}: mission {t:5.1f} / {self.duration_s:.0f} s,"
             f" error {err} m, {triggers} triggers"
         )
 

@@ -137,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
 
         plots = write_plots([out / p / RECORDING for p in policies], out / "plots")
     if args.json:
-        print_json({"ok": ok, "out": str(out), "runs": summaries, "plots": plots})
+        print_json({"ok": ok, "out": str(out), "runs": summaries, "plots": list(map(str, plots))})
         return 0 if ok else 1
     if not args.quiet:
         print_table(summaries)
