@@ -48,22 +48,59 @@ __all__ = [
 _PR_SET_PDEATHSIG = 1
 
 
-def free_tcp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
-    """Return ``n`` distinct TCP ports on ``host`` that were free a moment ago.
+#: Ports are picked below the kernel's ephemeral range (``ip_local_port_range``, whose
+#: low end is usually 32768), where no outgoing connection's source port lands: a port
+#: picked here and released cannot be taken by a Zenoh peer's or a client's connect()
+#: before the process it was picked for binds it (the kernel's bind(0) picks from that very
+#: range, and did collide once in a full test run). Parallel pickers still meet at random,
+#: about one chance in 20,000 per port.
+_PICK_LOW = 12000
 
-    All ``n`` sockets are held open together while choosing, so the ports differ; another
-    process could still take one before it is used (rare; tests retry nothing).
-    """
+
+def _ephemeral_low() -> int:
+    """Return the low end of the kernel's ephemeral port range (32768 if unreadable)."""
+    try:
+        text = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text()
+        return int(text.split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
+def _pick_ports(n: int, kind: int, host: str) -> list[int]:
+    """Return ``n`` distinct ports of socket ``kind`` on ``host``, each bound a moment ago
+    (all held together while choosing), drawn at random below the ephemeral range; falls
+    back to the kernel's choice where that range starts too low."""
+    import random
+
+    high = _ephemeral_low()
+    rng = random.SystemRandom()
     socks: list[socket.socket] = []
     try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-            s.bind((host, 0))
+        tries = 0
+        while len(socks) < n:
+            tries += 1
+            s = socket.socket(socket.AF_INET, kind)
+            port = rng.randrange(_PICK_LOW, high) if high > _PICK_LOW + 1000 and tries < 200 else 0
+            try:
+                s.bind((host, port))
+            except OSError:
+                s.close()
+                continue
             socks.append(s)
         return [s.getsockname()[1] for s in socks]
     finally:
         for s in socks:
             s.close()
+
+
+def free_tcp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
+    """Return ``n`` distinct TCP ports on ``host`` that were free a moment ago.
+
+    All ``n`` sockets are held open together while choosing, so the ports differ; they lie
+    below the ephemeral range, so no outgoing connection takes one meanwhile; another
+    picker could still choose the same one at random (rare; tests retry nothing).
+    """
+    return _pick_ports(n, socket.SOCK_STREAM, host)
 
 
 def peer_port_overrides() -> dict[str, Any]:
@@ -82,10 +119,9 @@ def peer_port_overrides() -> dict[str, Any]:
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:
-    """Return a UDP port on ``host`` that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
+    """Return a UDP port on ``host`` that was free a moment ago (below the ephemeral
+    range, as :func:`free_tcp_ports`)."""
+    return _pick_ports(1, socket.SOCK_DGRAM, host)[0]
 
 
 def stream_port_overrides() -> dict[str, Any]:

@@ -150,8 +150,9 @@ def test_recorder_shows_the_pilot_the_live_camera_at_a_low_rate(tmp_path: Path) 
         [sys.executable, "-m", "services.recorder", "--config", str(cfg_file), "--rrd", str(rrd)],
         stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
+    t0 = time.monotonic()
     try:
-        time.sleep(6.0)
+        time.sleep(9.0)
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=20.0) == 0, proc.stderr.read() if proc.stderr else ""
     finally:
@@ -160,8 +161,11 @@ def test_recorder_shows_the_pilot_the_live_camera_at_a_low_rate(tmp_path: Path) 
             proc.wait()
         sender.close()
     stats = json.loads(Path(f"{rrd}.stats.json").read_text())
+    ran_s = time.monotonic() - t0
     live = stats["received"].get("live_frames", 0)
-    # ~5 s of keyframes at 1 per s (the GOP) although 4 per s were allowed: keyframes only
-    assert 3 <= live <= 7, stats
+    # keyframes at 1 per s (the GOP) once the recorder has started (a few seconds on a
+    # loaded machine), although 4 per s were allowed: keyframes only, never more than one
+    # per second it ran
+    assert 3 <= live <= ran_s + 1, (ran_s, stats)
     assert stats["logged"]["Frame"] == live
     assert entity_rows(rrd)[ENTITY["image"]] == live
