@@ -15,9 +15,15 @@ the run-by-run medians):
 - ``first_control``: wake -> the first control of that plan leaves the actuator. The
   planner wakes ``planner.wake_lead_s`` (60 ms) before the trigger step so that this
   control leaves at its step start: this figure is the lead by design, and the margin
-  ``first_control - plan`` is how early the plan was ready.
+  ``first_control - plan`` is how early the plan was ready;
+- ``parts``: where ``plan`` goes, trigger by trigger (``seaservo.demo.trigger_latency_ms``):
+  the wake command's trip, frame wait, decode, detection, pose, vision's rest, the
+  estimate's trip, the solve and the planner's rest.
 
-``python -m bench.bench_trigger [--duration 20] [--repeats 2]``.
+``--compare`` runs the default and the variant without vision's pre-decode
+(``vision.predecode_lead_s = 0``) interleaved, one run of each per repeat.
+
+``python -m bench.bench_trigger [--duration 20] [--repeats 2] [--compare]``.
 """
 
 from __future__ import annotations
@@ -33,56 +39,99 @@ from typing import Any
 from bench.util import load1, machine_info
 from common.config import default_config
 
+#: ``--compare``: the variants run side by side (config tables over the defaults)
+COMPARE = {
+    "predecode": {},
+    "no predecode": {"vision": {"predecode_lead_s": 0.0}},
+}
 
-def run(duration_s: float = 20.0, repeats: int = 2, policy: str = "periodic") -> dict[str, Any]:
-    """Return the trigger latency figures (see the module docstring)."""
+
+def _run_once(table: dict[str, Any], policy: str, duration_s: float) -> dict[str, Any]:
+    """Return the figures of one distributed run with the config ``table``."""
     from seaservo.demo import run_distributed  # heavy imports only when used
 
-    info = machine_info()
-    runs: list[dict[str, Any]] = []
-    for _ in range(repeats):
-        with tempfile.TemporaryDirectory() as tmp:
-            load = load1()
-            s = run_distributed({}, Path(tmp), policy, duration_s=duration_s, recording=False)
-        lat = s["trigger_latency_ms"]
-        runs.append(
-            {
-                "load1_before": load,
-                "solves": s["solves"],
-                "vision_frames": s["vision_frames"],
-                "fallbacks": s["fallbacks"],
-                "neutral_commands": s.get("neutral_commands"),
-                "plan": lat["plan"],
-                "plan_after_frame": lat["plan_after_frame"],
-                "first_control": lat["first_control"],
-                "solve": s["solve_ms"],
-            }
-        )
-    parts = ("plan", "plan_after_frame", "first_control", "solve")
+    with tempfile.TemporaryDirectory() as tmp:
+        load = load1()
+        s = run_distributed(table, Path(tmp), policy, duration_s=duration_s, recording=False)
+    lat = s["trigger_latency_ms"]
+    return {
+        "load1_before": load,
+        "solves": s["solves"],
+        "vision_frames": s["vision_frames"],
+        "fallbacks": s["fallbacks"],
+        "neutral_commands": s.get("neutral_commands"),
+        "plan": lat["plan"],
+        "plan_after_frame": lat["plan_after_frame"],
+        "first_control": lat["first_control"],
+        "solve": s["solve_ms"],
+        "parts": lat.get("parts", {}),
+    }
 
-    def pooled(part: str, key: str) -> float:
-        # per-run medians are robust; the pooled figure is their median, p95 the worst run's
-        vals = [r[part][key] for r in runs]
+
+def _summary(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Return the pooled figures of ``runs``: the median of the run medians, p95 and max
+    of the worst run; ``parts`` likewise per part of the breakdown."""
+
+    def pooled(figs: list[dict[str, float]], key: str) -> float:
+        vals = [f[key] for f in figs if f.get("n", 1)]
+        if not vals:
+            return float("nan")
         return round(max(vals) if key in ("p95", "max") else sorted(vals)[len(vals) // 2], 3)
 
-    summary = {part: {key: pooled(part, key) for key in ("median", "p95", "max")} for part in parts}
+    keys3 = ("median", "p95", "max")
+    parts = ("plan", "plan_after_frame", "first_control", "solve")
+    summary: dict[str, Any] = {
+        part: {key: pooled([r[part] for r in runs], key) for key in keys3} for part in parts
+    }
     summary["frame_wait"] = {
         "median": round(summary["plan"]["median"] - summary["plan_after_frame"]["median"], 3)
     }
     summary["slack"] = {
         "median": round(summary["first_control"]["median"] - summary["plan"]["median"], 3)
     }
+    names = [n for n in runs[0].get("parts", {})]
+    summary["parts"] = {
+        n: {key: pooled([r["parts"][n] for r in runs], key) for key in keys3} for n in names
+    }
+    return summary
+
+
+def run(
+    duration_s: float = 20.0,
+    repeats: int = 2,
+    policy: str = "periodic",
+    variants: dict[str, dict[str, Any]] | None = None,
+) -> dict[str, Any]:
+    """Return the trigger latency figures (see the module docstring).
+
+    ``variants`` (name -> config table over the defaults) run interleaved, one run of each
+    per repeat, so that they meet the same load; the first one's figures are the result's
+    ``runs`` and ``summary``, every one's under ``variants``.
+    """
+    info = machine_info()
+    variants = variants or {"default": {}}
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in variants}
+    for _ in range(repeats):
+        for name, table in variants.items():
+            runs[name].append(_run_once(table, policy, duration_s))
+    first = next(iter(variants))
     lead_ms = default_config().planner.wake_lead_s * 1000.0
     info["loadavg_after"] = [round(v, 2) for v in os.getloadavg()]
-    return {
+    result: dict[str, Any] = {
         "machine": info,
         "policy": policy,
         "duration_s": duration_s,
         "repeats": repeats,
         "wake_lead_ms": lead_ms,
-        "runs": runs,
-        "summary": summary,
+        "runs": runs[first],
+        "summary": _summary(runs[first]),
     }
+    if len(variants) > 1:
+        result["variants"] = {
+            name: {"config": variants[name], "runs": runs[name], "summary": _summary(runs[name])}
+            for name in variants
+        }
+    return result
 
 
 def report(result: dict[str, Any]) -> str:
@@ -91,9 +140,15 @@ def report(result: dict[str, Any]) -> str:
         f"{result['repeats']} x {result['duration_s']} s, {result['policy']}, wake lead "
         f"{result['wake_lead_ms']:.0f} ms; ms median / p95 (worst run) / max"
     ]
-    for part, s in result["summary"].items():
-        figs = " / ".join(f"{s[k]:.2f}" for k in ("median", "p95", "max") if k in s)
-        lines.append(f"  {part:18s} {figs}")
+    for name, var in (result.get("variants") or {"": result}).items():
+        if name:
+            lines.append(f" {name}:")
+        summary = var["summary"]
+        for part, s in [*summary.items(), *summary.get("parts", {}).items()]:
+            if part == "parts":
+                continue
+            figs = " / ".join(f"{s[k]:.2f}" for k in ("median", "p95", "max") if k in s)
+            lines.append(f"  {part:18s} {figs}")
     for i, r in enumerate(result["runs"]):
         lines.append(
             f"  run {i}: load {r['load1_before']}, solves {r['solves']}, plan median "
@@ -109,14 +164,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=20.0, help="mission length, s")
     ap.add_argument("--repeats", type=int, default=2, help="distributed runs")
     ap.add_argument("--no-save", action="store_true", help="do not write bench/results.json")
+    ap.add_argument(
+        "--compare",
+        action="store_true",
+        help="with and without vision's pre-decode, interleaved (key bench_trigger_compare)",
+    )
+    ap.add_argument("--policy", default="periodic", help="trigger policy (default periodic)")
     args = ap.parse_args(argv)
-    result = run(args.duration, args.repeats)
+    variants = COMPARE if args.compare else None
+    result = run(args.duration, args.repeats, args.policy, variants=variants)
     result["command"] = " ".join(["python -m bench.bench_trigger", *(argv or sys.argv[1:])])
     print(report(result))
     if not args.no_save:
         from bench.util import RESULTS, merge_results
 
-        merge_results(RESULTS, {"bench_trigger": result})
+        merge_results(
+            RESULTS, {"bench_trigger_compare" if args.compare else "bench_trigger": result}
+        )
     else:
         print(json.dumps(result["machine"]))
     return 0

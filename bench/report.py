@@ -364,6 +364,64 @@ def trigger_section(res: dict[str, Any]) -> str:
         rows.append(
             f"| {labels[key]} | {_f(s.get('median'))} | {_f(s.get('p95'))} | {_f(s.get('max'))} |"
         )
+    parts = res["summary"].get("parts") or {}
+    if parts:
+        rows += [
+            "",
+            "Where wake -> plan goes, trigger by trigger (each part's own median / p95 / max; per "
+            "trigger the parts add up to the whole):",
+            "",
+            "| part of wake -> plan | median ms | p95 ms | max ms |",
+            "|---|---:|---:|---:|",
+        ]
+        for key, s in parts.items():
+            rows.append(
+                f"| {PART_LABELS.get(key, key)} | {_f(s.get('median'))} | {_f(s.get('p95'))} "
+                f"| {_f(s.get('max'))} |"
+            )
+    return "\n".join(rows)
+
+
+#: The rows of the wake -> plan breakdown (``seaservo.demo.TRIGGER_PARTS``).
+PART_LABELS = {
+    "power_rx": "wake command's trip to vision (transport)",
+    "frame_wait": "frame wait",
+    "decode": "decode (the stream's packets since the last decode)",
+    "detect": "detection (marker, corners)",
+    "pose": "pose (fit, covariance)",
+    "vision_other": "vision's rest (message)",
+    "estimate_rx": "estimate's trip to the planner (transport)",
+    "solve": "solve (Plan.solve_ms)",
+    "planner_other": "planner's rest (predict, gate, candidate, trigger rule, checks, message)",
+}
+
+
+def trigger_compare_section(res: dict[str, Any]) -> str:
+    """Return the side-by-side table of ``bench_trigger --compare`` (ms, ratios)."""
+    variants = res.get("variants") or {}
+    names = list(variants)
+    if len(names) < 2:
+        return ""
+    base = variants[names[-1]]["summary"]
+    rows = [
+        f"`{res.get('command', 'python -m bench.bench_trigger --compare')}`: policy "
+        f"{res['policy']}, {res['repeats']} x {res['duration_s']:.0f} s per variant, interleaved "
+        "(one run of each per repeat); loads at the starts: "
+        + ", ".join(_f(r["load1_before"]) for v in variants.values() for r in v["runs"])
+        + ".",
+        "",
+        "| part | " + " | ".join(f"{n} median ms" for n in names) + f" | ratio to {names[-1]} |",
+        "|---|" + "---:|" * (len(names) + 1),
+    ]
+    keys_ = ["plan", *base.get("parts", {})]
+    for key in keys_:
+        vals = [
+            (v["summary"].get(key) or v["summary"].get("parts", {}).get(key) or {}).get("median")
+            for v in variants.values()
+        ]
+        ratio = vals[0] / vals[-1] if vals[0] is not None and vals[-1] else None
+        label = "wake -> plan" if key == "plan" else PART_LABELS.get(key, key)
+        rows.append(f"| {label} | " + " | ".join(_f(v) for v in vals) + f" | {_f(ratio)} |")
     return "\n".join(rows)
 
 
@@ -486,6 +544,11 @@ SECTIONS: tuple[tuple[str, str, Callable[[dict[str, Any]], str]], ...] = (
     ("bench_bus", "Zenoh message latency, one host", bus_section),
     ("bench_stream", "Camera stream: vision asleep and awake", stream_section),
     ("bench_trigger", "Trigger latency, distributed system", trigger_section),
+    (
+        "bench_trigger_compare",
+        "Trigger latency with and without vision's pre-decode",
+        trigger_compare_section,
+    ),
     ("bench_missions", "Per mission: periodic against self-triggered", missions_section),
     ("bench_sweep", "Savings against the disturbance bound, sigma, N and J_ub", sweep_section),
     ("bench_nmpc_variants", "NMPC solver variants (run of record of `--all`)", variants_section),

@@ -154,12 +154,14 @@ class Vision(_Section):
     """Frame source of the vision service (``source``: "sim", "device:N", "file:PATH",
     "rtsp://...", "rtp://HOST:PORT" or "sdp:PATH"), how a network stream is read
     (``stream_*`` and ``rtsp_transport``, common/video.py), the frames it shows the
-    pilot (``wake_frames``), and the pose estimator settings (services/vision/estimator.py,
-    docs/vision.md)."""
+    pilot (``wake_frames``), how long before the next wake's step it decodes a stream's
+    kept packets (``predecode_lead_s``, s; 0 off), and the pose estimator settings
+    (services/vision/estimator.py, docs/vision.md)."""
 
     source: str
     wake_frames: bool
     wake_frame_quality: int
+    predecode_lead_s: float
     refine: Literal["edges", "subpix", "contour", "none"]
     pose: Literal["4dof", "6dof"]
     max_reproj_px: float
@@ -1069,6 +1071,12 @@ def _validate_vision(cfg: Config) -> None:
     _require(vis.edge_margin_px >= 0.0, "'vision.edge_margin_px' must be >= 0")
     _require(vis.roi_margin >= 0.0, "'vision.roi_margin' must be >= 0")
     _require(vis.roi_min_px >= 16, "'vision.roi_min_px' must be >= 16")
+    lead = cfg.planner.wake_lead_s
+    _require(
+        vis.predecode_lead_s == 0.0 or lead < vis.predecode_lead_s <= 1.0,
+        f"'vision.predecode_lead_s' must be 0 (off) or in (planner.wake_lead_s = {lead:g}, 1] s, "
+        f"got {vis.predecode_lead_s}",
+    )
     if cam.calibration_file:
         _validate_calibration(cfg)
 

@@ -197,6 +197,10 @@ class Estimate(Message, tag="estimate", kw_only=True):
     variances or the full 4x4 matrix row-major (m^2, rad^2), ``reproj_px`` the RMS
     reprojection error (px), ``n_corners`` the corners used, ``range_m`` the distance to
     the target (m). When not ``ok``: ``reason`` says why; ``state`` may be empty.
+    ``timing_ms`` says where vision's time for it went (ms, each >= 0; empty when not
+    measured): ``power_rx`` the wake command's trip from its stamp to vision, ``frame_wait``
+    waiting for a frame, ``decode`` decoding the stream, ``detect`` the marker detection
+    and corner refinement, ``pose`` the pose fit and its covariance.
     """
 
     ok: bool
@@ -208,6 +212,7 @@ class Estimate(Message, tag="estimate", kw_only=True):
     n_corners: int = 0
     range_m: float = 0.0
     reason: str = ""
+    timing_ms: dict[str, float] = {}
 
     def __post_init__(self) -> None:
         self._check_header()
@@ -216,6 +221,11 @@ class Estimate(Message, tag="estimate", kw_only=True):
         _nonneg("range_m", self.range_m)
         _nonneg("n_corners", self.n_corners)
         _text("reason", self.reason)
+        if len(self.timing_ms) > MAX_ITEMS:
+            _fail("shape", f"more than {MAX_ITEMS} timing_ms entries")
+        for name, ms in self.timing_ms.items():
+            _text("timing_ms name", name, empty=False)
+            _nonneg(f"timing_ms[{name}]", ms)
         if self.ok:
             _state("state", self.state)
             _vector("covariance", self.covariance, (4, 16))

@@ -54,6 +54,7 @@ from seaservo.report import build_summary
 __all__ = [
     "PILOTLESS",
     "SERVICES",
+    "TRIGGER_PARTS",
     "DistributedRecord",
     "awake_windows",
     "estimates_outside_wake",
@@ -93,6 +94,8 @@ class DistributedRecord:
     plan_sources: list[str | None] = field(default_factory=list)
     sessions: dict[str, set[str]] = field(default_factory=dict)
     estimates: list[Estimate] = field(default_factory=list)
+    #: when each of ``estimates`` arrived here (monotonic s)
+    estimate_arrivals: list[float] = field(default_factory=list)
     power: list[PowerCommand] = field(default_factory=list)
     health: dict[str, Health] = field(default_factory=dict)
     health_log: list[Health] = field(default_factory=list)  # every Health, in order
@@ -116,8 +119,10 @@ class DistributedRecord:
             self.plan_sources.append(source)
 
     def on_estimate(self, m: Estimate) -> None:
+        t = now()
         with self.lock:
             self.estimates.append(m)
+            self.estimate_arrivals.append(t)
 
     def on_power(self, m: PowerCommand) -> None:
         with self.lock:
@@ -292,20 +297,45 @@ def awake_windows(rec: DistributedRecord) -> list[tuple[float, float]]:
     return windows
 
 
-def trigger_latency_ms(rec: DistributedRecord) -> dict[str, dict[str, float]]:
+#: The parts of a trigger's wake -> plan latency, in their order (trigger_latency_ms).
+TRIGGER_PARTS = (
+    "power_rx",
+    "frame_wait",
+    "decode",
+    "detect",
+    "pose",
+    "vision_other",
+    "estimate_rx",
+    "solve",
+    "planner_other",
+)
+
+
+def trigger_latency_ms(rec: DistributedRecord) -> dict[str, Any]:
     """Return the latency figures of the triggers, ms (median, p95, max, n):
 
     - ``plan``: from the planner's wake to its plan leaving it (frame, estimate, solve);
     - ``plan_after_frame``: the same without the wait for the frame (exposure, render);
     - ``first_control``: from the wake to the first control of that plan leaving the
       actuator. The planner wakes ``planner.wake_lead_s`` before the step so that this
-      control leaves at its step start: this figure is about the lead, by design.
+      control leaves at its step start: this figure is about the lead, by design;
+    - ``parts``: where ``plan`` goes, per trigger (each part's own median, p95, max):
+      ``power_rx`` (the wake command's trip to vision), ``frame_wait``, ``decode``,
+      ``detect``, ``pose`` (vision's ``Estimate.timing_ms``), ``vision_other`` (the rest
+      of vision's time until its estimate's stamp), ``estimate_rx`` (the estimate's trip,
+      to this observer: the planner's peer on the same host), ``solve``
+      (``Plan.solve_ms``) and ``planner_other`` (predict, jump gate, candidate, trigger
+      rule, checks, the message). Per trigger they add up to ``plan``.
     """
     by_k = {p.k: (p.stamp, p.wake_id) for p in rec.power if p.state == "awake"}
     frame_of = {e.wake_id: e.frame_stamp for e in rec.estimates if e.ok}
+    ok_of = {
+        e.wake_id: (e, t) for e, t in zip(rec.estimates, rec.estimate_arrivals, strict=True) if e.ok
+    }
     plan_ms: list[float] = []
     after_frame_ms: list[float] = []
     first_ms: list[float] = []
+    parts: dict[str, list[float]] = {name: [] for name in TRIGGER_PARTS}
     for p in rec.own_plans()[0]:
         if p.k_start not in by_k:
             continue
@@ -313,6 +343,15 @@ def trigger_latency_ms(rec: DistributedRecord) -> dict[str, dict[str, float]]:
         plan_ms.append((p.stamp - t_wake) * 1000.0)
         if wake_id in frame_of:
             after_frame_ms.append((p.stamp - frame_of[wake_id]) * 1000.0)
+        if wake_id in ok_of and ok_of[wake_id][0].timing_ms:
+            est, arrival = ok_of[wake_id]
+            vision = {n: est.timing_ms.get(n, 0.0) for n in TRIGGER_PARTS[:5]}
+            vision["vision_other"] = 1e3 * (est.stamp - t_wake) - sum(vision.values())
+            vision["estimate_rx"] = 1e3 * (arrival - est.stamp)
+            vision["solve"] = p.solve_ms
+            vision["planner_other"] = 1e3 * (p.stamp - arrival) - p.solve_ms
+            for name, ms in vision.items():
+                parts[name].append(ms)
         cmd = rec.commands.get(p.k_start)
         if cmd is not None and cmd.plan_id == p.plan_id:
             first_ms.append((cmd.stamp - t_wake) * 1000.0)
@@ -332,6 +371,7 @@ def trigger_latency_ms(rec: DistributedRecord) -> dict[str, dict[str, float]]:
         "plan": stats(plan_ms),
         "plan_after_frame": stats(after_frame_ms),
         "first_control": stats(first_ms),
+        "parts": {name: stats(v) for name, v in parts.items()},
     }
 
 

@@ -61,6 +61,12 @@ def test_out_of_range_value_is_refused() -> None:
         default_config(trigger__sigma=1.5)
 
 
+def test_a_predecode_lead_that_would_come_after_the_wake_is_refused() -> None:
+    with pytest.raises(ConfigError, match=r"vision\.predecode_lead_s.*wake_lead_s"):
+        default_config(vision__predecode_lead_s=0.05)  # the planner wakes 0.06 s ahead
+    assert default_config(vision__predecode_lead_s=0.0).vision.predecode_lead_s == 0.0
+
+
 def test_override_merges_over_defaults(tmp_path: Path) -> None:
     f = tmp_path / "c.toml"
     f.write_text("[mpc]\nN = 10\n")

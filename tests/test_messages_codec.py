@@ -54,6 +54,7 @@ def samples() -> list[Message]:
             reproj_px=0.4,
             n_corners=4,
             range_m=1.29,
+            timing_ms={"decode": 0.7, "detect": 3.1, "pose": 1.0},
         ),
         Estimate(stamp=1.1, k=3, ok=False, frame_stamp=0.99, reason="no tag detected"),
         Plan(
@@ -165,6 +166,7 @@ def test_nan_and_infinity_are_rejected_as_nonfinite(bad: float) -> None:
     assert kind_of(payload(est, state=[-1.2, bad, 0.1, 0.4]), Estimate) == "nonfinite"
     assert kind_of(payload(plan, controls=[[0.1, 0.0, bad], [0, 0, 0]]), Plan) == "nonfinite"
     assert kind_of(payload(plan, J=bad), Plan) == "nonfinite"
+    assert kind_of(payload(est, timing_ms={"detect": bad}), Estimate) == "nonfinite"
     assert kind_of(payload(truth, stamp=bad), Truth) == "nonfinite"
     assert kind_of(payload(cmd, u=bad), Command) == "nonfinite"
 
@@ -192,6 +194,8 @@ def test_out_of_range_values_are_rejected_as_range() -> None:
     assert kind_of(payload(power, state="dozing"), PowerCommand) == "range"
     assert kind_of(payload(cmd, u=0.1), Command) == "range"  # "neutral" but not zero
     assert kind_of(payload(msgs[2], reason=""), Estimate) == "range"
+    assert kind_of(payload(est, timing_ms={"decode": -0.5}), Estimate) == "range"
+    assert kind_of(payload(est, timing_ms={"": 1.0}), Estimate) == "range"
 
 
 def test_oversized_payloads_are_rejected_as_size_before_parsing() -> None:

@@ -101,3 +101,67 @@ def test_vision_on_a_stream_answers_at_once_while_the_camera_is_down_then_estima
         if sender is not None:
             sender.close()
         planner.close()
+
+
+def test_vision_decodes_the_kept_packets_before_the_next_wake_so_the_wake_decodes_few(
+    tmp_path: Path,
+) -> None:
+    port = free_udp_port()
+    t0 = now() + 2.0  # the mission clock: step k starts at t0 + 0.15 k
+    overrides = {
+        **peer_port_overrides(),
+        "vision.source": f"rtp://127.0.0.1:{port}",
+        "scenario.t0": t0,
+        "vision.predecode_lead_s": 0.1,
+        "services.health_period_s": 0.05,
+    }
+    cfg = build_config(None, overrides)
+    cfg_file = write_toml(tmp_path / "v.toml", nested(overrides))
+    vid = cfg.bus.vehicle_id
+    planner = open_session(cfg, "planner")
+    estimates: Inbox[Estimate] = Inbox(maxsize=100)
+    health: Inbox[Health] = Inbox(maxsize=100)
+    frames: Inbox[Frame] = Inbox(maxsize=10)
+    planner.subscribe(keys.estimate_key(vid), Estimate, estimates.put)
+    planner.subscribe(keys.health_key(vid, "vision"), Health, health.put)
+    planner.subscribe(keys.wake_frame_key(vid), Frame, frames.put)
+    sender = Sender(streamer(rtp_to=[f"127.0.0.1:{port}"])).start()
+    try:
+        with ProcessGroup([ServiceSpec("vision")], config=cfg_file, log_dir=tmp_path) as group:
+            group.wait_alive(planner, timeout=30.0)
+            ok = None
+            for wid in range(1, 40):  # until the stream's first keyframe decodes
+                planner.publish(keys.power_key(vid), wake(wid))
+                ok = first_match(estimates, lambda e, w=wid: e.wake_id == w, timeout=2.0)
+                if ok is not None and ok.ok:
+                    break
+                time.sleep(0.3)
+            assert ok is not None and ok.ok, ok
+            assert {"power_rx", "frame_wait", "decode", "detect", "pose"} <= set(ok.timing_ms)
+            assert all(v >= 0 for v in ok.timing_ms.values())
+            # asleep until a step 1.2 s ahead: vision decodes the group 0.1 s before it
+            k_next = int((now() + 1.2 - t0) / 0.15) + 1
+            t_wake = t0 + 0.15 * k_next - 0.06
+            planner.publish(keys.power_key(vid), PowerCommand(
+                stamp=now(), k=0, target="vision", state="asleep", wake_id=wid,
+                until_k=k_next))  # fmt: skip
+            # the wake frame was kept off the latency path and goes out at the asleep command
+            f = first_match(frames, lambda m: m.wake_id == wid, timeout=2.0)
+            assert f is not None and f.encoding == "jpeg"
+            time.sleep(max(0.0, t_wake - 0.02 - now()))
+            health.drain()
+            h = first_match(health, lambda m: m.state == "asleep", timeout=3.0)
+            assert h is not None and h.counters["predecodes"] == 1, h
+            decoded_before = h.counters["stream.decoded_frames"]
+            planner.publish(keys.power_key(vid), wake(wid + 1))
+            est = first_match(estimates, lambda e: e.wake_id == wid + 1, timeout=2.0)
+            assert est is not None and est.ok, est
+            health.drain()
+            h2 = first_match(health, lambda m: m.state == "asleep", timeout=3.0)
+            assert h2 is not None
+            # the wake decoded the packets since the pre-decode (a frame or two at 15 fps)
+            assert h2.counters["stream.decoded_frames"] - decoded_before <= 3, (h, h2)
+            assert group.stop()["vision"].returncode == 0
+    finally:
+        sender.close()
+        planner.close()

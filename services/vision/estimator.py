@@ -85,6 +85,7 @@ class NoEstimate:
     detail: str = ""
     roi_used: bool = False
     elapsed_ms: float = 0.0
+    detect_ms: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -97,7 +98,9 @@ class PoseEstimate:
     the distance camera - target centre (m); ``roi_used`` True if found in the region of
     interest of the predicted pose; ``ambiguity_ratio`` the error ratio best / other of the
     two planar solutions (near 1: ambiguous); ``used_prediction`` True if the predicted
-    state chose between them; ``corners_px`` the refined corners (4 x (u, v)) in pixels.
+    state chose between them; ``corners_px`` the refined corners (4 x (u, v)) in pixels;
+    ``elapsed_ms`` the estimator's wall time, ``detect_ms`` the part of it until the
+    corners were found and refined (the rest is the pose fit and covariance).
     """
 
     state: tuple[float, float, float, float]
@@ -110,6 +113,7 @@ class PoseEstimate:
     used_prediction: bool
     corners_px: tuple[tuple[float, float], ...] = field(default=())
     elapsed_ms: float = 0.0
+    detect_ms: float = 0.0
 
     @property
     def x(self) -> FloatArray:
@@ -135,13 +139,21 @@ class _Candidate:
 
 
 def estimate_message(
-    result: PoseEstimate | NoEstimate, *, stamp: float, k: int, wake_id: int, frame_stamp: float
+    result: PoseEstimate | NoEstimate,
+    *,
+    stamp: float,
+    k: int,
+    wake_id: int,
+    frame_stamp: float,
+    timing_ms: dict[str, float] | None = None,
 ) -> Estimate:
     """Return the wire :class:`common.messages.Estimate` of ``result`` (the state in G, m
     and rad, its covariance, the fit; or the reason there is none): measured from the frame
     of step ``k`` exposed at ``frame_stamp`` for the wake ``wake_id``, built at ``stamp``
-    (s, the sender's clock). The one place the vision service and the one-process loop turn
-    an estimate into the message."""
+    (s, the sender's clock), with ``timing_ms`` (where vision's time went, ms; see
+    :class:`common.messages.Estimate`). The one place the vision service and the
+    one-process loop turn an estimate into the message."""
+    timing = {name: round(max(0.0, ms), 3) for name, ms in (timing_ms or {}).items()}
     if isinstance(result, PoseEstimate):
         return Estimate(
             stamp=stamp,
@@ -154,6 +166,7 @@ def estimate_message(
             reproj_px=float(result.reproj_px),
             n_corners=int(result.n_corners),
             range_m=float(result.range_m),
+            timing_ms=timing,
         )
     return Estimate(
         stamp=stamp,
@@ -162,6 +175,7 @@ def estimate_message(
         wake_id=wake_id,
         frame_stamp=frame_stamp,
         reason=str(result.reason.value),
+        timing_ms=timing,
     )
 
 
@@ -213,6 +227,8 @@ class PoseEstimator:
         self._params = params
         self._open_kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
         self._detector = cv2.aruco.ArucoDetector(aruco_dictionary(self.layout.dictionary), params)
+        #: when the current estimate's corners were found (perf_counter s; :meth:`_accept`)
+        self._t_detected: float | None = None
 
     # -- public ------------------------------------------------------------------------------
 
@@ -225,14 +241,17 @@ class PoseEstimator:
         two planar solutions.
         """
         start = time.perf_counter()
+        self._t_detected = None
         try:
             result = self._estimate(frame, predicted)
         except cv2.error as exc:  # a corrupt frame that OpenCV refuses
             result = NoEstimate(Reason.WRONG_SIZE, f"OpenCV refused the frame: {exc.err}")
-        elapsed = 1e3 * (time.perf_counter() - start)
+        end = time.perf_counter()
+        elapsed = 1e3 * (end - start)
+        detect = 1e3 * ((self._t_detected or end) - start)
         if isinstance(result, NoEstimate):
-            return NoEstimate(result.reason, result.detail, result.roi_used, elapsed)
-        return PoseEstimate(**{**result.__dict__, "elapsed_ms": elapsed})
+            return NoEstimate(result.reason, result.detail, result.roi_used, elapsed, detect)
+        return PoseEstimate(**{**result.__dict__, "elapsed_ms": elapsed, "detect_ms": detect})
 
     # -- steps -------------------------------------------------------------------------------
 
@@ -341,6 +360,7 @@ class PoseEstimator:
     ) -> PoseEstimate | NoEstimate:
         """Return the pose of refined full-frame ``corners`` (ideal pixels), or why it is
         refused."""
+        self._t_detected = time.perf_counter()  # detection and refinement end here
         if not self.intrinsics.contains(self.intrinsics.distort(corners), self.vis.edge_margin_px):
             return NoEstimate(
                 Reason.PARTIAL_TARGET, "a marker corner is at the image border", roi_used

@@ -28,6 +28,7 @@ camera. Health counts the CPU the process spent asleep and awake (``cpu_ms.*``,
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -124,7 +125,17 @@ class VisionService:
             self.counters["camera_unavailable"] = 0
         self._publish_frames = cfg.vision.wake_frames and self.source_kind != "sim"
         self._frame_sent_in_wake = False
+        #: the wake frame kept for after the wake (image, estimate): its JPEG encode and
+        #: publication wait until the planner's asleep command, off the latency path
+        self._pending_frame: tuple[Any, Estimate] | None = None
         self.counters["wake_frames"] = 0
+        #: where the time of the current wake goes (ms, Estimate.timing_ms)
+        self._timing: dict[str, float] = {}
+        #: when to decode the stream's kept packets ahead of the next wake (monotonic s)
+        self._predecode_at: float | None = None
+        self._predecoding = False
+        if self.stream is not None:
+            self.counters["predecodes"] = 0
         # CPU accounting per power state (ms): process CPU (all threads) and wall time
         self._acct_state = "asleep"
         self._acct_cpu = time.process_time()
@@ -175,7 +186,15 @@ class VisionService:
             self._source = None
 
     def _apply_power(self, cmd: PowerCommand) -> None:
+        t = now()
         if cmd.state == "awake":
+            self._timing = {
+                "power_rx": max(0.0, 1e3 * (t - cmd.stamp)),
+                "frame_wait": 0.0,
+                "decode": 0.0,
+            }
+            self._predecode_at = None
+            self._flush_wake_frame()  # the last wake's, if no asleep command came between
             self.awake, self.done = True, False
             self._frame_sent_in_wake = False
             self.wake_id = cmd.wake_id
@@ -188,6 +207,11 @@ class VisionService:
                 self._camera(False, cmd.k)
             self.awake = False
             self.frames.drain()
+            self._flush_wake_frame()
+            lead = self.cfg.vision.predecode_lead_s
+            clock = self._clock
+            if self.stream is not None and clock is not None and lead > 0 and cmd.until_k >= 0:
+                self._predecode_at = clock.time_of(cmd.until_k) - lead
 
     # -- estimation -------------------------------------------------------------------
     def process(self, image: Any, k: int, frame_stamp: float) -> Estimate:
@@ -198,8 +222,18 @@ class VisionService:
         self.counters[
             "estimates_ok" if isinstance(result, PoseEstimate) else "estimates_failed"
         ] += 1
+        timing = {
+            **self._timing,
+            "detect": result.detect_ms,
+            "pose": max(0.0, result.elapsed_ms - result.detect_ms),
+        }
         return estimate_message(
-            result, stamp=now(), k=k, wake_id=self.wake_id, frame_stamp=frame_stamp
+            result,
+            stamp=now(),
+            k=k,
+            wake_id=self.wake_id,
+            frame_stamp=frame_stamp,
+            timing_ms=timing,
         )
 
     def _handle_frame(self, frame: Frame) -> None:
@@ -224,10 +258,18 @@ class VisionService:
     def _publish_estimate(self, est: Estimate, image: Any = None) -> None:
         self.bus.publish(keys.estimate_key(self.vid), est)
         if image is not None and self._publish_frames and (est.ok or not self._frame_sent_in_wake):
-            self._publish_wake_frame(image, est)
+            self._pending_frame = (image, est)  # encoded once the planner is done with it
+            self._frame_sent_in_wake = True
         if est.ok:
             self.done = True
             self._camera(False, est.k)
+
+    def _flush_wake_frame(self) -> None:
+        """Publish the kept wake frame, if any (at the asleep command, or before the next
+        wake if none came): its JPEG encode never competes with the planner's solve."""
+        pending, self._pending_frame = self._pending_frame, None
+        if pending is not None:
+            self._publish_wake_frame(*pending)
 
     def _publish_wake_frame(self, image: Any, est: Estimate) -> None:
         """Publish ``image`` (the frame ``est`` came from) as JPEG on ``vision/frame``."""
@@ -255,7 +297,6 @@ class VisionService:
         except ValueError as exc:  # a frame too large for the message: say so, go on
             log.warning("wake frame not published: %s", exc)
             return
-        self._frame_sent_in_wake = True
         self.counters["wake_frames"] += 1
 
     def _step_of(self, t: float) -> int:
@@ -282,9 +323,13 @@ class VisionService:
             )
             self.done = True  # nothing more for this wake; the planner retries
             return
+        t0 = now()
         frame = src.latest()
+        t1 = now()
+        self._timing["decode"] = self._timing.get("decode", 0.0) + 1e3 * (t1 - t0)
         if frame is None or frame.seq <= self._stream_seq:
             src.wait_packet(self._stream_seq, _SLICE_S)  # the next frame (or a keyframe)
+            self._timing["frame_wait"] = self._timing.get("frame_wait", 0.0) + 1e3 * (now() - t1)
             return
         self._stream_seq = frame.seq
         self._publish_estimate(
@@ -341,7 +386,23 @@ class VisionService:
         self._acct[f"cpu_ms.{self._acct_state}"] += 1e3 * (cpu - self._acct_cpu)
         self._acct[f"wall_ms.{self._acct_state}"] += 1e3 * (wall - self._acct_wall)
         self._acct_cpu, self._acct_wall = cpu, wall
-        self._acct_state = "awake" if self.awake and not self.done else "asleep"
+        awake = (self.awake and not self.done) or self._predecoding
+        self._acct_state = "awake" if awake else "asleep"
+
+    def _predecode(self) -> None:
+        """Decode the stream's kept packets ahead of the wake that ``_predecode_at`` expects
+        (the CPU counts as awake): the wake then decodes only what came since."""
+        self._predecode_at = None
+        if self.stream is None or self.awake:
+            return
+        self._predecoding = True
+        self._account()
+        try:
+            self.stream.latest()
+            self.counters["predecodes"] += 1
+        finally:
+            self._predecoding = False
+            self._account()
 
     def _health(self) -> None:
         t = now()
@@ -371,7 +432,11 @@ class VisionService:
                     self._apply_power(cmd)
                 if self.awake and not self.done:
                     if self.source_kind == "sim":
+                        t_get = now()
                         frame = self.frames.get(timeout=_SLICE_S)
+                        self._timing["frame_wait"] = self._timing.get("frame_wait", 0.0) + 1e3 * (
+                            now() - t_get
+                        )
                         if frame is not None and len(self.power) == 0:
                             self._handle_frame(frame)
                     elif self.stream is not None:
@@ -384,15 +449,25 @@ class VisionService:
                     # ~0.3 ms of CPU on the machine of docs/performance.md).
                     # (+1 ms: wake just after the Health is due, not just before it)
                     due = self._last_health + self.cfg.services.health_period_s - now()
+                    if self._pending_frame is not None:  # no asleep command came: send it now
+                        due = min(due, _SLICE_S)
+                    if self._predecode_at is not None:
+                        due = min(due, self._predecode_at - now())
                     waited = self.power.get(timeout=min(max(due, 0.0), _ASLEEP_WAIT_MAX_S) + 1e-3)
                     if waited is not None:
                         self._apply_power(waited)
+                    else:
+                        self._flush_wake_frame()
+                        if self._predecode_at is not None and now() >= self._predecode_at:
+                            self._predecode()
                 self._health()
         finally:
             if self.awake and not self.done:
                 self._camera(False, -1)
             if self.stream is not None:
                 self.stream.close()
+            with contextlib.suppress(Exception):
+                self._flush_wake_frame()
             self.last_health_final()
         return 0
 
