@@ -50,8 +50,12 @@ __all__ = ["ActuatorService"]
 
 log = logging.getLogger("seaservo.actuator")
 
-#: Longest sleep between two looks at the link (heartbeat, telemetry), s.
-POLL_PERIOD_S: Final = 0.1
+#: Longest sleep between two looks at the link (heartbeat, telemetry), s. The loop wakes at
+#: every step start anyway (0.15 s): a shorter period only added wake-ups between steps,
+#: each ~0.3 ms of CPU on a VM (docs/performance.md, "Idle cost"). It bounds how late the
+#: link's housekeeping runs: the heartbeat (1 Hz), the set-point refresh (0.5 s), the
+#: pilot keep-alive (2 Hz) and noticing a takeover.
+POLL_PERIOD_S: Final = 0.25
 #: Period of the VehicleStatus message, s.
 STATUS_PERIOD_S: Final = 0.5
 #: Exit code when the vehicle link failed to start (2 and 1 are a refused config and an

@@ -99,6 +99,8 @@ class PlannerService:
         #: the actuator's last word on the engagement (None: never heard, as with no actuator)
         self.engaged: bool | None = None
         self._engaged_changed = threading.Event()
+        if isinstance(stop, StopEvent):  # a stop ends the hold's wait at once
+            stop.on_set(self._engaged_changed.set)
         bus.subscribe(keys.status_key(self.vid), VehicleStatus, self._on_status)
 
     def _on_status(self, status: VehicleStatus) -> None:
@@ -216,11 +218,13 @@ class PlannerService:
         self.count("holds_not_engaged")
         with contextlib.suppress(Exception):
             self.publish_power("asleep", self.clock.step_now(), self.wake_id)
+        # a StopEvent wakes the wait (stop.on_set in __init__): no slicing, no wake-ups
+        slice_s = None if isinstance(self.stop, StopEvent) else _WAIT_SLICE_S
         while not self.stop.is_set():
             self._engaged_changed.clear()
             if self.engaged is not False:
                 break
-            self._engaged_changed.wait(_WAIT_SLICE_S)
+            self._engaged_changed.wait(slice_s)
         if self.stop.is_set():
             return False
         log.info("planner: vehicle engaged; triggering now from a fresh estimate")
