@@ -275,7 +275,9 @@ class Disturbance(_Section):
 
 
 class Mpc(_Section):
-    """The OCP (10a)-(10d): horizon, constant set, terminal set and solver settings."""
+    """The OCP (10a)-(10d): horizon, constant set, terminal set and solver settings
+    (``jit``: the NLP functions compiled; ``codegen``: the whole FATROP solver generated to
+    C, services/planner/codegen.py)."""
 
     N: int
     constants: Literal["tight", "paper"]
@@ -283,6 +285,7 @@ class Mpc(_Section):
     terminal_radius_m: float
     solver: Literal["ipopt", "fatrop", "sqp"]
     jit: bool
+    codegen: bool
     max_iter: int
     time_budget_ms: float
 

@@ -2,7 +2,8 @@
 
 Owns: the NLP (multiple shooting over the nominal model (3), on the error e = x - x_d),
 its solver (``mpc.solver``: FATROP, IPOPT or SQP with qrqp; ``mpc.jit``: the NLP
-functions compiled with gcc, cached outside the repository), warm starts and the
+functions compiled with gcc, cached outside the repository; ``mpc.codegen``: the whole
+FATROP solver generated to C, ``services.planner.codegen``), warm starts and the
 solve-time budget. It does not decide what to do when a solve fails: it reports it, and
 the planner applies the (15) fallback. Figures and the choice: docs/performance.md.
 
@@ -24,10 +25,8 @@ stage 0 (x_0 = p), 7 FOV rows at stages 1..N-1 and 7 + 1 (terminal) at N.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
-import subprocess
 import tempfile
 import time
 from dataclasses import dataclass
@@ -41,6 +40,8 @@ import numpy.typing as npt
 from common.config import Config
 from common.constraints import FovGeometry, state_constraints
 from common.model import constants_from_config, deviation_bounds, nominal_step
+from services.planner.codegen import GeneratedSolver, build_library, generated_solver
+from services.planner.codegen import cache_dir as jit_cache_dir
 
 __all__ = ["OcpSolution", "OcpSolver"]
 
@@ -58,27 +59,6 @@ JIT_FLAGS = ("-O2", "-fPIC", "-shared")
 log = logging.getLogger("seaservo.planner.ocp")
 
 
-def jit_cache_dir() -> Path:
-    """Return the directory that holds compiled OCP functions (created if missing).
-
-    ``$SEASERVO_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/seaservo/ocp`` (default
-    ``~/.cache/seaservo/ocp``); never inside the repository.
-    """
-    env = os.environ.get("SEASERVO_CACHE_DIR")
-    if env:
-        base = Path(env)
-    else:
-        xdg = os.environ.get("XDG_CACHE_HOME")
-        base = (Path(xdg) if xdg else Path.home() / ".cache") / "seaservo" / "ocp"
-    base.mkdir(parents=True, exist_ok=True)
-    return base
-
-
-def jit_compiler() -> str:
-    """Return the C compiler command of the JIT build (``$SEASERVO_CC``, default gcc)."""
-    return os.environ.get("SEASERVO_CC", "gcc")
-
-
 def _compile_oracle(
     nlp: ca.Function, solver: ca.Function, plugin: str, opts: dict[str, Any]
 ) -> ca.Function | None:
@@ -92,30 +72,14 @@ def _compile_oracle(
     caller keeps the uncompiled solver.
     """
     try:
-        cache = jit_cache_dir()
-        cc = jit_compiler()
-        with tempfile.TemporaryDirectory(dir=cache) as tmp:
+        with tempfile.TemporaryDirectory(dir=jit_cache_dir()) as tmp:
             gen = ca.CodeGenerator("ocp.c", {"with_header": False})
             gen.add(nlp)
             for name in solver.get_function():
                 gen.add(solver.get_function(name))
             c_file = Path(gen.generate(tmp + os.sep))
-            source = c_file.read_bytes()
-            tag = " ".join((cc, *JIT_FLAGS, plugin, ca.CasadiMeta.version())).encode()
-            key = hashlib.sha256(source + tag).hexdigest()[:20]
-            so_file = cache / f"ocp_{key}.so"
-            if not so_file.exists():
-                tmp_so = Path(tmp) / "ocp.so"
-                proc = subprocess.run(
-                    [cc, *JIT_FLAGS, str(c_file), "-o", str(tmp_so), "-lm"],
-                    capture_output=True,
-                    text=True,
-                    timeout=300,
-                    check=False,
-                )
-                if proc.returncode != 0:
-                    raise RuntimeError(f"{cc} failed: {proc.stderr.strip()[:500]}")
-                tmp_so.replace(so_file)  # atomic: concurrent builders never see half a file
+            tag = f"{plugin} {ca.CasadiMeta.version()}"
+            so_file = build_library(c_file, "ocp", tag, JIT_FLAGS)
         # the compiled oracle is already flat C: "expand" (SX rebuild) does not apply to it
         loaded_opts = {k: v for k, v in opts.items() if k != "expand"}
         return ca.nlpsol("ocp", plugin, str(so_file), loaded_opts)
@@ -153,6 +117,7 @@ class OcpSolver:
         N: int | None = None,
         jit: bool | None = None,
         options: dict[str, Any] | None = None,
+        codegen: bool | None = None,
     ):
         self.cfg = cfg
         self.N = N or cfg.mpc.N
@@ -161,6 +126,10 @@ class OcpSolver:
         #: True when the NLP functions run from C compiled by gcc (``mpc.jit``); False when
         #: JIT was off or its compilation failed (then CasADi's virtual machine runs them).
         self.jit = cfg.mpc.jit if jit is None else jit
+        #: True when the whole solver runs as C generated from it (``mpc.codegen``,
+        #: FATROP only); False when off or when the build failed (then CasADi runs it)
+        self.codegen = cfg.mpc.codegen if codegen is None else codegen
+        self._generated: GeneratedSolver | None = None
         #: wall time of building the solver (including any compilation), s
         self.build_s = 0.0
         #: nlpsol options that override the built-in ones of the solver (benchmarks, tests)
@@ -256,6 +225,10 @@ class OcpSolver:
                 self.jit = False
             else:
                 self._solver = compiled
+        if self.codegen:
+            bounds = (self._lbw, self._ubw, self._lbg, self._ubg)
+            self._generated = generated_solver(self._solver, plugin, bounds, nlp["p"].numel())
+            self.codegen = self._generated is not None
         self.build_s = time.perf_counter() - t0
 
     def _solver_options(self, lbg: list[float], ubg: list[float]) -> dict[str, Any]:
@@ -364,6 +337,8 @@ class OcpSolver:
         x0a = np.asarray(x0, dtype=float)
         p = np.concatenate([x0a, [alpha_f]])
         w0 = self.pack(guess_states, guess_controls)
+        if self._generated is not None:
+            return self._solve_generated(self._generated, p, w0)
         t0 = time.perf_counter()
         try:
             res = self._solver(
@@ -393,4 +368,33 @@ class OcpSolver:
             status = f"{status} (over time budget)"
         cost = self.cost_of(states, controls) if finite else float("inf")
         self.last = OcpSolution(controls, states, cost, ok, status, solve_ms, iters)
+        return self.last
+
+    def _solve_generated(self, gen: GeneratedSolver, p: FloatArray, w0: FloatArray) -> OcpSolution:
+        """:meth:`solve` on the solver generated to C (``mpc.codegen``), lean: the checks
+        read the constraint values and the cost that the solver returns with its solution
+        instead of evaluating them again (same tolerance, same statuses)."""
+        t0 = time.perf_counter()
+        try:
+            r = gen.solve(w0, p)
+            status, success, iters, wv, gv, cost = r.status, r.success, r.iterations, r.x, r.g, r.f
+        except Exception as exc:  # the generated code reported an error: never into the loop
+            status, success, iters, wv, gv, cost = f"exception: {exc}", False, -1, w0, None, 0.0
+        solve_ms = (time.perf_counter() - t0) * 1000.0
+        n = self.N
+        stages = wv[: 7 * n].reshape(n, 7)
+        states = np.vstack([stages[:, :4], wv[7 * n :][None, :]])
+        controls = np.clip(stages[:, 4:], -self.bounds, self.bounds)
+        finite = bool(np.all(np.isfinite(wv)))
+        budget = self.cfg.mpc.time_budget_ms
+        ok = success and finite and solve_ms <= budget
+        if ok and gv is not None:
+            viol = float(np.max(np.maximum(self._lbg - gv, gv - self._ubg)))
+            if viol > 1e-5:
+                ok, status = False, f"{status} (constraint violation)"
+        elif success and solve_ms > budget:
+            status = f"{status} (over time budget)"
+        if not (finite and gv is not None and np.isfinite(cost)):
+            cost = self.cost_of(states, controls) if finite else float("inf")
+        self.last = OcpSolution(controls, states, float(cost), ok, status, solve_ms, iters)
         return self.last
