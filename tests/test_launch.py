@@ -183,6 +183,24 @@ def test_shipped_role_configs_load_and_are_secured() -> None:
     assert (REPO / "deploy" / "systemd" / "seaservo-topside.service").is_file()
 
 
+def test_shipped_mavlink_ends_listen_where_blueos_sends_and_never_on_qgcs_port() -> None:
+    """The actuator's MAVLink end in each shipped role config: on the companion, loopback
+    (a BlueOS endpoint to 127.0.0.1); topside, every interface, since BlueOS forwards to
+    the topside's tether address 192.168.2.1 (a loopback listener there hears nothing);
+    never 14550, which QGroundControl holds."""
+    import tomllib
+
+    from common.mavlink_io import _split_url
+
+    def mavlink_end(role: str) -> tuple[str, str, int]:
+        table = tomllib.loads((REPO / "deploy" / f"{role}.toml").read_text(encoding="utf-8"))
+        table.get("deploy", {}).pop("router_zenoh_config", None)
+        return _split_url(build_config(table).mavlink.url)
+
+    assert mavlink_end("vehicle") == ("udpin", "127.0.0.1", 14551)
+    assert mavlink_end("topside") == ("udpin", "0.0.0.0", 14551)
+
+
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("certs")
