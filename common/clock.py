@@ -4,7 +4,9 @@ Owns the one definition of k shared by every process: with the mission's step-0 
 ``t0`` (monotonic s) and the sampling period ``dt`` (s), step k spans
 ``[t0 + k dt, t0 + (k + 1) dt)`` and ``k = floor((t - t0) / dt)``. ``time.monotonic`` is
 one system-wide clock on Linux, so processes on one host agree on it; across hosts only
-``k`` is comparable.
+``k`` is comparable, and a stamp of another host is turned into one of ours only through
+a :class:`PeerClock` (the offset of that host's monotonic clock, measured from the
+messages it sends; docs/deploy.md "Mission clock across hosts").
 
 Nothing here does I/O; sleeping waits on a :class:`threading.Event` (no busy wait), so a
 sleeping service wakes at once when asked to stop.
@@ -15,10 +17,11 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-__all__ = ["StepClock", "now", "sleep_until"]
+__all__ = ["PeerClock", "StepClock", "now", "sleep_until"]
 
 #: Tolerance (in steps) of the floor in :meth:`StepClock.step_at`, so that
 #: ``step_at(time_of(k)) == k`` despite rounding.
@@ -86,3 +89,74 @@ class StepClock:
     def sleep_until_step(self, k: int, stop: threading.Event | None = None) -> bool:
         """Sleep until step ``k`` starts; return False if ``stop`` was set first."""
         return sleep_until(self.time_of(k), stop, self.clock)
+
+
+class PeerClock:
+    """The offset of another host's monotonic clock from ours, measured from its messages.
+
+    A message stamped ``remote`` (the sender's monotonic s) that arrived at ``local`` (ours)
+    says ``remote - local = theta - delay``, with ``theta`` the true offset (the sender's
+    clock minus ours) and ``delay >= 0`` its transport. The largest such sample of the
+    last ``window_s`` seconds (at most ``max_samples`` of them) is :attr:`offset`, a lower
+    bound of ``theta`` short of it by the smallest transport delay among them (the NTP
+    clock filter's idea, one way): ~1 ms on a healthy tether, the relay's 20 ms on the
+    test's delayed one. So :meth:`to_local` turns a sender's time into ours at most that
+    much late, never early. The window follows the drift of two crystals (tens of ppm);
+    a sample more than ``reset_after_s`` below the offset means the sender's clock went
+    back (a reboot) or the message waited that long: the filter starts again from it.
+
+    Thread-safe: :meth:`observe` runs in the bus's callback threads, the rest anywhere.
+    """
+
+    def __init__(
+        self, window_s: float = 20.0, max_samples: int = 256, reset_after_s: float = 10.0
+    ) -> None:
+        if not (window_s > 0 and max_samples >= 1 and reset_after_s > 0):
+            raise ValueError(f"PeerClock({window_s}, {max_samples}, {reset_after_s})")
+        self.window_s = window_s
+        self.reset_after_s = reset_after_s
+        self._samples: deque[tuple[float, float]] = deque(maxlen=max_samples)
+        self._offset: float | None = None
+        self._lock = threading.Lock()
+        self.resets = 0
+
+    def observe(self, remote: float, local: float) -> None:
+        """Take the sample of a message stamped ``remote`` (sender's s) that arrived at
+        ``local`` (our monotonic s); non-finite values are ignored."""
+        if not (math.isfinite(remote) and math.isfinite(local)):
+            return
+        sample = remote - local
+        with self._lock:
+            if self._offset is not None and sample < self._offset - self.reset_after_s:
+                self._samples.clear()
+                self.resets += 1
+            self._samples.append((local, sample))
+            while self._samples[0][0] < local - self.window_s:
+                self._samples.popleft()
+            self._offset = max(s for _, s in self._samples)
+
+    @property
+    def offset(self) -> float | None:
+        """Return the measured offset (the sender's clock minus ours, s; a lower bound of
+        the true one by the smallest transport delay), None before the first sample."""
+        with self._lock:
+            return self._offset
+
+    def to_local(self, remote: float) -> float | None:
+        """Return the sender's time ``remote`` (s) on our monotonic clock (late by at most
+        the smallest transport delay of the window), None before the first sample."""
+        offset = self.offset
+        return None if offset is None else remote - offset
+
+    def to_remote(self, local: float) -> float | None:
+        """Return our time ``local`` (s) on the sender's clock (early by at most the
+        smallest transport delay), None before the first sample."""
+        offset = self.offset
+        return None if offset is None else local + offset
+
+    def reset(self) -> None:
+        """Forget every sample (the sender is gone: its next session may be another host's
+        clock)."""
+        with self._lock:
+            self._samples.clear()
+            self._offset = None

@@ -412,14 +412,23 @@ class Actuator(_Section):
     """The actuator service (services/actuator/): which vehicle link it drives (``link``:
     "mavlink" = :class:`services.actuator.mavlink_link.MavlinkLink`, "log" = record only,
     for tests and dry runs) and ``box_tolerance`` (m/s, rad/s), the amount by which a
-    planned control may exceed the input box (9) and still be accepted (then clamped)."""
+    planned control may exceed the input box (9) and still be accepted (then clamped).
+    ``clock_tolerance_s`` (s): how far the planner's start of a plan's first step (its
+    ``t_start``, taken to the actuator's clock) may lie from the actuator's own before the
+    plan is refused as made on another step clock (docs/deploy.md "Mission clock across
+    hosts")."""
 
     link: Literal["mavlink", "log"]
     box_tolerance: float
+    clock_tolerance_s: float
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.box_tolerance) and 0.0 <= self.box_tolerance <= 1e-3):
             raise ValueError(f"actuator.box_tolerance = {self.box_tolerance} outside [0, 1e-3]")
+        if not (math.isfinite(self.clock_tolerance_s) and 0.001 <= self.clock_tolerance_s <= 1.0):
+            raise ValueError(
+                f"actuator.clock_tolerance_s = {self.clock_tolerance_s} outside [0.001, 1] s"
+            )
 
 
 class PlannerService(_Section):

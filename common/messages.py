@@ -239,6 +239,9 @@ class Plan(Message, tag="plan", kw_only=True):
     at step ``k_start + j`` (len(controls) + 1 entries, or none). ``k`` is the step of the
     measurement it was computed from, ``plan_id`` counts the planner's plans, ``solve_ms``
     the solver time (ms), ``status`` how it was made, ``J`` its optimal cost.
+    ``t_start`` is the time (the sender's monotonic s, the clock of ``stamp``) at which step
+    ``k_start`` starts on the planner's step clock, or -1 when the sender does not say (a
+    tool, a test): the actuator checks that its own step ``k_start`` starts then too.
     """
 
     plan_id: int
@@ -250,6 +253,7 @@ class Plan(Message, tag="plan", kw_only=True):
     solve_ms: float
     status: Literal["optimal", "suboptimal", "fallback", "hold"]
     J: float
+    t_start: float = -1.0
 
     def __post_init__(self) -> None:
         self._check_header()
@@ -283,6 +287,9 @@ class Plan(Message, tag="plan", kw_only=True):
             _fail("range", "k_start and plan_id must be >= 0")
         _nonneg("solve_ms", self.solve_ms)
         _nonneg("J", self.J)
+        _finite("t_start", self.t_start)
+        if self.t_start < 0 and self.t_start != -1.0:
+            _fail("range", f"t_start = {self.t_start} (>= 0, or -1 for not stated)")
 
     def within_box(self, u_bar: float, w_bar: float, r_bar: float) -> bool:
         """Return True when every control lies in the input box (9) |u|<=u_bar, ... ."""

@@ -73,25 +73,35 @@ class PlanBuffer:
         self.rejected += 1
         return False
 
+    def check(self, plan: Plan, now_k: int) -> Rejection | None:
+        """Return why :meth:`accept` would refuse ``plan`` at current step ``now_k``, or
+        None when it would take it (nothing changes)."""
+        if not math.isclose(plan.dt, self.dt, rel_tol=0.0, abs_tol=1e-9):
+            return Rejection("dt", f"plan dt {plan.dt} s, mission dt {self.dt} s")
+        if plan.k_start < now_k:
+            return Rejection("past", f"k_start {plan.k_start} < current step {now_k}")
+        tol = self.tolerance
+        ub, wb, rb = self.bounds
+        for j, control in enumerate(plan.controls):
+            if len(control) != 3 or not all(math.isfinite(c) for c in control):
+                return Rejection("nonfinite", f"controls[{j}] = {control!r}")
+            u, w, r = control
+            if abs(u) > ub + tol or abs(w) > wb + tol or abs(r) > rb + tol:
+                return Rejection("box", f"controls[{j}] = {control!r} outside the box (9)")
+        return None
+
     def accept(self, plan: Plan, now_k: int) -> bool:
         """Merge ``plan`` into the buffer at current step ``now_k``; return True if taken.
 
         On False, :attr:`last_rejection` says why and the buffer is unchanged.
         """
-        if not math.isclose(plan.dt, self.dt, rel_tol=0.0, abs_tol=1e-9):
-            return self._refuse("dt", f"plan dt {plan.dt} s, mission dt {self.dt} s")
-        if plan.k_start < now_k:
-            return self._refuse("past", f"k_start {plan.k_start} < current step {now_k}")
-        tol = self.tolerance
+        rejection = self.check(plan, now_k)
+        if rejection is not None:
+            return self._refuse(rejection.kind, rejection.detail)
         ub, wb, rb = self.bounds
-        clamped: list[tuple[float, float, float, int]] = []
-        for j, control in enumerate(plan.controls):
-            if len(control) != 3 or not all(math.isfinite(c) for c in control):
-                return self._refuse("nonfinite", f"controls[{j}] = {control!r}")
-            u, w, r = control
-            if abs(u) > ub + tol or abs(w) > wb + tol or abs(r) > rb + tol:
-                return self._refuse("box", f"controls[{j}] = {control!r} outside the box (9)")
-            clamped.append((_clamp(u, ub), _clamp(w, wb), _clamp(r, rb), plan.plan_id))
+        clamped = [
+            (_clamp(u, ub), _clamp(w, wb), _clamp(r, rb), plan.plan_id) for u, w, r in plan.controls
+        ]
         self._controls = {k: c for k, c in self._controls.items() if now_k <= k < plan.k_start}
         for j, entry in enumerate(clamped):
             self._controls[plan.k_start + j] = entry

@@ -25,8 +25,17 @@ On stop (SIGINT / SIGTERM): neutral, then the link disarms what it armed (``enga
 "auto"``, not a vehicle taken from us) and closes.
 
 Timing (docs/messages.md "Actuator timing"): step k starts at ``t0 + k dt`` on the host's
-monotonic clock, ``t0`` from ``[scenario] t0``, or, when that is < 0, from the first
-accepted plan (its ``k_start`` starts when it arrives).
+monotonic clock, ``t0`` from ``[scenario] t0``, or, when that is < 0, from the plans: the
+planner's step 0 (a plan's ``t_start - k_start dt``, on the planner's clock) taken to this
+host's clock through a :class:`common.clock.PeerClock` measured from the plans' stamps
+(without ``t_start``: the first plan's ``k_start`` starts when it arrives). A plan whose
+first step starts, on the planner's clock, more than ``actuator.clock_tolerance_s`` from
+ours is refused (kind "clock", an alarm): it was made on another step clock (hosts whose
+wall clocks disagree under ``--start-at``, a planner restarted on its own ``t0``). Plans of
+one planner come in the order it made them: one stamped no later than the last accepted
+one is a replay and refused (kind "replay"); after a re-handshake, one made before it
+(stamp before the handshake, on the planner's clock) is stale. Stamps of the planner are
+only ever compared with stamps of the planner, or through the PeerClock.
 """
 
 from __future__ import annotations
@@ -40,7 +49,7 @@ from typing import Final
 
 from common import keys
 from common.bus import Bus, BusError, Inbox, PeerChange
-from common.clock import StepClock, now
+from common.clock import PeerClock, StepClock, now
 from common.config import Config
 from common.messages import Command, Health, Plan, VehicleStatus
 from services.actuator.buffer import PlanBuffer
@@ -123,7 +132,14 @@ class ActuatorService:
         self._engaged = False  # commands reach the vehicle
         self._pilot = cfg.actuator.link == "mavlink" and cfg.mavlink.engage == "pilot"
         self._next_reconnect = 0.0
-        self._fresh_after = -1.0  # plans stamped before this (monotonic s) are stale
+        #: the planner's monotonic clock (the topside's, on a tether), from its plans' stamps
+        self.planner_clock = PeerClock()
+        #: plans stamped before this (the planner's clock: the last re-handshake) are stale
+        self._fresh_after: float | None = None
+        self._last_stamp: float | None = None  # stamp of the last accepted plan (planner's)
+        #: t0 < 0: the planner's step 0 on its own clock (from the first plan with t_start)
+        self._remote_t0: float | None = None
+        self._clock_alarm = ""  # why plans are refused as made on another step clock
         self._plan_status: dict[int, str] = {}  # plan id -> Plan.status, recent plans
         self._last_plan: Plan | None = None
         self._flow = "ok"  # what the pilot was last told of the plans (_FLOW_TEXTS)
@@ -223,7 +239,7 @@ class ActuatorService:
         if t >= self._next_health:
             self._next_health = t + self.cfg.planner.health_period_s
             taken = self._taken_over and not self._pilot  # with a pilot, not an alarm
-            if self._vehicle_lost or self._planner_lost or taken:
+            if self._vehicle_lost or self._planner_lost or taken or self._clock_alarm:
                 state = "degraded"
             elif self._taken_over:
                 state = "standby"  # the pilot has the vehicle
@@ -302,7 +318,7 @@ class ActuatorService:
         self._had_plan = False
         self._last_plan = None
         self._flow = "ok"
-        self._fresh_after = now()
+        self._fresh_after = self.planner_clock.to_remote(now())  # None: no plan ever came
         self.counters["reconnects"] += 1
         log.warning("actuator: vehicle back under control; waiting for a fresh plan")
         self._next_status = self._next_health = now()
@@ -321,7 +337,12 @@ class ActuatorService:
             )
         if self._planner_lost:
             alarms.append("planner lost: neutral")
+        if self._clock_alarm:
+            alarms.append(self._clock_alarm)
         counters = {k: int(v) for k, v in self.counters.items()}
+        offset = self.planner_clock.offset
+        if offset is not None:  # the planner's clock minus ours, as measured
+            counters["clock.planner_offset_ms"] = round(1e3 * offset)
         counters["inbox_dropped"] = self.inbox.dropped  # plans / peer changes lost to a flood
         counters.update({f"bus.{k}": v for k, v in self.bus.counters().items()})
         try:
@@ -427,23 +448,40 @@ class ActuatorService:
         if self._planner_lost:
             self._reject("planner_lost", f"plan {plan.plan_id} while the planner is gone")
             return
-        if plan.stamp < self._fresh_after:
+        if self._fresh_after is not None and plan.stamp < self._fresh_after:
             self._reject("stale", f"plan {plan.plan_id} made before the vehicle came back")
             return
-        if self.clock is None:
-            # No configured t0: the plan's first step began when it arrived (not when it
-            # left the inbox: it may have waited there for the handshake).
-            self.clock = StepClock(arrived - plan.k_start * plan.dt, self.cfg.scenario.dt)
-            self._k_next = plan.k_start
-            log.info("actuator: t0 taken from plan %d (k_start %d)", plan.plan_id, plan.k_start)
+        # Not made after the last accepted plan (the planner's own clock): a replay, refused
+        # below unless its content is refused first. It does not measure the clock.
+        replay = self._last_stamp is not None and plan.stamp <= self._last_stamp
+        if not replay:
+            self.planner_clock.observe(plan.stamp, arrived)
+            if plan.t_start >= 0.0:
+                if not self._on_planner_grid(plan):
+                    return
+            elif self.clock is None:
+                # No configured t0, no t_start: the plan's first step began when it arrived
+                # (not when it left the inbox: it may have waited there for the handshake).
+                self.clock = StepClock(arrived - plan.k_start * plan.dt, self.cfg.scenario.dt)
+                self._k_next = plan.k_start
+                log.info("actuator: t0 taken from plan %d (k_start %d)", plan.plan_id, plan.k_start)
+        assert self.clock is not None  # a replay comes after an accepted plan
         k_now = self.clock.step_now()
-        if not self.buffer.accept(plan, k_now):
-            rej = self.buffer.last_rejection
-            assert rej is not None
+        rej = self.buffer.check(plan, k_now)
+        if rej is not None:
             self._reject(rej.kind, f"plan {plan.plan_id}: {rej.detail}")
             return
+        if replay:
+            self._reject(
+                "replay",
+                f"plan {plan.plan_id} stamped {plan.stamp:.3f} s, not after the last accepted "
+                f"plan ({self._last_stamp:.3f} s, the planner's clock)",
+            )
+            return
+        self.buffer.accept(plan, k_now)  # checked above: taken
         self._had_plan = True
         self._last_plan = plan
+        self._last_stamp = plan.stamp
         self._plan_status[plan.plan_id] = plan.status
         if len(self._plan_status) > 64:  # the buffer spans a few plans at most
             del self._plan_status[next(iter(self._plan_status))]
@@ -465,9 +503,63 @@ class ActuatorService:
             return
         self._planner_lost = True
         self.buffer.clear()
+        # the next planner is another session (maybe another host): its own clock and order
+        self.planner_clock.reset()
+        self._last_stamp = None
+        self._fresh_after = None
         self.counters["planner_lost"] += 1
         log.warning("actuator: planner liveliness lost -> neutral")
         self._send_neutral(self._current_step(), "planner_lost")
+
+    def _on_planner_grid(self, plan: Plan) -> bool:
+        """Check (and, without a configured t0, take) the step clock of ``plan``, which
+        states ``t_start``; return False when it is refused as made on another step clock.
+
+        ``t0 < 0``: the mission's step 0 is the planner's, ``t_start - k_start dt`` on its
+        clock, taken to ours through :attr:`planner_clock` again at each plan (the offset is
+        refined and follows the drift); a plan whose step 0 lies more than
+        ``actuator.clock_tolerance_s`` from the first one's (both on the planner's clock) is
+        refused. ``t0 >= 0``: refused when our step ``k_start`` starts more than that from
+        the planner's (taken to our clock, late by at most the tether's smallest delay).
+        """
+        dt, tol = self.cfg.scenario.dt, self.cfg.actuator.clock_tolerance_s
+        remote_t0 = plan.t_start - plan.k_start * dt
+        if self.clock is not None and self._remote_t0 is None:
+            start = self.planner_clock.to_local(plan.t_start)
+            assert start is not None  # observed just before
+            offset = self.clock.time_of(plan.k_start) - start
+        else:
+            offset = 0.0 if self._remote_t0 is None else self._remote_t0 - remote_t0
+        if abs(offset) > tol:
+            when = f"{abs(offset):.3f} s {'before' if offset > 0 else 'after'} ours"
+            self._clock_alarm = (
+                f"mission clock: the planner's step {plan.k_start} starts {when}; its plans"
+                " are refused"
+            )
+            self._reject(
+                "clock",
+                f"plan {plan.plan_id}: its step {plan.k_start} starts {when} (more than"
+                f" actuator.clock_tolerance_s = {tol} s)",
+            )
+            return False
+        self._clock_alarm = ""
+        if self.clock is None or self._remote_t0 is not None:
+            if self._remote_t0 is None:
+                self._remote_t0 = remote_t0
+            local_t0 = self.planner_clock.to_local(self._remote_t0)
+            assert local_t0 is not None
+            first = self.clock is None
+            self.clock = StepClock(local_t0, dt)
+            if first:
+                self._k_next = plan.k_start
+                log.info(
+                    "actuator: t0 taken from plan %d (k_start %d): the planner's step 0 on"
+                    " our clock, its clock %+.3f s from ours",
+                    plan.plan_id,
+                    plan.k_start,
+                    self.planner_clock.offset or 0.0,
+                )
+        return True
 
     def _reject(self, kind: str, detail: str) -> None:
         self.counters[f"plans_rejected.{kind}"] += 1

@@ -45,7 +45,7 @@ import numpy as np
 
 from common import keys
 from common.bus import Bus, Inbox
-from common.clock import StepClock, now, sleep_until
+from common.clock import PeerClock, StepClock, now, sleep_until
 from common.config import Config
 from common.messages import CAMERA_UNAVAILABLE, Estimate, Health, Plan, PowerCommand, VehicleStatus
 from common.model import constants_from_config, deviation_bounds, nominal_step
@@ -95,11 +95,18 @@ class PlannerService:
         self._lock = threading.Lock()
         self._counts: Counter[str] = Counter()
         self.estimates: Inbox[Estimate] = Inbox(maxsize=16)
-        bus.subscribe(keys.estimate_key(self.vid), Estimate, self.estimates.put)
+        #: vision's monotonic clock (another host's, on a tether) measured from its estimates
+        self.vision_clock = PeerClock()
+        bus.subscribe(keys.estimate_key(self.vid), Estimate, self._on_estimate)
         #: the actuator's last word on the engagement (None: never heard, as with no actuator)
         self.engaged: bool | None = None
         self._engaged_changed = threading.Event()
         bus.subscribe(keys.status_key(self.vid), VehicleStatus, self._on_status)
+
+    def _on_estimate(self, est: Estimate) -> None:
+        """Measure vision's clock by the estimate's arrival, then queue it (Zenoh's thread)."""
+        self.vision_clock.observe(est.stamp, now())
+        self.estimates.put(est)
 
     def _on_status(self, status: VehicleStatus) -> None:
         """Note the actuator's engagement (Zenoh's thread: no blocking)."""
@@ -246,9 +253,13 @@ class PlannerService:
             return next_k
         # The plan starts at the step of the measured frame (normally k itself); a frame
         # taken before that step starts (the wake lead) is predicted forward to its start.
+        # The frame's stamp is vision's clock (the vehicle's, on a tether): taken to ours.
         k_plan = max(k, min(est.k, self.clock.step_now()))
+        t_frame = self.vision_clock.to_local(est.frame_stamp)
         x_meas = self.advance(
-            np.asarray(est.state, dtype=float), est.frame_stamp, self.clock.time_of(k_plan)
+            np.asarray(est.state, dtype=float),
+            est.frame_stamp if t_frame is None else t_frame,
+            self.clock.time_of(k_plan),
         )
         jump = self.implausible(x_meas, k_plan)
         if jump is not None:
@@ -419,6 +430,7 @@ class PlannerService:
             solve_ms=max(0.0, result.solve_ms),
             status=result.status,  # type: ignore[arg-type]  # "optimal"/"fallback"/"hold"
             J=max(0.0, result.cost),
+            t_start=self.clock.time_of(result.k_start + skip),
         )
 
     def publish_power(self, state: str, k: int, wake_id: int, until_k: int = -1) -> None:
