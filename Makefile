@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 OUT ?= runs/demo
 
-.PHONY: setup test lint format demo sim compare bench clean
+.PHONY: setup test lint format demo sim compare bench soak clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +35,13 @@ compare: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m bench
+
+# One hour of the distributed mission with the fault table scheduled through it (not in
+# CI; tests/test_soak.py flies 3 minutes of it): SOAK_ARGS="--duration 1800 --faults none"
+# is issue 16's 30-minute mission. Writes runs/soak/soak.json; exit 1 if a criterion fails.
+SOAK_ARGS ?=
+soak: $(STAMP)
+	$(PY) -m seaservo.soak --out runs/soak $(SOAK_ARGS)
 
 clean:
 	rm -rf $(VENV) runs .mypy_cache .ruff_cache .pytest_cache

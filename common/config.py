@@ -211,7 +211,10 @@ class Simplant(_Section):
     attitude the vehicle takes when it moves, as the camera sees it (0: the paper's level
     vehicle). ``occlusions``: mission-time windows [t_start, t_end] (s after step 0) in
     which the target is hidden from the camera (frames show only water): fault injection
-    for the lost-target tests."""
+    for the lost-target tests. ``current_changes``: ``[t, mean]`` pairs, from mission time
+    ``t`` (s after step 0) on, the current's mean speed is ``mean`` (m/s, at most
+    ``disturbance.current_bar``) instead of ``disturbance.current_mean`` (the soak's
+    current that changes)."""
 
     substeps: int
     camera_fps: float
@@ -225,6 +228,7 @@ class Simplant(_Section):
     pitch_per_surge: float
     roll_per_yaw_rate: float
     occlusions: list[list[float]] = msgspec.field(default_factory=list)
+    current_changes: list[list[float]] = msgspec.field(default_factory=list)
 
     def __post_init__(self) -> None:
         for entry in self.stream_rtp:
@@ -259,6 +263,17 @@ class Simplant(_Section):
                 raise ValueError(
                     f"simplant.occlusions: window {w} must be [t_start, t_end] with t_start < t_end"
                 )
+        for c in self.current_changes:
+            if len(c) != 2 or not all(math.isfinite(v) and v >= 0 for v in c):
+                raise ValueError(
+                    f"simplant.current_changes: entry {c} must be [t_mission_s, mean_mps] >= 0"
+                )
+
+    def current_mean_at(self, t_mission: float) -> float | None:
+        """Return the current's mean speed (m/s) set by ``current_changes`` for mission
+        time ``t_mission`` (s), None before the first change (the configured mean holds)."""
+        past = [c for c in self.current_changes if c[0] <= t_mission]
+        return max(past, key=lambda c: c[0])[1] if past else None
 
     def occluded(self, t_mission: float) -> bool:
         """Return whether the target is hidden at mission time ``t_mission`` (s)."""
@@ -909,6 +924,12 @@ def validate(cfg: Config) -> None:
         cfg.disturbance.current_mean <= cfg.disturbance.current_bar,
         "'disturbance.current_mean' exceeds its bound 'disturbance.current_bar'",
     )
+    for change in cfg.simplant.current_changes:
+        _require(
+            change[1] <= cfg.disturbance.current_bar,
+            f"'simplant.current_changes' entry {change}: the mean exceeds its bound"
+            " 'disturbance.current_bar'",
+        )
     _require(
         0.0 < cfg.trigger.sigma < 1.0, f"'trigger.sigma' must be in (0, 1), got {cfg.trigger.sigma}"
     )

@@ -54,7 +54,8 @@ class VehicleLink(Protocol):
     ``reconnect`` in progress (and any later one) raise at once: a stop request does not
     wait for a silent vehicle (safe from a signal handler); ``notify`` tells the pilot's
     GCS a change of state (STATUSTEXT, rate-limited); ``send_named_values`` sends figures
-    for the pilot's GCS (NAMED_VALUE_FLOAT).
+    for the pilot's GCS (NAMED_VALUE_FLOAT); ``counters`` returns the link's own counts
+    (what it dropped or ignored of the traffic it received), for the actuator's Health.
     """
 
     mode: str  # "guided" or "manual": how commands go out (Command.mode)
@@ -78,6 +79,8 @@ class VehicleLink(Protocol):
     def notify(self, text: str, severity: int) -> None: ...
 
     def send_named_values(self, values: Mapping[str, float]) -> None: ...
+
+    def counters(self) -> dict[str, int]: ...
 
 
 @dataclass(frozen=True, slots=True)
@@ -177,6 +180,10 @@ class LoggingLink:
     def send_named_values(self, values: Mapping[str, float]) -> None:
         """Nothing to send them to."""
 
+    def counters(self) -> dict[str, int]:
+        """Return no counts: nothing is received."""
+        return {}
+
 
 class MavlinkVehicleLink:
     """:class:`VehicleLink` over :class:`services.actuator.mavlink_link.MavlinkLink`."""
@@ -243,6 +250,16 @@ class MavlinkVehicleLink:
     def send_named_values(self, values: Mapping[str, float]) -> None:
         """Send NAMED_VALUE_FLOAT figures for the pilot's GCS."""
         self.link.send_named_values(values)
+
+    def counters(self) -> dict[str, int]:
+        """Return the MAVLink link's counts (foreign traffic ignored, commands sent, ...)
+        and its endpoint's: ``bad_data`` (malformed packets dropped), ``bad_signature``."""
+        ep = self.link.endpoint
+        return {
+            **self.link.counters,
+            "bad_data": ep.bad_data,
+            "bad_signature": ep.rejected_signature,
+        }
 
 
 def open_link(cfg: Config) -> VehicleLink:

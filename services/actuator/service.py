@@ -344,6 +344,8 @@ class ActuatorService:
         if offset is not None:  # the planner's clock minus ours, as measured
             counters["clock.planner_offset_ms"] = round(1e3 * offset)
         counters["inbox_dropped"] = self.inbox.dropped  # plans / peer changes lost to a flood
+        # the link's own counts (MAVLink: foreign and malformed traffic, commands sent)
+        counters.update({f"link.{k}": int(v) for k, v in self.link.counters().items()})
         counters.update({f"bus.{k}": v for k, v in self.bus.counters().items()})
         try:
             self.bus.publish(

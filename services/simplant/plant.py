@@ -49,6 +49,9 @@ class Plant:
         self._rng = np.random.default_rng(cfg.scenario.seed if seed is None else seed)
         self._x = np.asarray(cfg.scenario.x_in if x0 is None else x0, dtype=float).copy()
         self._delta_c = min(self._dist.current_mean, self._dist.current_bar)
+        #: the mean of the current's slow variation, m/s (disturbance.current_mean, until a
+        #: scheduled change: simplant.current_changes)
+        self.current_mean = self._delta_c
         self._sway_slow = 0.0
         self._beta = math.radians(self._dist.current_beta_deg)
         self._alpha = math.radians(self._dist.current_alpha_deg)
@@ -65,7 +68,10 @@ class Plant:
         if d.current_variation > 0:
             a = math.exp(-self._dt / d.current_tau_s)
             noise = d.current_variation * math.sqrt(1 - a * a) * self._rng.standard_normal()
-            self._delta_c = d.current_mean + a * (self._delta_c - d.current_mean) + noise
+            mean = self.current_mean
+            self._delta_c = mean + a * (self._delta_c - mean) + noise
+        else:
+            self._delta_c = self.current_mean
         self._delta_c = float(np.clip(self._delta_c, 0.0, d.current_bar))
         return self._delta_c
 

@@ -139,6 +139,9 @@ class SimplantService:
     def _step(self, t: float) -> None:
         """Close step ``k``: apply the mean applied velocity to the plant, publish truth."""
         V = self._v_sum / self._v_n if self._v_n else np.zeros(3)
+        mean = self.cfg.simplant.current_mean_at(self.k * self.dt)
+        if mean is not None:
+            self.plant.current_mean = mean
         x = self.plant.step(V)
         self._v_sum[:] = 0.0
         self._v_n = 0
