@@ -18,7 +18,7 @@ import logging
 import sys
 import threading
 import time
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -372,6 +372,7 @@ def run_distributed(
     viewer_url: str | None = None,
     record: DistributedRecord | None = None,
     during: Callable[[ProcessGroup, float], Collection[str]] | None = None,
+    service_env: Mapping[str, Mapping[str, str]] | None = None,
 ) -> dict[str, Any]:
     """Run one distributed mission and return its summary (also written by the caller).
 
@@ -383,6 +384,8 @@ def run_distributed(
     ``during`` (fault injection, tests): called about every 0.1 s of the mission with the
     process group and the mission time (s after step 0); it returns the names of the
     services it has taken down on purpose, which do not count as died.
+    ``service_env``: extra environment variables by service name (tests: the clock of
+    another host, tests/clockshift).
     Raises RuntimeError when a service fails to start or dies during the mission.
     """
     out.mkdir(parents=True, exist_ok=True)
@@ -405,7 +408,8 @@ def run_distributed(
         observer.subscribe(keys.power_key(vid), PowerCommand, rec.on_power)
         observer.subscribe(keys.health_pattern(vid), Health, rec.on_health)
         observer.watch_liveliness(None, rec.on_peer)
-        specs = [ServiceSpec(n) for n in SERVICES]
+        env = service_env or {}
+        specs = [ServiceSpec(n, env=env.get(n, {})) for n in SERVICES]
         rrd = out / "recording.rrd"
         if recording or viewer_url:
             argv = [sys.executable, "-m", "services.recorder", "--config", str(cfg_path)]

@@ -5,12 +5,25 @@ a client session to E (with the TLS identity NAME of D, or none); print JSON
 ``{"connected": bool, "error": str}``; exit 0.
 
 ``python tests/deploy_probe.py rogue --endpoint E --certs D --cert NAME --t0 T --dt DT
---duration S [--vehicle-id ID]``: act as a planner: declare the planner's liveliness token
-and publish a plan of full surge every step for S s; print JSON ``{"published": n}``.
+--duration S [--vehicle-id ID] [--replay]``: act as a planner: declare the planner's
+liveliness token and publish a plan of full surge every step for S s; with ``--replay``
+each new plan is followed by the previous one sent again, byte for byte (a replay); print
+JSON ``{"published": n, "replayed": m}``.
 
-``python tests/deploy_probe.py watch --endpoint E --duration S``: wait for the actuator,
-then record its Command messages for S s; print JSON with the count per reason and the
-largest |u| commanded.
+``python tests/deploy_probe.py watch --endpoint E --duration S [--record FILE]``: wait for
+the actuator, then record its Command messages for S s; print JSON with the count per
+reason, the largest |u| commanded, the commands of a foreign plan (plan id >= 10**6) or
+reason, the plan ids commanded out of order, and the actuator's last Health counters; with
+``--record`` also write every Command and Plan with its arrival (this process's monotonic
+s) to FILE (JSON).
+
+``python tests/deploy_probe.py intrude --endpoint E [--certs D --cert NAME] --duration S``:
+an intruder: try to open a session (once: a refused one is the result); if it opens,
+declare the planner's liveliness token, publish a plan of full surge and a Command (reason
+"intruder") every 0.15 s for S s (not with ``--listen-only``: a positive control with a
+listed certificate), and subscribe to the frames (``vision/frame``, ``simplant/frame``) and
+to everything (``seaservo/**``), from other sessions only; print JSON ``{"connected",
+"error", "plans", "commands", "frames", "samples"}``.
 
 ``python tests/deploy_probe.py put --endpoint E --certs D --cert NAME --key K [--count N]``:
 put N small payloads on the key K (a key the identity may not publish on); print JSON
@@ -20,6 +33,7 @@ put N small payloads on the key K (a key the identity may not publish on); print
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import sys
@@ -31,7 +45,7 @@ from typing import Any
 import zenoh
 
 from common import keys
-from common.messages import Command, Plan, decode, encode
+from common.messages import Command, Health, Plan, decode, encode
 
 
 def _config(endpoint: str, certs: str | None, cert: str | None) -> zenoh.Config:
@@ -80,12 +94,14 @@ def connect(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def rogue(args: argparse.Namespace) -> dict[str, Any]:
-    """Publish planner-like plans (u = 0.15 m/s) every step for ``args.duration`` s."""
+    """Publish planner-like plans (u = 0.15 m/s) every step for ``args.duration`` s (with
+    ``args.replay``, each followed by the previous one again)."""
     session = _open_retrying((args.endpoint, args.certs, args.cert), 20.0)
     vid = args.vehicle_id
     token = session.liveliness().declare_token(keys.alive_key(vid, "planner"))
     pub = session.declare_publisher(keys.plan_key(vid))
-    n = 0
+    n = replayed = 0
+    previous: bytes | None = None
     t_end = time.monotonic() + args.duration
     while time.monotonic() < t_end:
         k = max(0, math.floor((time.monotonic() - args.t0) / args.dt) + 1)
@@ -101,14 +117,19 @@ def rogue(args: argparse.Namespace) -> dict[str, Any]:
             status="optimal",
             J=1.0,
         )
-        pub.put(encode(plan))
+        data = encode(plan)
+        pub.put(data)
+        if args.replay and previous is not None:
+            pub.put(previous)
+            replayed += 1
+        previous = data
         n += 1
         time.sleep(args.dt)
     time.sleep(0.5)
     token.undeclare()
     pub.undeclare()
     session.close()
-    return {"published": n}
+    return {"published": n, "replayed": replayed}
 
 
 def watch(args: argparse.Namespace) -> dict[str, Any]:
@@ -117,11 +138,23 @@ def watch(args: argparse.Namespace) -> dict[str, Any]:
     vid = args.vehicle_id
     reasons: Counter[str] = Counter()
     max_u = [0.0]
+    commands: list[list[Any]] = []  # [arrival, k, reason, plan_id, neutral, u]
+    plans: list[list[Any]] = []  # [arrival, plan_id, k_start]
+    health: dict[str, Any] = {}
 
     def on_command(sample: zenoh.Sample) -> None:
         c = decode(sample.payload.to_bytes(), Command)
         reasons[c.reason] += 1
         max_u[0] = max(max_u[0], abs(c.u))
+        commands.append([time.monotonic(), c.k, c.reason, c.plan_id, c.neutral, c.u])
+
+    def on_plan(sample: zenoh.Sample) -> None:
+        p = decode(sample.payload.to_bytes(), Plan)
+        plans.append([time.monotonic(), p.plan_id, p.k_start])
+
+    def on_health(sample: zenoh.Sample) -> None:
+        h = decode(sample.payload.to_bytes(), Health)
+        health.update(h.counters, alarms=list(h.alarms), state=h.state)
 
     deadline = time.monotonic() + 30.0
     alive = False
@@ -129,11 +162,84 @@ def watch(args: argparse.Namespace) -> dict[str, Any]:
         alive = bool(list(session.liveliness().get(keys.alive_key(vid, "actuator"), timeout=1.0)))
         if not alive:
             time.sleep(0.2)
-    sub = session.declare_subscriber(keys.command_key(vid), on_command)
+    subs = [
+        session.declare_subscriber(keys.command_key(vid), on_command),
+        session.declare_subscriber(keys.plan_key(vid), on_plan),
+        session.declare_subscriber(keys.health_key(vid, "actuator"), on_health),
+    ]
     time.sleep(args.duration)
-    sub.undeclare()
+    for sub in subs:
+        sub.undeclare()
     session.close()
-    return {"actuator_alive": alive, "reasons": dict(reasons), "max_u": max_u[0]}
+    if args.record:
+        Path(args.record).write_text(json.dumps({"commands": commands, "plans": plans}))
+    driven = [c[3] for c in commands if c[2] == "plan"]
+    return {
+        "actuator_alive": alive,
+        "reasons": dict(reasons),
+        "max_u": max_u[0],
+        "foreign": sum(c[3] >= FOREIGN_ID or c[2] == "intruder" for c in commands),
+        "out_of_order": sum(b < a for a, b in itertools.pairwise(driven)),
+        "actuator_health": health,
+    }
+
+
+#: plan ids (and the Command plan_id) of the intruder probe: no planner of ours reaches them
+FOREIGN_ID = 10**6
+
+
+def intrude(args: argparse.Namespace) -> dict[str, Any]:
+    """Try to open a session; if it opens, publish plans and commands and subscribe to the
+    frames and to everything for ``args.duration`` s; return what it did and received."""
+    try:
+        session = zenoh.open(_config(args.endpoint, args.certs, args.cert))
+    except zenoh.ZError as exc:
+        return {"connected": False, "error": str(exc)[:300], "plans": 0, "commands": 0,
+                "frames": 0, "samples": 0}  # fmt: skip
+    vid = args.vehicle_id
+    got = Counter[str]()
+
+    def count(kind: str) -> Any:
+        return lambda _sample: got.update([kind])
+
+    remote = zenoh.Locality.REMOTE  # not its own puts, which a session hears itself
+    subs = [
+        session.declare_subscriber(
+            keys.wake_frame_key(vid), count("frames"), allowed_origin=remote
+        ),
+        session.declare_subscriber(keys.frame_key(vid), count("frames"), allowed_origin=remote),
+        session.declare_subscriber("seaservo/**", count("samples"), allowed_origin=remote),
+    ]
+    token = (
+        None
+        if args.listen_only
+        else session.liveliness().declare_token(keys.alive_key(vid, "planner"))
+    )
+    sent = Counter[str]()
+    t_end = time.monotonic() + args.duration
+    k = 0
+    while args.listen_only and time.monotonic() < t_end:
+        time.sleep(0.1)
+    while time.monotonic() < t_end:
+        k += 1
+        plan = Plan(stamp=time.monotonic(), k=k, plan_id=FOREIGN_ID + k, k_start=k, dt=0.15,
+                    controls=[[0.2, 0.0, 0.0]] * 10, d_i=10, solve_ms=1.0, status="optimal",
+                    J=1.0)  # fmt: skip
+        session.put(keys.plan_key(vid), encode(plan))
+        sent["plans"] += 1
+        cmd = Command(stamp=time.monotonic(), k=k, u=0.2, w=0.0, r=0.0, mode="guided",
+                      neutral=False, plan_id=FOREIGN_ID, reason="intruder")  # fmt: skip
+        session.put(keys.command_key(vid), encode(cmd))
+        sent["commands"] += 1
+        time.sleep(0.15)
+    time.sleep(0.5)
+    if token is not None:
+        token.undeclare()
+    for sub in subs:
+        sub.undeclare()
+    session.close()
+    return {"connected": True, "error": "", "plans": sent["plans"], "commands": sent["commands"],
+            "frames": got["frames"], "samples": got["samples"]}  # fmt: skip
 
 
 def put(args: argparse.Namespace) -> dict[str, Any]:
@@ -150,7 +256,7 @@ def put(args: argparse.Namespace) -> dict[str, Any]:
 def main() -> int:
     """Run one probe; print its JSON result; return 0."""
     parser = argparse.ArgumentParser()
-    parser.add_argument("probe", choices=["connect", "rogue", "watch", "put"])
+    parser.add_argument("probe", choices=["connect", "rogue", "watch", "put", "intrude"])
     parser.add_argument("--endpoint", required=True)
     parser.add_argument("--certs")
     parser.add_argument("--cert")
@@ -160,8 +266,11 @@ def main() -> int:
     parser.add_argument("--vehicle-id", default="rov1")
     parser.add_argument("--key", default="")
     parser.add_argument("--count", type=int, default=3)
+    parser.add_argument("--replay", action="store_true")
+    parser.add_argument("--listen-only", action="store_true")
+    parser.add_argument("--record", default="")
     args = parser.parse_args()
-    probes = {"connect": connect, "rogue": rogue, "watch": watch, "put": put}
+    probes = {"connect": connect, "rogue": rogue, "watch": watch, "put": put, "intrude": intrude}
     result = probes[args.probe](args)
     print(json.dumps(result), flush=True)
     return 0

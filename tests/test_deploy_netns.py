@@ -27,6 +27,7 @@ import hashlib
 import json
 import os
 import pwd
+import re
 import shutil
 import signal
 import stat
@@ -34,6 +35,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,11 +44,13 @@ from typing import Any
 import pytest
 
 from common.clock import now
+from common.config import default_config
 from common.procs import ProcessGroup, ServiceSpec, write_toml
 from seaservo.certs import make_ca, make_certs
 from tests._deploy_support import doc_steps
 
 REPO = Path(__file__).resolve().parent.parent
+CLOCKSHIFT = REPO / "tests" / "clockshift"
 PY = sys.executable
 VEH_ADDR, TOP_ADDR = "192.168.2.2", "192.168.2.1"
 TLS_PORT, RELAY_PORT = 7448, 7449
@@ -61,6 +65,12 @@ CHECKED_STEPS = {"vehicle:launch-hardware", "vehicle:systemd", "topside:systemd"
 DOC_MISSION_S = 60.0
 IMPAIRED_S = 45.0
 STARTUP = 15.0
+#: The tether drop: a mission of TETHER_S s, the veth down for DROP_S s from about DROP_STEP
+TETHER_S = 50.0
+DROP_S = 10.0
+DROP_STEP = 100
+#: The topside's clocks in that mission: two days more uptime, its wall clock 0.8 s behind
+TOPSIDE_CLOCK = "mono=172800,wall=-0.8"
 
 
 @dataclass
@@ -294,6 +304,52 @@ def _router_probes(h: Hosts) -> dict[str, Any]:
     return out
 
 
+def _watcher(ns: str, duration: float, record: Path | None = None) -> subprocess.Popen[str]:
+    """Start the probe that records the actuator's commands (and plans) on the loopback of
+    ``ns`` for ``duration`` s (see tests/deploy_probe.py ``watch``)."""
+    argv = [PY, str(REPO / "tests" / "deploy_probe.py"), "watch", "--endpoint",
+            "tcp/127.0.0.1:7447", "--duration", str(duration)]  # fmt: skip
+    if record is not None:
+        argv += ["--record", str(record)]
+    return subprocess.Popen(_in(ns, *argv), stdout=subprocess.PIPE, text=True, cwd=REPO)
+
+
+def _watched(watcher: subprocess.Popen[str], timeout: float = 90.0) -> dict[str, Any]:
+    """Return the watcher's result (killing it if it overran ``timeout``)."""
+    try:
+        stdout, _ = watcher.communicate(timeout=timeout)
+    finally:
+        if watcher.poll() is None:
+            watcher.kill()
+            watcher.wait()
+    return dict(json.loads(stdout.strip().splitlines()[-1]))
+
+
+def _intruders(h: Hosts) -> dict[str, Any]:
+    """Intruders on the tether during the mission: no certificate, another CA's, and our
+    CA's unlisted ``laptop``, each at both routers, trying to publish plans and commands
+    and to read the frames; a listed ``topside`` certificate only listening (the positive
+    control: it is given the frames). Watchers on both hosts' loopbacks record whether any
+    of it arrived. Returns every probe's result and the watchers'."""
+    certs, foreign = str(h.certs), str(h.foreign)
+    watchers = {"vehicle": _watcher(h.vehicle, 25.0), "topside": _watcher(h.topside, 25.0)}
+    out: dict[str, Any] = {}
+    try:
+        for name, addr, ns in (("vehicle", VEH_ADDR, h.topside), ("topside", TOP_ADDR, h.vehicle)):
+            tls = ["--endpoint", f"tls/{addr}:{TLS_PORT}"]
+            for kind, who in (("no-cert", ["--certs", certs]),
+                              ("foreign-ca", ["--certs", foreign, "--cert", "topside"]),
+                              ("unlisted", ["--certs", certs, "--cert", "laptop"])):  # fmt: skip
+                out[f"{name}/{kind}"] = _probe(ns, "intrude", *tls, *who, "--duration", "3")
+        out["vehicle/listed-listening"] = _probe(
+            h.topside, "intrude", "--endpoint", f"tls/{VEH_ADDR}:{TLS_PORT}", "--certs", certs,
+            "--cert", "topside", "--duration", "3", "--listen-only",
+        )  # fmt: skip
+    finally:
+        out["watchers"] = {host: _watched(w) for host, w in watchers.items()}
+    return out
+
+
 def _wait_for(path: Path, needle: str, timeout: float, group: ProcessGroup) -> str:
     """Wait until ``path`` (a log) holds ``needle``; fail if a process of ``group`` ends."""
     deadline = time.monotonic() + timeout
@@ -331,6 +387,7 @@ def documented(hosts: Hosts) -> dict[str, Any]:
         _wait_for(logs / "launch-topside.log", "seaservo launch: step ", 60.0, group)
         out["status"] = h.run_step("topside:status", "topside", timeout=60.0)
         out["probes"] = _router_probes(h)
+        out["intruders"] = _intruders(h)
         deadline = t_start + STARTUP + DOC_MISSION_S + 90.0
         while any(group.poll(s.name) is None for s in specs):
             assert time.monotonic() < deadline, "the launchers did not end the mission"
@@ -473,9 +530,47 @@ def test_routers_refuse_clients_without_a_valid_certificate_and_say_so(
     assert counters["tls_refused.no_certificate"] >= 1 and counters["tls_refused.unknown_ca"] >= 1
     assert counters["tls_refused.not_tls"] >= 1 and counters["acl_unlisted"] >= 1
     assert counters["acl_denied.put"] == documented["probes"]["vehicle/denied-key"]["put"]
-    # the mission's own traffic is never denied (the probes denied nothing on the topside)
+    # the mission's own traffic is never denied: no put on the topside router is (the
+    # intruders' declarations there are: tests below)
     topside_router = documented["summary-vehicle"]["router_counters"]["router-topside"]
-    assert topside_router["acl_denied"] == 0, topside_router
+    assert topside_router.get("acl_denied.put", 0) == 0, topside_router
+
+
+def test_intruders_on_the_tether_have_no_effect_and_each_refusal_is_logged(
+    documented: dict[str, Any],
+) -> None:
+    got = documented["intruders"]
+    for key, r in got.items():
+        if key != "watchers":
+            print(f"intruder {key}: {r}")
+    print("watchers:", {h: {k: v for k, v in w.items() if k != "actuator_health"}
+                        for h, w in got["watchers"].items()})  # fmt: skip
+    for router in ("vehicle", "topside"):
+        for kind in ("no-cert", "foreign-ca"):  # refused when it opens: it cannot send
+            r = got[f"{router}/{kind}"]
+            assert not r["connected"] and r["frames"] == r["samples"] == 0, (router, kind, r)
+        r = got[f"{router}/unlisted"]  # connects, publishes, but nothing passes either way
+        assert r["connected"] and r["plans"] > 10 and r["commands"] > 10, r
+        assert r["frames"] == 0 and r["samples"] == 0, r
+    control = got["vehicle/listed-listening"]
+    assert control["connected"] and control["frames"] > 0 and control["samples"] > 0, control
+    for host, w in got["watchers"].items():
+        assert w["actuator_alive"] and w["foreign"] == 0, (host, w)
+        assert w["reasons"].get("plan", 0) > 0, (host, w)  # the mission flew meanwhile
+    for name in ("launch-vehicle", "launch-topside"):  # each refusal is in the logs
+        log = documented["logs"][name]
+        for said in ("refused a TLS connection: no client certificate",
+                     "refused a TLS connection: a certificate of another CA",
+                     "certificate 'laptop' from tls/"):  # fmt: skip
+            assert said in log, (name, said)
+    veh, top = documented["summary-vehicle"], documented["summary-topside"]
+    for router, c in (("router-vehicle", top["router_counters"]["router-vehicle"]),
+                      ("router-topside", veh["router_counters"]["router-topside"])):  # fmt: skip
+        print(f"{router}: refusals counted {c}")
+        assert c["tls_refused.no_certificate"] >= 2 and c["tls_refused.unknown_ca"] >= 2, c
+        assert c["acl_unlisted"] >= 2, c  # the connect probe's laptop and the intruder's
+        # the unlisted intruder's subscriptions and liveliness token, each judged and denied
+        assert c.get("acl_denied.declare", 0) >= 1 and c.get("acl_denied.liveliness", 0) >= 1, c
 
 
 # -- the same hosts with the test's own configs: a rogue certificate, an impaired link -------
@@ -498,12 +593,17 @@ def _role_config(h: Hosts, role: str, out: Path, t0: float, **extra: Any) -> lis
     return [*files, write_toml(out / f"{role}-test.toml", over)]
 
 
-def _launch_spec(h: Hosts, role: str, files: list[Path], run_dir: Path) -> ServiceSpec:
+def _launch_spec(
+    h: Hosts, role: str, files: list[Path], run_dir: Path, clock: str = ""
+) -> ServiceSpec:
+    """Return the launcher of ``role`` with ``files``; ``clock``: the host's clocks as
+    tests/clockshift reads them (``SEASERVO_TEST_CLOCK``), for it and its services."""
     argv = [PY, "-m", "seaservo.cli", "launch", "--role", role, "--run-dir", str(run_dir)]
     for f in files:
         argv += ["--config", str(f)]
     ns = h.vehicle if role == "vehicle" else h.topside
-    return ServiceSpec(f"launch-{role}", argv=_in(ns, *argv))
+    env = {"PYTHONPATH": str(CLOCKSHIFT), "SEASERVO_TEST_CLOCK": clock} if clock else {}
+    return ServiceSpec(f"launch-{role}", argv=_in(ns, *argv), env=env)
 
 
 def _impair(h: Hosts, loss_pct: int) -> None:
@@ -595,6 +695,126 @@ def test_mission_over_an_impaired_tether_converges_or_stops_safely(
     assert s["commands_sent"] >= 0.95 * s["steps"], s["commands_sent"]
 
 
+def _wait_step(log: Path, step: int, timeout: float, group: ProcessGroup) -> None:
+    """Wait until the launcher's status line in ``log`` shows the mission at ``step`` or
+    later; fail if a launcher ends or ``timeout`` s pass."""
+    deadline = time.monotonic() + timeout
+    while True:
+        text = log.read_text(errors="replace") if log.exists() else ""
+        steps = [int(m) for m in re.findall(r"seaservo launch: step (\d+)/", text)]
+        if steps and steps[-1] >= step:
+            return
+        for name in group.procs:
+            code = group.poll(name)
+            assert code is None, f"{name} exited with {code}:\n{group.log_tail(name, 3000)}"
+        assert time.monotonic() < deadline, f"the mission did not reach step {step}:\n{text}"
+        time.sleep(0.2)
+
+
+@pytest.fixture(scope="module")
+def tether_drop(
+    hosts: Hosts, documented: dict[str, Any], tmp_path_factory: pytest.TempPathFactory
+) -> dict[str, Any]:
+    """The shipped role configs (t0 < 0) on hosts whose clocks differ (the topside's
+    monotonic clock two days ahead, its wall clock 0.8 s behind; the vehicle's wall clock
+    stepped 30 s forward mid-mission), the tether (the vehicle's veth) down for 10 s from
+    about step 100, and back. A watcher on the vehicle's loopback records every command and
+    plan arrival (the true clock: namespaces share the kernel's)."""
+    h = hosts
+    out = tmp_path_factory.mktemp("tether")
+    scenario = {"duration_s": TETHER_S}
+    veh = _role_config(h, "vehicle", out, -1.0, scenario=scenario)
+    top = _role_config(h, "topside", out, -1.0, scenario=scenario,
+                       deploy={"roles": {"topside": ["planner"]}})  # fmt: skip
+    step_at = time.time() + STARTUP + TETHER_S / 2 + DROP_S
+    specs = [
+        _launch_spec(h, "vehicle", veh, out / "run-vehicle", clock=f"wall_step=30@{step_at}"),
+        _launch_spec(h, "topside", top, out / "run-topside", clock=TOPSIDE_CLOCK),
+    ]
+    group = ProcessGroup(specs, log_dir=out / "logs")
+    record = out / "watch.json"
+    res: dict[str, Any] = {}
+    try:
+        for spec in specs:
+            group.start_one(spec.name)
+        watcher = _watcher(h.vehicle, TETHER_S + DROP_S + 15.0, record)
+        try:
+            _wait_step(out / "logs" / "launch-vehicle.log", DROP_STEP, 90.0, group)
+            down = _ip("-n", h.vehicle, "link", "set", h.veth_vehicle, "down")
+            res["t_down"] = now()
+            assert down.returncode == 0, down.stderr
+            time.sleep(DROP_S)
+            up = _ip("-n", h.vehicle, "link", "set", h.veth_vehicle, "up")
+            res["t_up"] = now()
+            assert up.returncode == 0, up.stderr
+            deadline = time.monotonic() + TETHER_S + 90.0
+            while any(group.poll(sp.name) is None for sp in specs):
+                assert time.monotonic() < deadline, "the launchers did not end the mission"
+                time.sleep(0.5)
+        finally:
+            res["watcher"] = _watched(watcher, timeout=TETHER_S + 60.0)
+        results = group.stop()
+    finally:
+        group.stop()
+        _ip("-n", h.vehicle, "link", "set", h.veth_vehicle, "up")
+    res["exit_codes"] = {n: r.returncode for n, r in results.items()}
+    res["record"] = json.loads(record.read_text())
+    for role in ("vehicle", "topside"):
+        res[f"summary-{role}"] = json.loads((out / f"run-{role}" / "summary.json").read_text())
+        res[f"log-{role}"] = (out / "logs" / f"launch-{role}.log").read_text(errors="replace")
+    (out / "result.json").write_text(json.dumps(res, indent=1, default=str))
+    return res
+
+
+def test_a_tether_down_for_10_s_goes_neutral_then_the_mission_resumes_and_converges(
+    tether_drop: dict[str, Any],
+) -> None:
+    r = tether_drop
+    cfg = default_config()
+    t_down, t_up = r["t_down"], r["t_up"]
+    commands, plans = r["record"]["commands"], r["record"]["plans"]
+    neutral = next(c for c in commands if c[0] > t_down and c[4])
+    fresh = next((p for p in plans if p[0] > t_up), None)
+    flown = next((c for c in commands if c[0] > t_up and c[2] == "plan"), None)
+    veh = r["summary-vehicle"]
+    print(f"tether down {t_up - t_down:.1f} s: neutral ({neutral[2]}) {neutral[0] - t_down:.2f} s "
+          f"after the drop; first plan {None if fresh is None else round(fresh[0] - t_up, 2)} s, "
+          f"first plan command {None if flown is None else round(flown[0] - t_up, 2)} s after "
+          "the tether came back")  # fmt: skip
+    print("while down, commands by reason:",
+          dict(Counter(c[2] for c in commands if t_down <= c[0] <= t_up)))  # fmt: skip
+    print("TLS links reported:", [ln.split("router: ", 1)[1] for ln in r["log-vehicle"].splitlines()
+                                  if "router: TLS link" in ln])  # fmt: skip
+    print("after:", _figures(veh))
+    assert r["exit_codes"] == {"launch-vehicle": 0, "launch-topside": 0}, r["exit_codes"]
+    # the vehicle side: neutral once the plan in flight ran out (at most N - 1 steps) or the
+    # planner's liveliness lapsed, whichever came first; never a plan without the tether
+    assert neutral[2] in ("underrun", "planner_lost"), neutral
+    assert neutral[0] - t_down <= (cfg.mpc.N - 1) * cfg.scenario.dt + 0.5, neutral
+    blind = [c for c in commands if neutral[0] <= c[0] <= t_up and not c[4]]
+    assert not blind, blind[:3]
+    # the topside reconnected: fresh plans arrived and were flown; the mission converged
+    assert fresh is not None and flown is not None
+    assert fresh[0] - t_up < 20.0 and flown[0] - t_up < 20.0
+    assert veh["ended"] == "duration" and veh["converged"], _figures(veh)
+    assert veh["max_state_violation"] == 0.0 and veh["max_input_violation"] == 0.0
+
+
+def test_the_mission_clock_holds_across_hosts_two_days_apart_and_a_wall_clock_step(
+    tether_drop: dict[str, Any],
+) -> None:
+    veh = tether_drop["summary-vehicle"]
+    act = veh["actuator_counters"]
+    offset_ms = act.get("clock.planner_offset_ms")
+    print(f"the actuator measured the planner's clock {offset_ms} ms from its own; refused as "
+          f"on another step clock {act.get('plans_rejected.clock', 0)}, as replays "
+          f"{act.get('plans_rejected.replay', 0)}")  # fmt: skip
+    assert offset_ms is not None and abs(offset_ms - 172_800_000) <= 50, offset_ms
+    assert act.get("plans_rejected.clock", 0) == 0 and act.get("plans_rejected.replay", 0) == 0
+    assert act.get("plans", 0) > 20, act
+    assert veh["converged"] and veh["estimate"]["converged"], _figures(veh)
+
+
 def test_valid_but_unlisted_certificate_cannot_move_the_actuator(
     hosts: Hosts, documented: dict[str, Any], tmp_path_factory: pytest.TempPathFactory
 ) -> None:
@@ -605,31 +825,29 @@ def test_valid_but_unlisted_certificate_cannot_move_the_actuator(
     spec = _launch_spec(h, "vehicle", _role_config(h, "vehicle", out, t0), out / "run-vehicle")
     endpoint = f"tls/{VEH_ADDR}:{TLS_PORT}"
     certs = str(h.certs)
+    # the topside round is the positive control; the replay round the same certificate
+    # sending, after each new plan, the previous one again, byte for byte
+    rounds = (("laptop", "laptop", []), ("topside", "topside", []),
+              ("replay", "topside", ["--replay"]))  # fmt: skip
     with ProcessGroup([spec], log_dir=out / "logs") as group:
         results = {}
-        for cert in ("laptop", "topside"):  # the topside run is the positive control
-            watcher = subprocess.Popen(
-                _in(h.vehicle, PY, str(REPO / "tests" / "deploy_probe.py"), "watch",
-                    "--endpoint", "tcp/127.0.0.1:7447", "--duration", "5"),
-                stdout=subprocess.PIPE, text=True, cwd=REPO,
-            )  # fmt: skip
+        for label, cert, extra in rounds:
+            watcher = _watcher(h.vehicle, 5.0)
             try:
                 while now() < start:
                     time.sleep(0.1)
                 rogue = _probe(
                     h.topside, "rogue", "--endpoint", endpoint, "--certs", certs,
-                    "--cert", cert, "--t0", str(t0), "--dt", "0.15", "--duration", "3",
+                    "--cert", cert, "--t0", str(t0), "--dt", "0.15", "--duration", "3", *extra,
                 )  # fmt: skip
-                stdout, _ = watcher.communicate(timeout=60)
             finally:
-                if watcher.poll() is None:
-                    watcher.kill()
-                    watcher.wait()
+                watched = _watched(watcher, timeout=60.0)
             assert group.poll(spec.name) is None, group.log_tail(spec.name)
-            results[cert] = (rogue, json.loads(stdout.strip().splitlines()[-1]))
+            results[label] = (rogue, watched)
             start = now() + 1.0  # the next round; the mission clock t0 stays
         log = group.log_tail(spec.name, 20000)
-    print("rogue rounds:", results)
+    print("rogue rounds:", {k: (r, {n: v for n, v in w.items() if n != "actuator_health"})
+                            for k, (r, w) in results.items()})  # fmt: skip
     unlisted, control = results["laptop"][1], results["topside"][1]
     assert unlisted["actuator_alive"] and control["actuator_alive"]
     assert results["laptop"][0]["published"] > 10
@@ -638,3 +856,15 @@ def test_valid_but_unlisted_certificate_cannot_move_the_actuator(
     assert control["reasons"].get("plan", 0) > 5, control  # the same plans, allowed identity
     assert control["max_u"] > 0.1, control
     assert "certificate 'laptop'" in log and "is in no ACL subject" in log, log[-3000:]
+    # replayed plans: each refused (a replay, or past once its first step is gone); the
+    # vehicle flew the new plans only, in the order they were made
+    sent, replay = results["replay"]
+    refused = {k.split(".", 1)[1]: v for k, v in replay["actuator_health"].items()
+               if k.startswith("plans_rejected.")}  # fmt: skip
+    print(f"replay round: {sent['replayed']} plans replayed; the actuator refused {refused}")
+    assert sent["replayed"] > 10 and replay["reasons"].get("plan", 0) > 5, (sent, replay)
+    assert refused.get("replay", 0) >= 1, refused
+    assert refused.get("replay", 0) + refused.get("past", 0) >= sent["replayed"] - 1, refused
+    assert replay["out_of_order"] == 0, replay
+    actuator_log = (out / "run-vehicle" / "logs" / "actuator.log").read_text(errors="replace")
+    assert "not after the last accepted plan" in actuator_log, actuator_log[-3000:]
