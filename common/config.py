@@ -453,13 +453,16 @@ class PlannerService(_Section):
     the planner wakes vision ``wake_lead_s`` (s) before the trigger step starts, waits up to
     ``estimate_timeout_s`` (s) for the first good estimate of that wake, and after a failed
     wake tries again no sooner than ``retry_period_s`` (s) later. ``health_period_s``: the
-    period of its Health message (s).
+    period of its Health message (s). ``join_wait_s`` (s): with ``scenario.t0 < 0``, how
+    long a starting planner listens for the commands of an actuator already flying a
+    mission (a planner restarted mid-mission) to take its step clock instead of its own.
     """
 
     wake_lead_s: float
     estimate_timeout_s: float
     retry_period_s: float
     health_period_s: float
+    join_wait_s: float
     #: consistency check of an estimate against the last plan's prediction: the position
     #: may deviate by Lemma 2's rho_j plus this (m), the heading by this (rad)
     jump_gate_m: float = 0.25
@@ -471,7 +474,8 @@ class PlannerService(_Section):
     neutral_after_failures: int = 5
 
     def __post_init__(self) -> None:
-        for name in ("wake_lead_s", "estimate_timeout_s", "retry_period_s", "health_period_s"):
+        names = ("wake_lead_s", "estimate_timeout_s", "retry_period_s", "health_period_s")
+        for name in (*names, "join_wait_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and 0.0 <= value <= 60.0):
                 raise ValueError(f"planner.{name} = {value} outside [0, 60] s")

@@ -65,10 +65,12 @@ CHECKED_STEPS = {"vehicle:launch-hardware", "vehicle:systemd", "topside:systemd"
 DOC_MISSION_S = 60.0
 IMPAIRED_S = 45.0
 STARTUP = 15.0
-#: The tether drop: a mission of TETHER_S s, the veth down for DROP_S s from about DROP_STEP
-TETHER_S = 50.0
+#: The tether drop: a mission of TETHER_S s, the veth down for DROP_S s from about DROP_STEP;
+#: KILL_AFTER_S after it is back the topside's planner is SIGKILLed (its launcher restarts it)
+TETHER_S = 60.0
 DROP_S = 10.0
 DROP_STEP = 100
+KILL_AFTER_S = 6.0
 #: The topside's clocks in that mission: two days more uptime, its wall clock 0.8 s behind
 TOPSIDE_CLOCK = "mono=172800,wall=-0.8"
 
@@ -718,8 +720,9 @@ def tether_drop(
     """The shipped role configs (t0 < 0) on hosts whose clocks differ (the topside's
     monotonic clock two days ahead, its wall clock 0.8 s behind; the vehicle's wall clock
     stepped 30 s forward mid-mission), the tether (the vehicle's veth) down for 10 s from
-    about step 100, and back. A watcher on the vehicle's loopback records every command and
-    plan arrival (the true clock: namespaces share the kernel's)."""
+    about step 100, and back; 6 s later the topside's planner SIGKILLed, which its launcher
+    restarts. A watcher on the vehicle's loopback records every command and plan arrival
+    (the true clock: namespaces share the kernel's)."""
     h = hosts
     out = tmp_path_factory.mktemp("tether")
     scenario = {"duration_s": TETHER_S}
@@ -747,6 +750,9 @@ def tether_drop(
             up = _ip("-n", h.vehicle, "link", "set", h.veth_vehicle, "up")
             res["t_up"] = now()
             assert up.returncode == 0, up.stderr
+            time.sleep(KILL_AFTER_S)
+            res["killed_pid"] = _kill_service(h.topside, "planner")
+            res["t_kill"] = now()
             deadline = time.monotonic() + TETHER_S + 90.0
             while any(group.poll(sp.name) is None for sp in specs):
                 assert time.monotonic() < deadline, "the launchers did not end the mission"
@@ -762,8 +768,23 @@ def tether_drop(
     for role in ("vehicle", "topside"):
         res[f"summary-{role}"] = json.loads((out / f"run-{role}" / "summary.json").read_text())
         res[f"log-{role}"] = (out / "logs" / f"launch-{role}.log").read_text(errors="replace")
+    planner_log = out / "run-topside" / "logs" / "planner.log"
+    res["log-planner"] = planner_log.read_text(errors="replace")
     (out / "result.json").write_text(json.dumps(res, indent=1, default=str))
     return res
+
+
+def _kill_service(ns: str, service: str) -> int:
+    """SIGKILL the process of ``service`` (``python -m services.<service>``) in namespace
+    ``ns``, this test's own; return its pid."""
+    import psutil
+
+    for pid in _ip("netns", "pids", ns).stdout.split():
+        with contextlib.suppress(psutil.Error):
+            if f"services.{service}" in psutil.Process(int(pid)).cmdline():
+                os.kill(int(pid), signal.SIGKILL)
+                return int(pid)
+    raise AssertionError(f"no {service} process in {ns}")
 
 
 def test_a_tether_down_for_10_s_goes_neutral_then_the_mission_resumes_and_converges(
@@ -776,6 +797,7 @@ def test_a_tether_down_for_10_s_goes_neutral_then_the_mission_resumes_and_conver
     neutral = next(c for c in commands if c[0] > t_down and c[4])
     fresh = next((p for p in plans if p[0] > t_up), None)
     flown = next((c for c in commands if c[0] > t_up and c[2] == "plan"), None)
+    commands = [c for c in commands if c[0] < r["t_kill"]]  # before the planner's kill
     veh = r["summary-vehicle"]
     print(f"tether down {t_up - t_down:.1f} s: neutral ({neutral[2]}) {neutral[0] - t_down:.2f} s "
           f"after the drop; first plan {None if fresh is None else round(fresh[0] - t_up, 2)} s, "
@@ -798,6 +820,25 @@ def test_a_tether_down_for_10_s_goes_neutral_then_the_mission_resumes_and_conver
     assert fresh[0] - t_up < 20.0 and flown[0] - t_up < 20.0
     assert veh["ended"] == "duration" and veh["converged"], _figures(veh)
     assert veh["max_state_violation"] == 0.0 and veh["max_input_violation"] == 0.0
+
+
+def test_a_planner_killed_on_the_topside_is_restarted_and_flies_the_missions_steps(
+    tether_drop: dict[str, Any],
+) -> None:
+    r = tether_drop
+    t_kill, commands = r["t_kill"], r["record"]["commands"]
+    lost = next((c for c in commands if c[0] > t_kill and c[2] == "planner_lost"), None)
+    again = next((c for c in commands if lost and c[0] > lost[0] and c[2] == "plan"), None)
+    print(f"planner killed: actuator neutral (planner_lost) "
+          f"{None if lost is None else round(lost[0] - t_kill, 3)} s later; flying plans of "
+          f"the restarted planner {None if again is None else round(again[0] - t_kill, 2)} s "
+          "after the kill")  # fmt: skip
+    assert lost is not None and lost[0] - t_kill < 1.0, lost
+    assert again is not None and again[0] - t_kill < 15.0, again
+    # the restarted planner (t0 < 0) took the mission's step clock from the actuator's
+    # commands; its plans are for the mission's steps, none refused (test below)
+    assert "joined the mission in flight" in r["log-planner"], r["log-planner"][-3000:]
+    assert again[1] > lost[1], (lost, again)
 
 
 def test_the_mission_clock_holds_across_hosts_two_days_apart_and_a_wall_clock_step(

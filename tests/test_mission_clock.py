@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import re
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -23,9 +24,9 @@ from test_planner_service import estimate_for, next_message, next_power
 
 from common import keys
 from common.bus import Bus, Inbox, PeerChange, open_session
-from common.clock import PeerClock, now
+from common.clock import PeerClock, now, sleep_until
 from common.config import Config, build_config
-from common.messages import Estimate, Plan, PowerCommand
+from common.messages import Command, Estimate, Plan, PowerCommand
 from common.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
 from services.actuator.link import LoggingLink
 from services.actuator.service import ActuatorService
@@ -176,6 +177,31 @@ def test_without_t0_the_actuator_takes_the_planners_step_clock_from_the_plan(
     assert "ours; its plans are refused" in a.service._clock_alarm
 
 
+def test_a_restarted_planner_on_the_missions_step_clock_is_followed_one_on_its_own_is_not(
+    no_t0: Actuator,
+) -> None:
+    a = no_t0
+    sent = a.planner_now()
+    a.arrive(a.plan(1, 40, sent + 0.05, stamp=sent))
+    mission = a.service.clock
+    assert mission is not None
+    a.service._on_planner(PeerChange("planner", False))  # killed
+    a.service._on_planner(PeerChange("planner", True))  # restarted, on another host
+    a.theta += 1234.5
+    k = mission.step_now() + 2
+    # it joined the mission's step clock (tests below: the planner does so by itself)
+    a.arrive(a.plan(1, k, mission.time_of(k) + a.theta, stamp=a.planner_now()))
+    assert a.rejected("clock") == 0 and a.service.buffer.plan_id_at(k) == 1
+    assert a.service.clock is not None
+    assert a.service.clock.time_of(k) == pytest.approx(mission.time_of(k), abs=0.003)
+    # a planner that started a mission of its own (its step 0 now) is not on it
+    a.service._on_planner(PeerChange("planner", False))
+    a.service._on_planner(PeerChange("planner", True))
+    own = a.planner_now() + 0.05
+    a.arrive(a.plan(1, 0, own, stamp=a.planner_now()))
+    assert a.rejected("clock") == 1, a.service.counters
+
+
 def test_a_replayed_older_plan_cannot_overwrite_the_newer_one(shared_t0: Actuator) -> None:
     a = shared_t0
     assert a.service.clock is not None
@@ -264,3 +290,51 @@ def test_an_estimate_stamped_on_a_clock_a_day_behind_is_planned_from_at_once(
                 state = list(plan.states[-1])
     finally:
         bus.close()
+
+
+def test_a_planner_started_while_the_actuator_flies_joins_the_missions_step_clock(
+    tmp_path: Path,
+) -> None:
+    """``t0 < 0`` (the role configs): a planner restarted mid-mission hears the actuator's
+    commands and plans for the mission's steps, not for a mission of its own from step 0."""
+    table = nested({**peer_port_overrides(), "planner.estimate_timeout_s": 2.0})
+    cfg = build_config(table)
+    cfg_file = write_toml(tmp_path / "planner.toml", table)
+    vid, dt = cfg.bus.vehicle_id, cfg.scenario.dt
+    t0 = now() - 500 * dt + 0.037  # the mission is at step ~500
+    actuator = open_session(cfg, "actuator")
+    vision = open_session(cfg, "vision")
+    power: Inbox[PowerCommand] = Inbox(maxsize=256)
+    plans: Inbox[Plan] = Inbox(maxsize=256)
+    vision.subscribe(keys.power_key(vid), PowerCommand, power.put)
+    vision.subscribe(keys.plan_key(vid), Plan, plans.put)
+    stop = threading.Event()
+
+    def fly() -> None:  # the actuator's neutral commands, each at its step's start
+        k = math.floor((now() - t0) / dt) + 1
+        while not stop.is_set():
+            if sleep_until(t0 + k * dt, stop):
+                actuator.publish(keys.command_key(vid), Command(
+                    stamp=now(), k=k, u=0.0, w=0.0, r=0.0, mode="guided", neutral=True,
+                    reason="planner_lost"))  # fmt: skip
+            k += 1
+
+    flying = threading.Thread(target=fly, daemon=True)
+    flying.start()
+    try:
+        with ProcessGroup([ServiceSpec("planner")], config=cfg_file, log_dir=tmp_path) as group:
+            group.wait_alive(vision, timeout=20.0)
+            wake = next_power(power, "awake")
+            vision.publish(keys.estimate_key(vid), estimate_for(wake, list(cfg.scenario.x_in)))
+            plan = next_message(plans)
+            print(f"first wake at step {wake.k}, plan k_start {plan.k_start}; its step starts "
+                  f"{1e3 * (plan.t_start - (t0 + plan.k_start * dt)):+.2f} ms from the "
+                  "mission's")  # fmt: skip
+            assert plan.k_start >= 500 and wake.k >= 500
+            assert abs(plan.t_start - (t0 + plan.k_start * dt)) < 0.01
+            assert "joined the mission in flight" in group.log_tail("planner", 20000)
+    finally:
+        stop.set()
+        flying.join(timeout=2.0)
+        actuator.close()
+        vision.close()

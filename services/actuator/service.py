@@ -140,6 +140,7 @@ class ActuatorService:
         #: t0 < 0: the planner's step 0 on its own clock (from the first plan with t_start)
         self._remote_t0: float | None = None
         self._clock_alarm = ""  # why plans are refused as made on another step clock
+        self._planner_offset: float | None = None  # last measured, for Health
         self._plan_status: dict[int, str] = {}  # plan id -> Plan.status, recent plans
         self._last_plan: Plan | None = None
         self._flow = "ok"  # what the pilot was last told of the plans (_FLOW_TEXTS)
@@ -341,8 +342,10 @@ class ActuatorService:
             alarms.append(self._clock_alarm)
         counters = {k: int(v) for k, v in self.counters.items()}
         offset = self.planner_clock.offset
-        if offset is not None:  # the planner's clock minus ours, as measured
-            counters["clock.planner_offset_ms"] = round(1e3 * offset)
+        if offset is not None:
+            self._planner_offset = offset
+        if self._planner_offset is not None:  # the planner's clock minus ours, last measured
+            counters["clock.planner_offset_ms"] = round(1e3 * self._planner_offset)
         counters["inbox_dropped"] = self.inbox.dropped  # plans / peer changes lost to a flood
         # the link's own counts (MAVLink: foreign and malformed traffic, commands sent)
         counters.update({f"link.{k}": int(v) for k, v in self.link.counters().items()})
@@ -505,10 +508,12 @@ class ActuatorService:
             return
         self._planner_lost = True
         self.buffer.clear()
-        # the next planner is another session (maybe another host): its own clock and order
+        # the next planner is another session (maybe another host): its own clock and order,
+        # judged against our step clock until it is followed again
         self.planner_clock.reset()
         self._last_stamp = None
         self._fresh_after = None
+        self._remote_t0 = None
         self.counters["planner_lost"] += 1
         log.warning("actuator: planner liveliness lost -> neutral")
         self._send_neutral(self._current_step(), "planner_lost")
@@ -520,18 +525,22 @@ class ActuatorService:
         ``t0 < 0``: the mission's step 0 is the planner's, ``t_start - k_start dt`` on its
         clock, taken to ours through :attr:`planner_clock` again at each plan (the offset is
         refined and follows the drift); a plan whose step 0 lies more than
-        ``actuator.clock_tolerance_s`` from the first one's (both on the planner's clock) is
-        refused. ``t0 >= 0``: refused when our step ``k_start`` starts more than that from
-        the planner's (taken to our clock, late by at most the tether's smallest delay).
+        ``actuator.clock_tolerance_s`` from the session's first one's (both on the planner's
+        clock) is refused. ``t0 >= 0``, and the first plan of a new planner session (a
+        restarted planner, maybe on another host): refused when our step ``k_start`` starts
+        more than that from the planner's (taken to our clock, late by at most the tether's
+        smallest delay).
         """
         dt, tol = self.cfg.scenario.dt, self.cfg.actuator.clock_tolerance_s
         remote_t0 = plan.t_start - plan.k_start * dt
-        if self.clock is not None and self._remote_t0 is None:
+        if self._remote_t0 is not None:  # following this planner session's step clock
+            offset = self._remote_t0 - remote_t0
+        elif self.clock is not None:  # a configured t0, or a new planner session: ours
             start = self.planner_clock.to_local(plan.t_start)
             assert start is not None  # observed just before
             offset = self.clock.time_of(plan.k_start) - start
         else:
-            offset = 0.0 if self._remote_t0 is None else self._remote_t0 - remote_t0
+            offset = 0.0  # t0 < 0, the first plan: its step clock becomes the mission's
         if abs(offset) > tol:
             when = f"{abs(offset):.3f} s {'before' if offset > 0 else 'after'} ours"
             self._clock_alarm = (
@@ -545,7 +554,7 @@ class ActuatorService:
             )
             return False
         self._clock_alarm = ""
-        if self.clock is None or self._remote_t0 is not None:
+        if self.cfg.scenario.t0 < 0:
             if self._remote_t0 is None:
                 self._remote_t0 = remote_t0
             local_t0 = self.planner_clock.to_local(self._remote_t0)

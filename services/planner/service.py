@@ -27,7 +27,11 @@ it). A planner that never heard a VehicleStatus (no actuator on a MAVLink link) 
 as it always did.
 
 The mission clock (docs/messages.md "Mission clock"): step 0 starts at ``scenario.t0``
-(monotonic s, written by the launcher), or when the planner is ready if ``t0 < 0``.
+(monotonic s, written by the launcher), or when the planner is ready if ``t0 < 0``; then,
+if an actuator is already flying the mission (its Commands come within
+``planner.join_wait_s``: this planner was restarted), the planner takes the actuator's step
+clock instead (its commands leave at the start of their steps; their stamps are taken to
+the planner's clock through a PeerClock), so that its plans are for the mission's steps.
 """
 
 from __future__ import annotations
@@ -38,7 +42,7 @@ import logging
 import math
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 
 import numpy as np
@@ -47,7 +51,15 @@ from common import keys
 from common.bus import Bus, Inbox
 from common.clock import PeerClock, StepClock, now, sleep_until
 from common.config import Config
-from common.messages import CAMERA_UNAVAILABLE, Estimate, Health, Plan, PowerCommand, VehicleStatus
+from common.messages import (
+    CAMERA_UNAVAILABLE,
+    Command,
+    Estimate,
+    Health,
+    Plan,
+    PowerCommand,
+    VehicleStatus,
+)
 from common.model import constants_from_config, deviation_bounds, nominal_step
 from common.service_main import StopEvent, serve
 from services.planner.core import Planner, PlanResult
@@ -102,6 +114,35 @@ class PlannerService:
         self.engaged: bool | None = None
         self._engaged_changed = threading.Event()
         bus.subscribe(keys.status_key(self.vid), VehicleStatus, self._on_status)
+        #: the actuator's clock and its latest commands (stamp, k): its step clock to join
+        self.actuator_clock = PeerClock()
+        self._commands: deque[tuple[float, int]] = deque(maxlen=32)
+        bus.subscribe(keys.command_key(self.vid), Command, self._on_command)
+
+    def _on_command(self, cmd: Command) -> None:
+        """Note a command of the actuator and when it came (Zenoh's thread)."""
+        self.actuator_clock.observe(cmd.stamp, now())
+        if cmd.k >= 0:
+            with self._lock:
+                self._commands.append((cmd.stamp, cmd.k))
+
+    def mission_in_flight(self, wait_s: float) -> StepClock | None:
+        """Return the step clock of an actuator already flying a mission (on our clock),
+        listening up to ``wait_s`` s for its commands; None when none came (the mission has
+        not started). A command leaves just after its step starts: the earliest of
+        ``stamp - k dt`` over the commands heard, taken to our clock (late by at most the
+        smallest one-way delay), is step 0."""
+        deadline = now() + wait_s
+        while True:
+            with self._lock:
+                heard = list(self._commands)
+            if len(heard) >= 3 or now() >= deadline or self.stop.is_set():
+                break
+            self.stop.wait(0.05)
+        offset = self.actuator_clock.offset
+        if not heard or offset is None:
+            return None
+        return StepClock(min(stamp - offset - k * self.dt for stamp, k in heard), self.dt)
 
     def _on_estimate(self, est: Estimate) -> None:
         """Measure vision's clock by the estimate's arrival, then queue it (Zenoh's thread)."""
@@ -188,6 +229,15 @@ class PlannerService:
         health.start()
         lead = self.cfg.planner.wake_lead_s
         k = 0  # a step already past is caught up below (counted as a late trigger)
+        if self.cfg.scenario.t0 < 0:
+            joined = self.mission_in_flight(self.cfg.planner.join_wait_s)
+            if joined is not None:  # restarted mid-mission: the mission's steps, not ours
+                self.clock = joined
+                k = joined.step_at(now() + lead) + 1
+                self.count("missions_joined")
+                log.info("planner: joined the mission in flight at step %d (the actuator's"
+                         " step clock, its clock %+.3f s from ours)", k,
+                         self.actuator_clock.offset or 0.0)  # fmt: skip
         log.info("planner: t0 = %.3f s (monotonic), first trigger at step %d", self.clock.t0, k)
         try:
             while not self.stop.is_set():
