@@ -20,7 +20,7 @@ from typing import Any
 import pytest
 
 from common.config import default_config
-from seaservo.soak import CYCLE_S, run_soak
+from seaservo.soak import CYCLE_S, LinkRelay, Sampler, fault_schedule, judge, rise, run_soak
 
 CONTROL = ("simplant", "vision", "planner", "actuator")
 
@@ -101,3 +101,49 @@ def test_every_fault_is_detected_and_recovered_as_its_row_says(soak: dict[str, A
 def test_the_mission_converges_after_the_faults(soak: dict[str, Any]) -> None:
     assert soak["criteria"]["converged"]["ok"], soak["criteria"]["converged"]
     assert all(code == 0 for code in soak["mission"]["exit_codes"].values())
+
+
+# -- the criteria themselves (no mission): each can fail -----------------------------------
+
+
+def test_the_rise_is_that_of_the_second_half_and_a_restart_does_not_tilt_it() -> None:
+    t = [10.0 * i for i in range(40)]
+    flat = [100.0] * 40
+    leak = [100.0 + 0.05 * ti for ti in t]  # 3 MB per minute
+    assert rise(t, flat) == 0.0
+    assert rise(t, leak) == pytest.approx(0.05 * (t[-1] - t[20]))
+    spiky = list(flat)
+    spiky[30] = 40.0  # a restarted process, sampled once while it starts
+    spiky[31] = 250.0
+    assert abs(rise(t, spiky)) < 1.0
+
+
+def test_a_leak_a_recording_growing_with_the_square_and_a_wire_violation_fail(
+    tmp_path: Any,
+) -> None:
+    sampler = Sampler(10.0, tmp_path / "none.rrd")
+    sampler.t = [10.0 * i for i in range(30)]
+    sampler.rss_mb = {"planner": [(t, 70.0 + 0.1 * t) for t in sampler.t],  # 6 MB/min
+                      "vision": [(t, 100.0) for t in sampler.t]}  # fmt: skip
+    sampler.cpu_per_min = {"planner": [(t, 0.5) for t in sampler.t]}
+    sampler.rrd_bytes = [int(1000 * t * t) for t in sampler.t]  # the square of the length
+    summary = {"max_state_violation": 0.0, "max_input_violation": 0.0, "converged": True,
+               "settled_error": 0.05}  # fmt: skip
+    with LinkRelay(9, (0.2, 0.3, 0.3)) as relay:
+        relay.setpoints, relay.out_of_box = 100, 1  # one set-point outside the box
+        c = judge(sampler, summary, [{"recovered": True}], relay)
+    assert not c["rss_flat"]["services"]["planner"]["ok"]
+    assert c["rss_flat"]["services"]["vision"]["ok"]
+    assert c["cpu_flat"]["ok"]
+    assert not c["recording_linear"]["ok"], c["recording_linear"]
+    assert not c["violations"]["ok"] and not c["ok"]
+
+
+def test_the_schedule_repeats_every_fault_of_the_cycle_in_each_whole_cycle() -> None:
+    faults = fault_schedule(3600.0, 0.03)
+    assert len(faults) == 20 * 5
+    kinds = [f.kind for f in faults[:5]]
+    assert kinds == ["occlusion", "current", "planner_kill", "link_drop", "current"]
+    assert faults[4].value == 0.03 and faults[1].value == 0.015
+    assert faults[-1].t < 3600.0 - 30.0  # time to recover before the mission ends
+    assert fault_schedule(179.0, 0.03) == []
