@@ -36,17 +36,10 @@ from typing import Any, Generic, TypeVar
 import zenoh
 
 from common import keys
-from common.config import Bus as BusConfig
-from common.config import Config
+from common.config import BusSection, Config
 from common.messages import (
-    Command,
     DecodeError,
-    Estimate,
-    Frame,
     Message,
-    Plan,
-    PowerCommand,
-    VehicleStatus,
     decode,
     encode,
 )
@@ -76,7 +69,7 @@ class BusError(RuntimeError):
     """The session could not be opened, or a call was made on a closed :class:`Bus`."""
 
 
-def endpoints(bus: BusConfig, service: str) -> tuple[list[str], list[str]]:
+def endpoints(bus: BusSection, service: str) -> tuple[list[str], list[str]]:
     """Return the (listen, connect) Zenoh endpoints of ``service`` under ``bus``.
 
     In client mode the session listens nowhere and connects to ``bus.connect`` (or, if
@@ -101,7 +94,7 @@ def _insert(zc: zenoh.Config, key: str, value: Any) -> None:
     zc.insert_json5(key, json.dumps(value))
 
 
-def _base_config(bus: BusConfig, zenoh_file: str | None = None) -> zenoh.Config:
+def _base_config(bus: BusSection, zenoh_file: str | None = None) -> zenoh.Config:
     """Return the json5 file ``zenoh_file`` (default ``bus.zenoh_config``; none: Zenoh's
     defaults) with our options inserted over it."""
     path = bus.zenoh_config if zenoh_file is None else zenoh_file
@@ -212,22 +205,19 @@ class Subscription:
                 log.debug("undeclare %s: %s", self.key, exc)
 
 
-# Publication QoS per message type: (priority, congestion control, express).
-# Frames may be dropped when the link is congested (a fresher one follows); every other
-# message blocks the publisher until Zenoh's TX queue has room: with "drop", a message
-# queued behind a burst on a busy 2-core host was seen dropped after Zenoh's 1 ms
-# wait_before_drop. A dead link closes its transport, so "block" does not block forever.
-# Express sends at once instead of batching (lower latency for small messages).
-_DROP, _BLOCK = zenoh.CongestionControl.DROP, zenoh.CongestionControl.BLOCK
-_QOS: dict[type[Message], tuple[zenoh.Priority, zenoh.CongestionControl, bool]] = {
-    Frame: (zenoh.Priority.DATA, _DROP, False),
-    Estimate: (zenoh.Priority.INTERACTIVE_HIGH, _BLOCK, True),
-    Plan: (zenoh.Priority.INTERACTIVE_HIGH, _BLOCK, True),
-    PowerCommand: (zenoh.Priority.INTERACTIVE_HIGH, _BLOCK, True),
-    Command: (zenoh.Priority.INTERACTIVE_LOW, _BLOCK, True),
-    VehicleStatus: (zenoh.Priority.DATA, _BLOCK, True),
+# Publication QoS, per topic from the topic table (``keys.TOPICS``): frames may be dropped
+# when the link is congested (a fresher one follows); every other message blocks the
+# publisher until Zenoh's TX queue has room: with "drop", a message queued behind a burst
+# on a busy 2-core host was seen dropped after Zenoh's 1 ms wait_before_drop. A dead link
+# closes its transport, so "block" does not block forever. Express sends at once instead
+# of batching (lower latency for small messages).
+_PRIORITY = {
+    "interactive_high": zenoh.Priority.INTERACTIVE_HIGH,
+    "interactive_low": zenoh.Priority.INTERACTIVE_LOW,
+    "data": zenoh.Priority.DATA,
+    "data_low": zenoh.Priority.DATA_LOW,
 }
-_DEFAULT_QOS = (zenoh.Priority.DATA_LOW, _BLOCK, True)
+_CONGESTION = {"block": zenoh.CongestionControl.BLOCK, "drop": zenoh.CongestionControl.DROP}
 
 
 class Bus:
@@ -280,15 +270,19 @@ class Bus:
         return bool(getattr(status, "matching", status))
 
     def _publisher(self, key: str, cls: type[Message]) -> zenoh.Publisher:
-        """Return the publisher of ``key``, declared with ``cls``'s QoS on first use."""
+        """Return the publisher of ``key`` (messages of type ``cls``), declared on first use
+        with the topic's QoS (``keys.qos_of``)."""
         with self._lock:
             if self._closed:
                 raise BusError(f"publish on {key} after close")
             pub = self._publishers.get(key)
             if pub is None:
-                priority, congestion, express = _QOS.get(cls, _DEFAULT_QOS)
+                priority, congestion, express = keys.qos_of(key)
                 pub = self.session.declare_publisher(
-                    key, priority=priority, congestion_control=congestion, express=express
+                    key,
+                    priority=_PRIORITY[priority],
+                    congestion_control=_CONGESTION[congestion],
+                    express=express,
                 )
                 self._publishers[key] = pub
             return pub

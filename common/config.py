@@ -20,13 +20,15 @@ from typing import Any, Literal
 
 import msgspec
 
+from common.constraints import state_constraint_values
+
 __all__ = [
     "COMPANION_COMPID",
     "GCS_COMPID",
     "Actuator",
-    "Bus",
     "BusPorts",
     "BusRouter",
+    "BusSection",
     "Camera",
     "Config",
     "ConfigError",
@@ -38,9 +40,11 @@ __all__ = [
     "Limits",
     "Mavlink",
     "Mpc",
-    "PlannerService",
+    "PlannerSection",
     "Recorder",
     "Scenario",
+    "Services",
+    "Stream",
     "Target",
     "Trigger",
     "Vehicle",
@@ -148,16 +152,11 @@ class Water(_Section):
 class Vision(_Section):
     """Frame source of the vision service (``source``: "sim", "device:N", "file:PATH",
     "rtsp://...", "rtp://HOST:PORT" or "sdp:PATH"), how a network stream is read
-    (``stream_*`` and ``rtsp_transport``, services/vision/stream.py), the frames it shows the
+    (``stream_*`` and ``rtsp_transport``, common/video.py), the frames it shows the
     pilot (``wake_frames``), and the pose estimator settings (services/vision/estimator.py,
     docs/vision.md)."""
 
     source: str
-    stream_timeout_s: float
-    stream_reconnect_min_s: float
-    stream_reconnect_max_s: float
-    stream_latency_s: float
-    rtsp_transport: Literal["tcp", "udp"]
     wake_frames: bool
     wake_frame_quality: int
     refine: Literal["edges", "subpix", "contour", "none"]
@@ -184,14 +183,6 @@ class Vision(_Section):
                 f"vision.source = {self.source!r}: use 'sim', 'device:N', 'file:PATH', "
                 "'rtsp://HOST[:PORT]/PATH', 'rtp://HOST:PORT' or 'sdp:PATH'"
             )
-        for name in ("stream_timeout_s", "stream_reconnect_min_s", "stream_reconnect_max_s"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and 0.05 <= value <= 600.0):
-                raise ValueError(f"vision.{name} = {value} outside [0.05, 600] s")
-        if self.stream_reconnect_min_s > self.stream_reconnect_max_s:
-            raise ValueError("vision.stream_reconnect_min_s exceeds vision.stream_reconnect_max_s")
-        if not (math.isfinite(self.stream_latency_s) and 0.0 <= self.stream_latency_s <= 5.0):
-            raise ValueError(f"vision.stream_latency_s = {self.stream_latency_s} outside [0, 5] s")
         if not 1 <= self.wake_frame_quality <= 100:
             raise ValueError(
                 f"vision.wake_frame_quality = {self.wake_frame_quality} outside 1..100"
@@ -341,7 +332,7 @@ class BusRouter(_Section):
     connect: list[str]
 
 
-class Bus(_Section):
+class BusSection(_Section):
     """The Zenoh session of every process (``[bus]``, see docs/messages.md).
 
     ``mode`` "peer" with empty ``listen`` / ``connect`` is the embedded one-machine mesh:
@@ -446,22 +437,21 @@ class Actuator(_Section):
             )
 
 
-class PlannerService(_Section):
+class PlannerSection(_Section):
     """The planner service (services/planner/service.py, docs/messages.md "Mission clock").
 
     Step 0 is ``scenario.t0``, or the moment the planner is ready when that is < 0. At a trigger
     the planner wakes vision ``wake_lead_s`` (s) before the trigger step starts, waits up to
     ``estimate_timeout_s`` (s) for the first good estimate of that wake, and after a failed
-    wake tries again no sooner than ``retry_period_s`` (s) later. ``health_period_s``: the
-    period of its Health message (s). ``join_wait_s`` (s): with ``scenario.t0 < 0``, how
-    long a starting planner listens for the commands of an actuator already flying a
-    mission (a planner restarted mid-mission) to take its step clock instead of its own.
+    wake tries again no sooner than ``retry_period_s`` (s) later. ``join_wait_s`` (s): with
+    ``scenario.t0 < 0``, how long a starting planner listens for the commands of an actuator
+    already flying a mission (a planner restarted mid-mission) to take its step clock
+    instead of its own.
     """
 
     wake_lead_s: float
     estimate_timeout_s: float
     retry_period_s: float
-    health_period_s: float
     join_wait_s: float
     #: consistency check of an estimate against the last plan's prediction: the position
     #: may deviate by Lemma 2's rho_j plus this (m), the heading by this (rad)
@@ -474,8 +464,7 @@ class PlannerService(_Section):
     neutral_after_failures: int = 5
 
     def __post_init__(self) -> None:
-        names = ("wake_lead_s", "estimate_timeout_s", "retry_period_s", "health_period_s")
-        for name in (*names, "join_wait_s"):
+        for name in ("wake_lead_s", "estimate_timeout_s", "retry_period_s", "join_wait_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and 0.0 <= value <= 60.0):
                 raise ValueError(f"planner.{name} = {value} outside [0, 60] s")
@@ -489,8 +478,8 @@ class PlannerService(_Section):
             raise ValueError(
                 f"planner.neutral_after_failures = {self.neutral_after_failures} outside [1, 1000]"
             )
-        if self.estimate_timeout_s <= 0.0 or self.health_period_s <= 0.0:
-            raise ValueError("planner.estimate_timeout_s and health_period_s must be > 0")
+        if self.estimate_timeout_s <= 0.0:
+            raise ValueError("planner.estimate_timeout_s must be > 0")
 
 
 class Vehicle(_Section):
@@ -614,6 +603,40 @@ class Deploy(_Section):
             raise ValueError(f"deploy.max_restarts = {self.max_restarts} outside [0, 1000]")
 
 
+class Services(_Section):
+    """What every service process shares: ``health_period_s``, the period of its Health
+    message (s)."""
+
+    health_period_s: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.health_period_s) and 0.0 < self.health_period_s <= 60.0):
+            raise ValueError(f"services.health_period_s = {self.health_period_s} outside (0, 60] s")
+
+
+class Stream(_Section):
+    """How a camera stream is read (common/video.py: vision's source, the recorder's live
+    view): without a packet for ``timeout_s`` it is lost and reopened with a backoff from
+    ``reconnect_min_s`` doubling to ``reconnect_max_s`` (s); ``latency_s``: the camera's
+    exposure-to-arrival delay (s); ``rtsp_transport``: "tcp" (interleaved) or "udp"."""
+
+    timeout_s: float
+    reconnect_min_s: float
+    reconnect_max_s: float
+    latency_s: float
+    rtsp_transport: Literal["tcp", "udp"]
+
+    def __post_init__(self) -> None:
+        for name in ("timeout_s", "reconnect_min_s", "reconnect_max_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.05 <= value <= 600.0):
+                raise ValueError(f"stream.{name} = {value} outside [0.05, 600] s")
+        if self.reconnect_min_s > self.reconnect_max_s:
+            raise ValueError("stream.reconnect_min_s exceeds stream.reconnect_max_s")
+        if not (math.isfinite(self.latency_s) and 0.0 <= self.latency_s <= 5.0):
+            raise ValueError(f"stream.latency_s = {self.latency_s} outside [0, 5] s")
+
+
 class Recorder(_Section):
     """The topside recorder (services/recorder): ``camera_stream``, a camera stream to
     show the pilot besides the frames of each wake (an RTSP URL or ``rtp://HOST:PORT``;
@@ -649,11 +672,13 @@ class Config(_Section):
     trigger: Trigger
     mavlink: Mavlink
     vehicle: Vehicle
-    bus: Bus
+    bus: BusSection
     actuator: Actuator
-    planner: PlannerService
+    planner: PlannerSection
     simplant: Simplant
     recorder: Recorder
+    services: Services
+    stream: Stream
     deploy: Deploy
 
     @property
@@ -884,7 +909,6 @@ def validate(cfg: Config) -> None:
 
     Raises ConfigError naming the key, or the constraint of (8a)-(8c) / (9) that fails.
     """
-    from common.constraints import state_constraint_values  # local: avoid an import cycle
 
     sc, lim, cost = cfg.scenario, cfg.limits, cfg.cost
     _validate_mavlink(cfg)
@@ -962,7 +986,7 @@ _ZENOH_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/\S+")
 
 
-def _validate_bus(bus: Bus) -> None:
+def _validate_bus(bus: BusSection) -> None:
     """Check the ``[bus]`` section: names usable in key expressions, ports, endpoints, lease."""
     _require(
         _ZENOH_NAME.fullmatch(bus.vehicle_id) is not None,

@@ -256,7 +256,11 @@ def test_an_estimate_stamped_on_a_clock_a_day_behind_is_planned_from_at_once(
     taken to the planner's clock, so the prediction to the step start covers the wake
     lead, not a day of steps (which took seconds and re-applied the last plan)."""
     table = nested(
-        {**peer_port_overrides(), "planner.estimate_timeout_s": 2.0, "planner.health_period_s": 0.3}
+        {
+            **peer_port_overrides(),
+            "planner.estimate_timeout_s": 2.0,
+            "services.health_period_s": 0.3,
+        }
     )
     cfg = build_config(table)
     cfg_file = write_toml(tmp_path / "planner.toml", table)

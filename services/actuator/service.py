@@ -51,8 +51,8 @@ from common import keys
 from common.bus import Bus, BusError, Inbox, PeerChange
 from common.clock import PeerClock, StepClock, now
 from common.config import Config
-from common.messages import Command, Health, Plan, VehicleStatus
-from services.actuator.buffer import PlanBuffer
+from common.messages import Health, Plan, VehicleStatus
+from services.actuator.buffer import PlanBuffer, command_message
 from services.actuator.link import SEVERITY_INFO, SEVERITY_WARNING, LinkStatus, VehicleLink
 
 __all__ = ["ActuatorService"]
@@ -113,7 +113,9 @@ class ActuatorService:
         self.buffer = PlanBuffer(
             cfg.scenario.dt, lim.u_bar, lim.w_bar, lim.r_bar, cfg.actuator.box_tolerance
         )
-        self.inbox: Inbox[_Arrived | PeerChange | _Stop] = Inbox(maxsize=64)
+        self.inbox: Inbox[_Arrived | PeerChange | _Stop] = Inbox(
+            maxsize=keys.inbox_depth("planner", "plan", "actuator")
+        )
         self.stop_event = threading.Event()
         self.clock: StepClock | None = (
             StepClock(cfg.scenario.t0, cfg.scenario.dt) if cfg.scenario.t0 >= 0 else None
@@ -199,7 +201,7 @@ class ActuatorService:
 
     def _report(self) -> None:
         """Publish VehicleStatus (every STATUS_PERIOD_S, and at once when the engagement
-        changes) and Health (every planner.health_period_s); go neutral (and raise the alarm)
+        changes) and Health (every services.health_period_s); go neutral (and raise the alarm)
         when the vehicle is lost or taken from us; handshake again when it is back (and, if
         it was taken, handed over); send the pilot's figures (``mavlink.named_value_hz``)."""
         t = now()
@@ -238,7 +240,7 @@ class ActuatorService:
                 self._next_named = t + self._named_period
                 self.link.send_named_values(self.named_values())
         if t >= self._next_health:
-            self._next_health = t + self.cfg.planner.health_period_s
+            self._next_health = t + self.cfg.services.health_period_s
             taken = self._taken_over and not self._pilot  # with a pilot, not an alarm
             if self._vehicle_lost or self._planner_lost or taken or self._clock_alarm:
                 state = "degraded"
@@ -426,21 +428,11 @@ class ActuatorService:
         self, k: int, sent: tuple[float, float, float], *, neutral: bool, plan_id: int, reason: str
     ) -> None:
         """Publish what was sent during step ``k`` (a bus failure is logged, not raised)."""
-        u, w, r = sent
-        if neutral:
-            u = w = r = 0.0
         try:
-            cmd = Command(
+            cmd = command_message(
+                k, sent, neutral=neutral, plan_id=plan_id, reason=reason, mode=self.link.mode,
                 stamp=now(),
-                k=max(k, -1),
-                u=u,
-                w=w,
-                r=r,
-                mode="guided" if self.link.mode == "guided" else "manual",
-                neutral=neutral,
-                plan_id=plan_id,
-                reason=reason,
-            )
+            )  # fmt: skip
             self.bus.publish(self._command_key, cmd)
         except (BusError, ValueError) as exc:
             self.counters["publish_errors"] += 1

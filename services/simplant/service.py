@@ -70,7 +70,9 @@ class SimplantService:
                 rtsp=sp.stream_rtsp,
             )
         self.vehicle = ArduSubVehicle(cfg.vehicle)
-        self.requests: Inbox[PowerCommand] = Inbox(maxsize=16)
+        self.requests: Inbox[PowerCommand] = Inbox(
+            maxsize=keys.inbox_depth("vision", "camera", "simplant")
+        )
         bus.subscribe(keys.camera_key(self.vid), PowerCommand, self.requests.put)
         self.camera_on = False
         self.wake_id = 0
@@ -167,7 +169,7 @@ class SimplantService:
         return [float(v) for v in current_step(speed, beta, alpha, 1.0)[:3]]
 
     def _health(self, t: float) -> None:
-        if t - self._last_health < self.cfg.planner.health_period_s:
+        if t - self._last_health < self.cfg.services.health_period_s:
             return
         self._last_health = t
         counters = dict(self.counters)
