@@ -103,22 +103,33 @@ class PeerClock:
     test's delayed one. So :meth:`to_local` turns a sender's time into ours at most that
     much late, never early. The window follows the drift of two crystals (tens of ppm);
     a sample more than ``reset_after_s`` below the offset means the sender's clock went
-    back (a reboot) or the message waited that long: the filter starts again from it.
+    back (a reboot) or the message waited that long: the filter starts again from it (the
+    next sample of the true clock, larger, takes over at once). A sample more than
+    ``reset_after_s`` above the offset (a clock that jumped ahead, or one wrong stamp) is
+    taken only once ``confirm`` samples in a row say so: a single message cannot move the
+    offset far ahead.
 
     Thread-safe: :meth:`observe` runs in the bus's callback threads, the rest anywhere.
     """
 
     def __init__(
-        self, window_s: float = 20.0, max_samples: int = 256, reset_after_s: float = 10.0
+        self,
+        window_s: float = 20.0,
+        max_samples: int = 256,
+        reset_after_s: float = 10.0,
+        confirm: int = 3,
     ) -> None:
-        if not (window_s > 0 and max_samples >= 1 and reset_after_s > 0):
-            raise ValueError(f"PeerClock({window_s}, {max_samples}, {reset_after_s})")
+        if not (window_s > 0 and max_samples >= 1 and reset_after_s > 0 and confirm >= 1):
+            raise ValueError(f"PeerClock({window_s}, {max_samples}, {reset_after_s}, {confirm})")
         self.window_s = window_s
         self.reset_after_s = reset_after_s
+        self.confirm = confirm
         self._samples: deque[tuple[float, float]] = deque(maxlen=max_samples)
+        self._ahead: list[tuple[float, float]] = []  # samples far above, not yet confirmed
         self._offset: float | None = None
         self._lock = threading.Lock()
         self.resets = 0
+        self.held = 0  # samples far above the offset not (yet) taken
 
     def observe(self, remote: float, local: float) -> None:
         """Take the sample of a message stamped ``remote`` (sender's s) that arrived at
@@ -127,10 +138,21 @@ class PeerClock:
             return
         sample = remote - local
         with self._lock:
-            if self._offset is not None and sample < self._offset - self.reset_after_s:
-                self._samples.clear()
+            if self._offset is not None and sample > self._offset + self.reset_after_s:
+                self._ahead.append((local, sample))
+                if len(self._ahead) < self.confirm:
+                    self.held += 1
+                    return
+                self._samples.clear()  # confirmed: the sender's clock is now this far ahead
+                self._samples.extend(self._ahead)
+                self._ahead.clear()
                 self.resets += 1
-            self._samples.append((local, sample))
+            else:
+                self._ahead.clear()
+                if self._offset is not None and sample < self._offset - self.reset_after_s:
+                    self._samples.clear()
+                    self.resets += 1
+                self._samples.append((local, sample))
             while self._samples[0][0] < local - self.window_s:
                 self._samples.popleft()
             self._offset = max(s for _, s in self._samples)
@@ -159,4 +181,5 @@ class PeerClock:
         clock)."""
         with self._lock:
             self._samples.clear()
+            self._ahead.clear()
             self._offset = None

@@ -80,6 +80,9 @@ def _valid(cls: type[Message]) -> Message:
     if cls is Plan:
         return Plan(stamp=0.0, k=0, plan_id=1, k_start=0, dt=0.15, controls=[[0.1, 0.0, 0.0]] * 2,
                     d_i=1, solve_ms=1.0, status="optimal", J=1.0)  # fmt: skip
+    if cls is Command:
+        return Command(stamp=0.0, k=-1, u=0.0, w=0.0, r=0.0, mode="guided", neutral=True,
+                       reason="start")  # fmt: skip
     raise AssertionError(cls)
 
 

@@ -49,6 +49,18 @@ def test_peer_clock_takes_a_remote_stamp_to_ours_late_by_at_most_the_smallest_de
     assert remote is not None and -min(delays) - 1e-9 <= remote - (t + theta) <= 0.0
 
 
+def test_one_wrong_stamp_far_ahead_does_not_move_the_peer_clock_three_in_a_row_do() -> None:
+    clock = PeerClock()
+    for i in range(10):
+        clock.observe(1000.0 + i + 5.0, 1000.0 + i + 0.002)
+    clock.observe(2000.0 + 1e6, 1010.002)  # a forged or broken stamp, a million s ahead
+    assert clock.offset == pytest.approx(4.998) and clock.held == 1
+    clock.observe(1011.0 + 5.0, 1011.002)  # the true clock again
+    for i in range(3):  # the sender's clock really jumped 60 s ahead (a suspended host)
+        clock.observe(1012.0 + i + 65.0, 1012.0 + i + 0.002)
+    assert clock.offset == pytest.approx(64.998) and clock.resets == 1
+
+
 def test_peer_clock_follows_a_drift_and_starts_again_when_the_sender_clock_goes_back() -> None:
     clock = PeerClock(window_s=10.0)
     t = 0.0
@@ -226,6 +238,20 @@ def test_a_replayed_older_plan_cannot_overwrite_the_newer_one(shared_t0: Actuato
     a.service._on_planner(PeerChange("planner", False))
     a.service._on_planner(PeerChange("planner", True))
     assert a.service._last_stamp is None and a.service.planner_clock.offset is None
+
+
+def test_a_plan_stamped_far_ahead_is_refused_and_does_not_block_the_true_ones(
+    shared_t0: Actuator,
+) -> None:
+    a = shared_t0
+    assert a.service.clock is not None
+    k = a.service.clock.step_now() + 5
+    a.arrive(a.plan(1, k, a.service.clock.time_of(k) + a.theta))
+    forged = a.plan(2, k + 1, a.service.clock.time_of(k + 1) + a.theta, stamp=a.planner_now() + 1e5)
+    a.arrive(forged)
+    assert a.rejected("future") == 1 and a.service.buffer.plan_id_at(k + 1) == 1
+    a.arrive(a.plan(3, k + 2, a.service.clock.time_of(k + 2) + a.theta))  # the planner's next
+    assert a.rejected("replay") == 0 and a.service.buffer.plan_id_at(k + 2) == 3
 
 
 def test_after_a_re_handshake_only_plans_made_after_it_on_the_planners_clock_are_taken(

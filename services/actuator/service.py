@@ -68,6 +68,9 @@ STATUS_PERIOD_S: Final = 0.5
 EXIT_LINK_FAILED: Final = 3
 #: After a failed re-handshake, the next try comes no sooner than this, s.
 RECONNECT_PERIOD_S: Final = 1.0
+#: A plan whose stamp, taken to our clock, lies more than this after its arrival is refused
+#: (kind "future"): a true stamp is before the arrival, late by at most the smallest delay.
+FUTURE_S: Final = 1.0
 #: What the pilot is told when the flow of plans changes while engaged (STATUSTEXT <= 50
 #: characters): the actuator's own view (a plan's status, running out of plan, the
 #: planner's liveliness), not a guess at the cause
@@ -453,6 +456,13 @@ class ActuatorService:
         replay = self._last_stamp is not None and plan.stamp <= self._last_stamp
         if not replay:
             self.planner_clock.observe(plan.stamp, arrived)
+            made = self.planner_clock.to_local(plan.stamp)
+            if made is not None and made > arrived + FUTURE_S:
+                # stamped well after it arrived (a wrong or forged stamp): taken, it would
+                # make every true plan after it a replay
+                self._reject("future", f"plan {plan.plan_id} stamped {made - arrived:.1f} s"
+                             " after it arrived (on our clock)")  # fmt: skip
+                return
             if plan.t_start >= 0.0:
                 if not self._on_planner_grid(plan):
                     return

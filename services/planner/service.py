@@ -77,6 +77,9 @@ VISION = "vision"
 _WAIT_SLICE_S = 0.1
 #: Consecutive failed wakes after which Health reports an alarm.
 _ALARM_FAILED_WAKES = 5
+#: Longest prediction of an estimate to its step start (s): a frame of the wake is at most
+#: the wake lead plus a frame interval old; a stamp further back is not the frame's.
+_MAX_PREDICTION_S = 1.0
 
 
 def mission_clock(cfg: Config, ready_at: float) -> StepClock:
@@ -301,15 +304,14 @@ class PlannerService:
         # The plan starts at the step of the measured frame (normally k itself); a frame
         # taken before that step starts (the wake lead, a stream's frame age) is predicted
         # forward to its start.
-        # The frame's stamp is vision's clock (the vehicle's, on a tether): taken to ours.
+        # The frame's stamp is vision's clock (the vehicle's, on a tether): taken to ours,
+        # and never predicted over more than _MAX_PREDICTION_S (a frame of this wake is
+        # younger: the lead plus a frame interval; an older stamp is a wrong one).
         k_plan = max(k, min(est.k, self.clock.step_now()))
+        t_step = self.clock.time_of(k_plan)
         t_frame = self.vision_clock.to_local(est.frame_stamp)
-        x_meas = dec.advance(
-            np.asarray(est.state, dtype=float),
-            est.frame_stamp if t_frame is None else t_frame,
-            self.clock.time_of(k_plan),
-            self.clock,
-        )
+        t_frame = max(est.frame_stamp if t_frame is None else t_frame, t_step - _MAX_PREDICTION_S)
+        x_meas = dec.advance(np.asarray(est.state, dtype=float), t_frame, t_step, self.clock)
         verdict = dec.judge(x_meas, k_plan)
         if verdict.verdict != "plan":
             self.count("estimates_rejected_jump")
