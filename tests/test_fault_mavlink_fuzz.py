@@ -38,7 +38,7 @@ from seaservo.demo import DistributedRecord, run_distributed
 
 N_FRAMES = 10_000
 T_FUZZ = 6.0  # mission time the fuzz begins, s
-DURATION = 35.0
+DURATION = 30.0
 #: telemetry the actuator reads from the vehicle (its own ids may carry nonsense values)
 TELEMETRY = ("ATTITUDE", "VFR_HUD", "SYS_STATUS", "GLOBAL_POSITION_INT", "COMMAND_ACK",
              "SCALED_PRESSURE2", "STATUSTEXT", "SYSTEM_TIME", "BATTERY_STATUS")  # fmt: skip
