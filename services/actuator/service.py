@@ -49,7 +49,7 @@ from typing import Final
 
 from common import keys
 from common.bus import Bus, BusError, Inbox, PeerChange
-from common.clock import PeerClock, StepClock, now
+from common.clock import PeerClock, StepClock, now, process_cpu_ms
 from common.config import Config
 from common.messages import Health, Plan, VehicleStatus
 from services.actuator.buffer import PlanBuffer, command_message
@@ -355,6 +355,7 @@ class ActuatorService:
         # the link's own counts (MAVLink: foreign and malformed traffic, commands sent)
         counters.update({f"link.{k}": int(v) for k, v in self.link.counters().items()})
         counters.update({f"bus.{k}": v for k, v in self.bus.counters().items()})
+        counters["cpu_ms"] = process_cpu_ms()
         try:
             self.bus.publish(
                 keys.health_key(self.cfg.bus.vehicle_id, "actuator"),
