@@ -69,12 +69,14 @@ _CYCLE: tuple[tuple[float, str, float, float], ...] = (
     (140.0, "current", 0.0, -1.0),  # back to disturbance.current_mean
 )
 #: Flatness bounds (the criteria of :func:`judge`): over the second half of the mission the
-#: fitted rise of a service's RSS stays below RSS_RISE_MB or RSS_RISE_FRACTION of its
-#: median, its CPU per minute below CPU_RISE_S_PER_MIN or CPU_RISE_FRACTION of its median;
-#: the recording's growth rate in the second half is at most RECORDING_RATE_RATIO times the
-#: first half's (linear growth: 1; growth with the square of the length: ~3).
-RSS_RISE_MB = 10.0
-RSS_RISE_FRACTION = 0.03
+#: fitted rise of a service's RSS stays below RSS_RISE_MB (noise: a restart's warm-up, the
+#: allocator) plus RSS_RISE_MB_PER_MIN per minute of that half (a growth of more than
+#: 18 MB an hour fails an hour's soak, one of 2 MB a minute the 3 minutes of CI), its CPU
+#: per minute below CPU_RISE_S_PER_MIN or CPU_RISE_FRACTION of its median; the recording's
+#: growth rate in the second half is at most RECORDING_RATE_RATIO times the first half's
+#: (linear growth: 1; growth with the square of the length: ~3).
+RSS_RISE_MB = 2.0
+RSS_RISE_MB_PER_MIN = 0.3
 CPU_RISE_S_PER_MIN = 0.5
 CPU_RISE_FRACTION = 0.25
 RECORDING_RATE_RATIO = 1.3
@@ -372,11 +374,9 @@ def judge(
     for name, pairs in sampler.rss_mb.items():
         ts, ys = [p[0] for p in pairs], [p[1] for p in pairs]
         r, med = rise(ts, ys), float(np.median(ys))
-        rss[name] = {
-            "rise_mb": r,
-            "median_mb": med,
-            "ok": r < max(RSS_RISE_MB, RSS_RISE_FRACTION * med),
-        }
+        half_min = (ts[-1] - ts[len(ts) // 2]) / 60.0 if ts else 0.0
+        bound = RSS_RISE_MB + RSS_RISE_MB_PER_MIN * half_min
+        rss[name] = {"rise_mb": r, "median_mb": med, "bound_mb": bound, "ok": r < bound}
     cpu = {}
     for name, pairs in sampler.cpu_per_min.items():
         ts, ys = [p[0] for p in pairs], [p[1] for p in pairs]

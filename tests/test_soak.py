@@ -7,7 +7,7 @@ Each criterion of :func:`seaservo.soak.judge` is a test: RSS and CPU per minute 
 service flat over the second half, the recording growing linearly, no violation (the true
 state, the commanded inputs, and every set-point decoded on its way to the vehicle), every
 fault detected and recovered as its row of docs/failure-modes.md says, the mission
-converged. The recorder's memory is not flat today (issue 16 reworks its logging): that
+converged. The recorder's memory is not flat today (it grows some 9 MB a minute): that
 test is an expected failure that fails the suite once the recorder is mended, so that the
 mark is removed.
 """
@@ -54,8 +54,8 @@ def test_rss_of_every_control_service_stays_flat_through_the_faults(soak: dict[s
 
 @pytest.mark.xfail(
     strict=True,
-    reason="the recorder's RSS grows ~2 MB/s while it flies (measured: +139 MB over the "
-    "second half of 3 minutes); issue 16 reworks its logging",
+    reason="the recorder's RSS still grows with issue 16's recorder: 145 -> 172 MB in 3 "
+    "minutes, +6.3 MB over the second half (before issue 16: ~2 MB/s); docs/failure-modes.md",
 )
 def test_rss_of_the_recorder_stays_flat(soak: dict[str, Any]) -> None:
     rec = soak["criteria"]["rss_flat"]["services"]["recorder"]
