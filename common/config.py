@@ -203,7 +203,10 @@ class Simplant(_Section):
     attitude the vehicle takes when it moves, as the camera sees it (0: the paper's level
     vehicle). ``occlusions``: mission-time windows [t_start, t_end] (s after step 0) in
     which the target is hidden from the camera (frames show only water): fault injection
-    for the lost-target tests."""
+    for the lost-target tests. ``current_changes``: ``[t, mean]`` pairs, from mission time
+    ``t`` (s after step 0) on, the current's mean speed is ``mean`` (m/s, at most
+    ``disturbance.current_bar``) instead of ``disturbance.current_mean`` (the soak's
+    current that changes)."""
 
     substeps: int
     camera_fps: float
@@ -217,6 +220,7 @@ class Simplant(_Section):
     pitch_per_surge: float
     roll_per_yaw_rate: float
     occlusions: list[list[float]] = msgspec.field(default_factory=list)
+    current_changes: list[list[float]] = msgspec.field(default_factory=list)
 
     def __post_init__(self) -> None:
         for entry in self.stream_rtp:
@@ -251,6 +255,17 @@ class Simplant(_Section):
                 raise ValueError(
                     f"simplant.occlusions: window {w} must be [t_start, t_end] with t_start < t_end"
                 )
+        for c in self.current_changes:
+            if len(c) != 2 or not all(math.isfinite(v) and v >= 0 for v in c):
+                raise ValueError(
+                    f"simplant.current_changes: entry {c} must be [t_mission_s, mean_mps] >= 0"
+                )
+
+    def current_mean_at(self, t_mission: float) -> float | None:
+        """Return the current's mean speed (m/s) set by ``current_changes`` for mission
+        time ``t_mission`` (s), None before the first change (the configured mean holds)."""
+        past = [c for c in self.current_changes if c[0] <= t_mission]
+        return max(past, key=lambda c: c[0])[1] if past else None
 
     def occluded(self, t_mission: float) -> bool:
         """Return whether the target is hidden at mission time ``t_mission`` (s)."""
@@ -404,14 +419,23 @@ class Actuator(_Section):
     """The actuator service (services/actuator/): which vehicle link it drives (``link``:
     "mavlink" = :class:`services.actuator.mavlink_link.MavlinkLink`, "log" = record only,
     for tests and dry runs) and ``box_tolerance`` (m/s, rad/s), the amount by which a
-    planned control may exceed the input box (9) and still be accepted (then clamped)."""
+    planned control may exceed the input box (9) and still be accepted (then clamped).
+    ``clock_tolerance_s`` (s): how far the planner's start of a plan's first step (its
+    ``t_start``, taken to the actuator's clock) may lie from the actuator's own before the
+    plan is refused as made on another step clock (docs/deploy.md "Mission clock across
+    hosts")."""
 
     link: Literal["mavlink", "log"]
     box_tolerance: float
+    clock_tolerance_s: float
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.box_tolerance) and 0.0 <= self.box_tolerance <= 1e-3):
             raise ValueError(f"actuator.box_tolerance = {self.box_tolerance} outside [0, 1e-3]")
+        if not (math.isfinite(self.clock_tolerance_s) and 0.001 <= self.clock_tolerance_s <= 1.0):
+            raise ValueError(
+                f"actuator.clock_tolerance_s = {self.clock_tolerance_s} outside [0.001, 1] s"
+            )
 
 
 class PlannerSection(_Section):
@@ -420,12 +444,16 @@ class PlannerSection(_Section):
     Step 0 is ``scenario.t0``, or the moment the planner is ready when that is < 0. At a trigger
     the planner wakes vision ``wake_lead_s`` (s) before the trigger step starts, waits up to
     ``estimate_timeout_s`` (s) for the first good estimate of that wake, and after a failed
-    wake tries again no sooner than ``retry_period_s`` (s) later.
+    wake tries again no sooner than ``retry_period_s`` (s) later. ``join_wait_s`` (s): with
+    ``scenario.t0 < 0``, how long a starting planner listens for the commands of an actuator
+    already flying a mission (a planner restarted mid-mission) to take its step clock
+    instead of its own.
     """
 
     wake_lead_s: float
     estimate_timeout_s: float
     retry_period_s: float
+    join_wait_s: float
     #: consistency check of an estimate against the last plan's prediction: the position
     #: may deviate by Lemma 2's rho_j plus this (m), the heading by this (rad)
     jump_gate_m: float = 0.25
@@ -437,7 +465,7 @@ class PlannerSection(_Section):
     neutral_after_failures: int = 5
 
     def __post_init__(self) -> None:
-        for name in ("wake_lead_s", "estimate_timeout_s", "retry_period_s"):
+        for name in ("wake_lead_s", "estimate_timeout_s", "retry_period_s", "join_wait_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and 0.0 <= value <= 60.0):
                 raise ValueError(f"planner.{name} = {value} outside [0, 60] s")
@@ -925,6 +953,12 @@ def validate(cfg: Config) -> None:
         cfg.disturbance.current_mean <= cfg.disturbance.current_bar,
         "'disturbance.current_mean' exceeds its bound 'disturbance.current_bar'",
     )
+    for change in cfg.simplant.current_changes:
+        _require(
+            change[1] <= cfg.disturbance.current_bar,
+            f"'simplant.current_changes' entry {change}: the mean exceeds its bound"
+            " 'disturbance.current_bar'",
+        )
     _require(
         0.0 < cfg.trigger.sigma < 1.0, f"'trigger.sigma' must be in (0, 1), got {cfg.trigger.sigma}"
     )

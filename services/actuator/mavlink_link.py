@@ -896,6 +896,16 @@ class MavlinkVehicleLink:
         """Send NAMED_VALUE_FLOAT figures for the pilot's GCS."""
         self.link.send_named_values(values)
 
+    def counters(self) -> dict[str, int]:
+        """Return the MAVLink link's counts (foreign traffic ignored, commands sent, ...)
+        and its endpoint's: ``bad_data`` (malformed packets dropped), ``bad_signature``."""
+        ep = self.link.endpoint
+        return {
+            **self.link.counters,
+            "bad_data": ep.bad_data,
+            "bad_signature": ep.rejected_signature,
+        }
+
 
 def open_link(cfg: Config) -> VehicleLink:
     """Return the link named by ``cfg.actuator.link`` ("mavlink" or "log"), not started."""

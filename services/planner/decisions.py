@@ -151,13 +151,20 @@ class TriggerDecisions:
         return result
 
     def plan_message(
-        self, result: PlanResult, k_measured: int, stamp: float, skip: int = 0
+        self,
+        result: PlanResult,
+        k_measured: int,
+        stamp: float,
+        skip: int = 0,
+        *,
+        t_start: float = -1.0,
     ) -> Plan:
         """Return the Plan message of ``result``: its d_i open-loop controls (clamped to the
         input box (9), m/s and rad/s), their d_i + 1 predicted states, ``k_start``, ``dt``
         (s), the id :attr:`plan_id`; with ``skip`` > 0 (0 <= skip < d_i) the first ``skip``
         steps are left out (a plan ready after its first step began). ``stamp`` (s) is the
-        sender's clock, ``k_measured`` the step of the measurement.
+        sender's clock, ``k_measured`` the step of the measurement, ``t_start`` the start of
+        the plan's first step on the sender's clock (-1: not stated, the one-process loop).
 
         Raises ValueError when the plan fails the message checks (e.g. a non-finite value).
         """
@@ -175,6 +182,7 @@ class TriggerDecisions:
             solve_ms=max(0.0, result.solve_ms),
             status=result.status,  # type: ignore[arg-type]  # "optimal"/"fallback"/"hold"
             J=max(0.0, result.cost),
+            t_start=t_start,
         )
 
     def published(self) -> None:
