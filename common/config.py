@@ -276,14 +276,22 @@ class Disturbance(_Section):
     current_mean: float
     current_variation: float
     current_tau_s: float
+    current_rate_bar: float
+    current_steps: list[list[float]]
     current_beta_deg: float
     current_alpha_deg: float
 
 
 class Mpc(_Section):
-    """The OCP (10a)-(10d): horizon, constant set, terminal set and solver settings."""
+    """The OCP (10a)-(10d): horizon, constant set, terminal set and solver settings.
+
+    ``disturbance_model``: "estimate" (offset-free: the current estimated at every trigger
+    is in the model and the input target, its residual bound in the tightening) or "none"
+    (the nominal model (3), the whole disturbance bound in the tightening).
+    """
 
     N: int
+    disturbance_model: Literal["estimate", "none"]
     constants: Literal["tight", "paper"]
     eps_0: float
     terminal_radius_m: float
@@ -302,12 +310,30 @@ class Trigger(_Section):
     (common.model.ultimate_level).
     """
 
-    policy: Literal["periodic", "paper", "selftriggered"]
+    policy: Literal["periodic", "paper", "lipschitz", "selftriggered"]
+    n_sigma: float
     sigma: float
     max_open_loop_steps: int
     ultimate_level: float
     ultimate_scaling: Literal["fixed", "disturbance"]
     ultimate_reference_mps: float
+
+
+class Estimator(_Section):
+    """The current estimator (services/planner/disturbance.py, docs/math.md section 7).
+
+    ``random_walk`` (m/s per sqrt(s)): the random walk of the current's velocity in the
+    model the Kalman gains come from (tuning only: the bound holds for any gain);
+    ``max_jump`` (m/s): the largest change of the estimate at one trigger;
+    ``heading_min_current`` (m/s): a current well below this along x_d's heading does not
+    turn the steady-state heading target; ``max_turn_rate_deg_s``: the target heading
+    moves by at most this rate, deg/s (docs/math.md section 7).
+    """
+
+    random_walk: float
+    max_jump: float
+    heading_min_current: float
+    max_turn_rate_deg_s: float
 
 
 class BusPorts(_Section):
@@ -619,6 +645,7 @@ class Config(_Section):
     disturbance: Disturbance
     mpc: Mpc
     trigger: Trigger
+    estimator: Estimator
     mavlink: Mavlink
     vehicle: Vehicle
     bus: Bus
@@ -880,7 +907,13 @@ def validate(cfg: Config) -> None:
         "mpc.terminal_radius_m": cfg.mpc.terminal_radius_m,
         "mpc.time_budget_ms": cfg.mpc.time_budget_ms,
         "trigger.ultimate_reference_mps": cfg.trigger.ultimate_reference_mps,
+        "trigger.n_sigma": cfg.trigger.n_sigma,
+        "estimator.random_walk": cfg.estimator.random_walk,
+        "estimator.max_jump": cfg.estimator.max_jump,
+        "estimator.heading_min_current": cfg.estimator.heading_min_current,
+        "estimator.max_turn_rate_deg_s": cfg.estimator.max_turn_rate_deg_s,
         "disturbance.current_tau_s": cfg.disturbance.current_tau_s,
+        "disturbance.current_rate_bar": cfg.disturbance.current_rate_bar,
         "disturbance.sway_scale_m": cfg.disturbance.sway_scale_m,
     }
     for key, value in positives.items():
@@ -900,6 +933,11 @@ def validate(cfg: Config) -> None:
         cfg.disturbance.current_mean <= cfg.disturbance.current_bar,
         "'disturbance.current_mean' exceeds its bound 'disturbance.current_bar'",
     )
+    for step in cfg.disturbance.current_steps:
+        _require(
+            len(step) == 2 and all(math.isfinite(v) for v in step) and step[0] >= 0,
+            f"'disturbance.current_steps': {step} must be [t_s >= 0, change_mps], finite",
+        )
     _require(
         0.0 < cfg.trigger.sigma < 1.0, f"'trigger.sigma' must be in (0, 1), got {cfg.trigger.sigma}"
     )

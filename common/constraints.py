@@ -69,20 +69,27 @@ class FovGeometry:
         return cls(cfg.a, cfg.b, cfg.target.y_T, cfg.target.z_T, cfg.target.R_max)
 
 
-def state_constraints(x: Any, geo: FovGeometry, rho: Any = 0.0, m: Any = np) -> list[Any]:
-    """Return the values of the state constraints g_i(x) >= 0, tightened by ``rho``.
+def state_constraints(
+    x: Any, geo: FovGeometry, rho: Any = 0.0, m: Any = np, dpsi: Any = 0.0
+) -> list[Any]:
+    """Return the values of the state constraints g_i(x) >= 0, tightened by ``rho`` and
+    ``dpsi``.
 
     ``x`` = [chi, y, z, psi] in G (m, m, m, rad); ``rho`` is the radius (m) of a ball of
-    position deviation (chi, y, z) that the constraint must tolerate (Lemma 2; psi is not
-    disturbed, so it needs no margin). Each FOV value is the distance (scaled by the
-    edge's normal length) from x to the edge of the view, so a ball of radius ``rho``
-    around x satisfies the untightened constraint exactly when the tightened value is >= 0.
-    ``m`` is ``numpy`` or ``casadi``. Order: :data:`CONSTRAINT_NAMES`. Units: m (8a, 8b),
-    m^2 (8c), rad (psi limits).
+    position deviation (chi, y, z) that the constraint must tolerate (Lemma 2), ``dpsi``
+    (rad) a deviation of the heading (a measurement's yaw error, the thrust lag). Each FOV
+    value is the distance (scaled by the edge's normal length) from x to the edge of the
+    view, so a ball of radius ``rho`` around x satisfies the untightened constraint exactly
+    when the tightened value is >= 0. With ``dpsi`` the (8a) rows are evaluated at the
+    heading of the interval [psi - dpsi, psi + dpsi] where they are smallest (8a_1 at
+    psi + dpsi, 8a_2 at psi - dpsi: both are monotone in psi on X while rho < |chi|, and
+    |chi| >= y_T / tan(a/2) on X), and the psi limits shrink by ``dpsi``; (8b), (8c) do not
+    depend on psi. ``m`` is ``numpy`` or ``casadi``. Order: :data:`CONSTRAINT_NAMES`.
+    Units: m (8a, 8b), m^2 (8c), rad (psi limits).
     """
     chi, y, z, psi = x[0], x[1], x[2], x[3]
-    t1 = m.tan(psi - geo.a / 2)
-    t2 = m.tan(psi + geo.a / 2)
+    t1 = m.tan(psi + dpsi - geo.a / 2)
+    t2 = m.tan(psi - dpsi + geo.a / 2)
     tb = math.tan(geo.b / 2)
     nb = math.sqrt(1.0 + tb * tb)
     g_8a_1 = y + chi * t1 - geo.y_T - rho * m.sqrt(1.0 + t1 * t1)
@@ -91,8 +98,8 @@ def state_constraints(x: Any, geo: FovGeometry, rho: Any = 0.0, m: Any = np) -> 
     g_8b_2 = z - chi * tb - geo.z_T - rho * nb
     reach = geo.R_max - rho
     g_8c = reach * reach - chi * chi - y * y
-    g_psi_1 = geo.psi_max - psi
-    g_psi_2 = geo.psi_max + psi
+    g_psi_1 = geo.psi_max - psi - dpsi
+    g_psi_2 = geo.psi_max + psi - dpsi
     return [g_8a_1, g_8a_2, g_8b_1, g_8b_2, g_8c, g_psi_1, g_psi_2]
 
 

@@ -239,6 +239,11 @@ class Plan(Message, tag="plan", kw_only=True):
     at step ``k_start + j`` (len(controls) + 1 entries, or none). ``k`` is the step of the
     measurement it was computed from, ``plan_id`` counts the planner's plans, ``solve_ms``
     the solver time (ms), ``status`` how it was made, ``J`` its optimal cost.
+    ``certificate``: the condition that certified the trigger ("decrease", "ultimate",
+    "partial", "none"; "" when unknown), ``certificate_fraction`` I(d_i) / L_Q(d_i) (the
+    share of the nominal decrease the disturbance may take; -1 when undefined),
+    ``current`` the planner's estimate of the current's velocity in G (m/s, 3 entries, or
+    none).
     """
 
     plan_id: int
@@ -250,10 +255,16 @@ class Plan(Message, tag="plan", kw_only=True):
     solve_ms: float
     status: Literal["optimal", "suboptimal", "fallback", "hold"]
     J: float
+    certificate: Literal["", "decrease", "ultimate", "partial", "none"] = ""
+    certificate_fraction: float = -1.0
+    current: list[float] = []
 
     def __post_init__(self) -> None:
         self._check_header()
         _finite("dt", self.dt)
+        _finite("certificate_fraction", self.certificate_fraction)
+        if self.current:
+            _speeds("current", self.current)
         if not 0.0 < self.dt <= 10.0:
             _fail("range", f"dt = {self.dt} outside (0, 10] s")
         if not 1 <= len(self.controls) <= MAX_STEPS:

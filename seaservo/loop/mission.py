@@ -138,6 +138,8 @@ class MissionResult:
     failed_measurements: list[tuple[int, str]] = field(default_factory=list)
     frames: int = 0
     wall_s: float = 0.0
+    #: (steps, 3): the true current's velocity in G during step k (m/s), None if unknown
+    currents: FloatArray | None = None
 
     @property
     def steps(self) -> int:
@@ -173,9 +175,10 @@ def run_mission(
     states = np.empty((steps + 1, 4))
     controls = np.zeros((steps, 3))
     triggered = np.zeros(steps, dtype=int)
+    currents = np.zeros((steps, 3))
     states[0] = plant.state
     t = np.arange(steps + 1, dtype=np.float64) * dt
-    result = MissionResult(cfg, policy, t, states, controls, triggered)
+    result = MissionResult(cfg, policy, t, states, controls, triggered, currents=currents)
     mode = "guided" if cfg.mavlink.command_mode == "guided_velocity" else "manual"
     next_trigger = 0
     had_plan = False
@@ -196,7 +199,9 @@ def run_mission(
                 dec.failed_wakes += 1
                 next_trigger = dec.retry_step(k, t_k, t_k, clock, 0.0)
             else:
-                solved = dec.plan(np.asarray(m.state, dtype=float), k)
+                est = estimate_of(m, k, t_k, 0)  # vision's own message: its covariance
+                bound = dec.error_bound(est.covariance)
+                solved = dec.plan(np.asarray(m.state, dtype=float), k, bound)
                 plan = dec.plan_message(solved, k, t_k)
                 dec.published()
                 accepted = buffer.accept(plan, k)
@@ -220,6 +225,7 @@ def run_mission(
         V = np.array([cmd.u, cmd.w, cmd.r])
         controls[k] = V
         states[k + 1] = plant.step(V)
+        currents[k] = plant.current_velocity()
         if on_step is not None:
             on_step(k, states[k + 1], cmd, plan, m)
     result.frames = meas.frames

@@ -6,8 +6,11 @@ and the mission clock are passed in):
 - the controls in flight (the open-loop part of the last plan) and the prediction of the
   state at a step (:meth:`~TriggerDecisions.control_at`, :meth:`~TriggerDecisions.predicted_at`);
 - :meth:`~TriggerDecisions.advance`: a state measured from a frame taken at one time,
-  predicted by the nominal model (3) to the start of the plan's first step with the
-  controls in flight (the wake lead, a camera stream's frame age);
+  predicted by the model (3) with the current estimate to the start of the plan's first
+  step with the controls in flight (the wake lead, a camera stream's frame age);
+- :meth:`~TriggerDecisions.error_bound`: the bound of that state's error per axis, from
+  the covariance of vision's Estimate (``trigger.n_sigma`` standard deviations) and what
+  the advance may add, for the certificate (docs/math.md section 8);
 - the jump gate, :meth:`~TriggerDecisions.judge`: an estimate farther from the last plan's
   prediction than Lemma 2's rho_j + ``planner.jump_gate_m`` (position) or
   ``planner.jump_gate_rad`` (heading) is measured again, up to ``planner.max_jump_rejects``
@@ -16,7 +19,8 @@ and the mission clock are passed in):
   one comes after the failed step and no sooner than ``planner.retry_period_s``;
 - the Plan message of a solve, built once here for every consumer
   (:meth:`~TriggerDecisions.plan_message`): the open-loop controls clamped to the box (9),
-  their predicted states, ``k_start``, ``dt``, ``d_i``, trimmed when it is late.
+  their predicted states, ``k_start``, ``dt``, ``d_i``, trimmed when it is late, the
+  condition that certified it and the current estimate.
 
 ``services.planner.service`` (the process, wall time) and ``seaservo.loop.mission`` (one
 process, mission time) run the same object.
@@ -37,10 +41,21 @@ from common.messages import Plan
 from common.model import constants_from_config, deviation_bounds, nominal_step
 from services.planner.core import Planner, PlanResult
 
-__all__ = ["Judgement", "TriggerDecisions"]
+__all__ = ["Judgement", "TriggerDecisions", "measurement_bound"]
 
 FloatArray = npt.NDArray[np.float64]
 log = logging.getLogger("seaservo.planner.decisions")
+
+
+def measurement_bound(covariance: npt.ArrayLike, n_sigma: float) -> FloatArray:
+    """Return the error bound (4,) of a measured state [chi, y, z, psi] (m, m, m, rad):
+    ``n_sigma`` standard deviations per axis of ``covariance`` (the 4 variances or the 4x4
+    matrix of an Estimate; empty: an exact measurement, the bound is 0)."""
+    cov = np.asarray(covariance, dtype=float).ravel()
+    if cov.size == 0:
+        return np.zeros(4)
+    var = cov if cov.size == 4 else cov.reshape(4, 4).diagonal()
+    return n_sigma * np.sqrt(np.maximum(var, 0.0))
 
 
 class Judgement(NamedTuple):
@@ -89,15 +104,41 @@ class TriggerDecisions:
         return []
 
     def advance(self, x: FloatArray, t_from: float, t_to: float, clock: StepClock) -> FloatArray:
-        """Return the nominal state (3) at ``t_to`` from ``x`` measured at ``t_from`` (s on
-        ``clock``) under the controls in flight; ``x`` itself when ``t_to <= t_from``."""
+        """Return the state at ``t_to`` from ``x`` measured at ``t_from`` (s on ``clock``)
+        under the controls in flight, by the model (3) plus the current estimate (its
+        displacement per step, pro rata); ``x`` itself when ``t_to <= t_from``."""
+        last = self.last
+        c = np.zeros(4) if last is None else np.concatenate([last.current, [0.0]])
         t = t_from
         while t < t_to - 1e-9:
             j = clock.step_at(t)
             t_next = min(t_to, clock.time_of(j + 1))
-            x = np.asarray(nominal_step(x, self.control_at(j), t_next - t), dtype=float)
+            h = t_next - t
+            x = np.asarray(nominal_step(x, self.control_at(j), h), dtype=float) + c * h / self.dt
             t = t_next
         return x
+
+    def error_bound(self, covariance: npt.ArrayLike, t_from: float = 0.0,
+                    t_to: float = 0.0) -> FloatArray:  # fmt: skip
+        """Return the error bound (4,) of a state measured with ``covariance`` (an
+        Estimate's) at ``t_from`` and advanced to ``t_to`` (s): ``trigger.n_sigma``
+        standard deviations, plus over the advance the current's residual bound and the
+        sway bound in position, and the heading the controls in flight make of a heading
+        error (m, m, m, rad)."""
+        eta = measurement_bound(covariance, self.cfg.trigger.n_sigma)
+        frac = max(0.0, t_to - t_from) / self.dt
+        if frac > 0:
+            last = self.last
+            eps = (
+                np.full(3, self.cfg.disturbance.current_bar * self.dt)
+                if last is None
+                else last.current_bound
+            )
+            sway = self.cfg.disturbance.sway_bar * self.dt
+            u = self.cfg.limits.u_bar * self.dt
+            eta[:3] += frac * (eps + np.array([sway, sway, 0.0]))
+            eta[:2] += frac * u * eta[3]
+        return eta
 
     # -- the jump gate -----------------------------------------------------------------
 
@@ -143,10 +184,11 @@ class TriggerDecisions:
 
     # -- plans ---------------------------------------------------------------------------
 
-    def plan(self, x_meas: FloatArray, k: int) -> PlanResult:
-        """Solve from ``x_meas`` at step ``k`` (``Planner.plan``) and keep it as the last
-        plan; return it."""
-        result = self.planner.plan(x_meas, k)
+    def plan(self, x_meas: FloatArray, k: int, error_bound: FloatArray | None = None) -> PlanResult:
+        """Solve from ``x_meas`` at step ``k`` whose error is bounded by ``error_bound``
+        (:meth:`error_bound`; None: exact) (``Planner.plan``) and keep it as the last plan;
+        return it."""
+        result = self.planner.plan(x_meas, k, error_bound)
         self.last = result
         return result
 
@@ -163,6 +205,10 @@ class TriggerDecisions:
         """
         d = result.d
         controls = np.clip(result.open_loop_controls[skip:], -self.box, self.box)
+        cert = result.certificate
+        fraction = -1.0
+        if cert is not None and math.isfinite(cert.fraction):
+            fraction = float(min(max(cert.fraction, -1e6), 1e6))
         return Plan(
             stamp=stamp,
             k=max(-1, k_measured),
@@ -173,8 +219,11 @@ class TriggerDecisions:
             states=result.states[skip : d + 1].tolist(),
             d_i=d - skip,
             solve_ms=max(0.0, result.solve_ms),
-            status=result.status,  # type: ignore[arg-type]  # "optimal"/"fallback"/"hold"
+            status=result.status,  # type: ignore[arg-type]  # optimal/suboptimal/fallback/hold
             J=max(0.0, result.cost),
+            certificate=cert.condition if cert is not None else "",
+            certificate_fraction=fraction,
+            current=[float(v) for v in result.current / self.dt],
         )
 
     def published(self) -> None:

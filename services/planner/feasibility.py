@@ -19,7 +19,7 @@ import numpy as np
 from common.config import Config
 from common.constraints import FovGeometry, state_constraints
 
-__all__ = ["StationKeeping", "station_keeping"]
+__all__ = ["StationKeeping", "allowed_headings", "station_keeping"]
 
 
 @dataclass(frozen=True)
@@ -43,7 +43,7 @@ class StationKeeping:
         return asdict(self)
 
 
-def _allowed_headings(cfg: Config) -> tuple[float, float]:
+def allowed_headings(cfg: Config) -> tuple[float, float]:
     """Return the interval of psi (rad) at x_d's position that satisfies (8a)-(8c)."""
     geo = FovGeometry.from_config(cfg)
     xd = cfg.scenario.x_d
@@ -72,7 +72,7 @@ def station_keeping(cfg: Config, current_speed: float | None = None) -> StationK
         psi, u = psi - math.pi, -u
     elif psi < -math.pi / 2:
         psi, u = psi + math.pi, -u
-    lo, hi = _allowed_headings(cfg)
+    lo, hi = allowed_headings(cfg)
     reasons = []
     if not (lo - 1e-9 <= psi <= hi + 1e-9):
         reasons.append(

@@ -7,9 +7,14 @@ solve-time budget. It does not decide what to do when a solve fails: it reports 
 the planner applies the (15) fallback. Figures and the choice: docs/performance.md.
 
 Decision variables, stage-wise (x_0, u_0, x_1, u_1, ..., x_N):
-- cost (10a):    sum_{j<N} e_j' Q e_j + V_j' R V_j  +  e_N' P e_N
-- (10b):         g_i(x_j; rho_j) >= 0 for j = 1..N: the FOV and range constraints (8a)-(8c)
-                 tightened by the Lemma 2 bound rho_j (``common.constraints``)
+- model:         x_{j+1} = f(x_j, V_j) + c, the nominal model (3) plus the current's estimated
+                 displacement per step c (a parameter; 0 without the estimate), offset-free
+                 MPC (docs/math.md section 7)
+- cost (10a):    sum_{j<N} e_j' Q e_j + (V_j - V_s)' R (V_j - V_s)  +  e_N' P e_N, with the
+                 steady-state input target V_s = [u_s, w_s, 0] that holds x_d against c
+- (10b):         g_i(x_j; rho_j, dpsi_j) >= 0 for j = 1..N: the FOV and range constraints
+                 (8a)-(8c) tightened by the deviation bounds rho_j (position) and dpsi_j
+                 (heading), parameters (``services.planner.certificate.tightening``)
 - (10c):         |u_j| <= u_bar, |w_j| <= w_bar, |r_j| <= r_bar (variable bounds)
 - (10d):         e_N' P e_N <= alpha_f (a parameter, see ``services.planner.core``)
 - x_0 = measured state (an equality path constraint of stage 0, so that FATROP sees the
@@ -30,7 +35,7 @@ import os
 import subprocess
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,9 +45,10 @@ import numpy.typing as npt
 
 from common.config import Config
 from common.constraints import FovGeometry, state_constraints
-from common.model import constants_from_config, deviation_bounds, nominal_step
+from common.model import nominal_step
+from services.planner.certificate import BoundSettings, tightening
 
-__all__ = ["OcpSolution", "OcpSolver"]
+__all__ = ["OcpParams", "OcpSolution", "OcpSolver"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -125,6 +131,20 @@ def _compile_oracle(
 
 
 @dataclass(frozen=True)
+class OcpParams:
+    """The parameters of one solve besides x0 and alpha_f: ``c`` (3,) the current's
+    displacement per step in G (m), ``rho`` (N,) and ``dpsi`` (N,) the tightening of
+    X_1..X_N (m, rad), ``psi_s`` (rad) and ``V_s`` (3,) the steady-state target: the
+    heading and the input that hold x_d's position against ``c`` (steady_target)."""
+
+    c: FloatArray
+    rho: FloatArray
+    dpsi: FloatArray
+    psi_s: float = 0.0
+    V_s: FloatArray = field(default_factory=lambda: np.zeros(3))
+
+
+@dataclass(frozen=True)
 class OcpSolution:
     """One solve of the OCP.
 
@@ -168,11 +188,17 @@ class OcpSolver:
         #: the most recent result of :meth:`solve` (None before the first)
         self.last: OcpSolution | None = None
         self.geo = FovGeometry.from_config(cfg)
-        consts = constants_from_config(cfg, "tight")
-        #: rho_j of Lemma 2 with the tight L_f: the tightening of X_j, j = 0..N (m).
-        self.rho = deviation_bounds(consts.w_bar_total, consts.L_f_tight, self.N)
         self.bounds = np.array([cfg.limits.u_bar, cfg.limits.w_bar, cfg.limits.r_bar])
         self.x_d = np.asarray(cfg.scenario.x_d, dtype=float)
+        #: the parameters of a solve without an estimate: c = 0, and the tightening of a
+        #: perfect measurement with the whole current bound as the residual (m per step)
+        bs = BoundSettings.from_config(cfg, 0.0)
+        j = np.arange(self.N + 1, dtype=float)[:, None]
+        base = j * np.array([1.0, 1.0, 1.0, 0.0]) * cfg.disturbance.current_bar * self.dt
+        rho, dpsi = tightening(base, np.zeros(3), bs)
+        self.default_params = OcpParams(np.zeros(3), rho, dpsi, float(self.x_d[3]), np.zeros(3))
+        #: rho_j, j = 0..N, of :attr:`default_params` (m)
+        self.rho = np.concatenate([[0.0], rho])
         self._Q = np.asarray(cfg.cost.Q, dtype=float)
         self._R = np.asarray(cfg.cost.R, dtype=float)
         self._P = np.asarray(cfg.cost.P, dtype=float)
@@ -184,7 +210,15 @@ class OcpSolver:
         nx, nu = 4, 3
         p_x0 = ca.SX.sym("x0", nx)
         p_alpha = ca.SX.sym("alpha_f")
-        xd = ca.DM(self.x_d)
+        p_c = ca.SX.sym("c", 3)
+        p_psi = ca.SX.sym("psi_s")
+        p_V = ca.SX.sym("V_s", 3)
+        p_rho = ca.SX.sym("rho", N)
+        p_dpsi = ca.SX.sym("dpsi", N)
+        # the target state: x_d's position with the steady-state heading psi_s
+        xd = ca.vertcat(ca.DM(self.x_d[:3]), p_psi)
+        V_s = p_V
+        c4 = ca.vertcat(p_c, 0.0)
         Q, R, P = ca.diag(ca.DM(self._Q)), ca.diag(ca.DM(self._R)), ca.diag(ca.DM(self._P))
         X = [ca.SX.sym(f"x{j}", nx) for j in range(N + 1)]
         U = [ca.SX.sym(f"u{j}", nu) for j in range(N)]
@@ -208,8 +242,9 @@ class OcpSolver:
                 w.append(U[j])
                 lbw += list(-self.bounds)
                 ubw += list(self.bounds)
-                cost += ca.mtimes([e.T, Q, e]) + ca.mtimes([U[j].T, R, U[j]])
-                xn = ca.vertcat(*nominal_step([X[j][i] for i in range(nx)], U[j], dt, ca))
+                dU = U[j] - V_s
+                cost += ca.mtimes([e.T, Q, e]) + ca.mtimes([dU.T, R, dU])
+                xn = ca.vertcat(*nominal_step([X[j][i] for i in range(nx)], U[j], dt, ca)) + c4
                 g.append(X[j + 1] - xn)
                 lbg += [0.0] * nx
                 ubg += [0.0] * nx
@@ -219,7 +254,7 @@ class OcpSolver:
                 ubg += [0.0] * nx
             else:
                 cons = state_constraints(
-                    [X[j][i] for i in range(nx)], self.geo, float(self.rho[j]), ca
+                    [X[j][i] for i in range(nx)], self.geo, p_rho[j - 1], ca, p_dpsi[j - 1]
                 )
                 g.append(ca.vertcat(*cons))
                 lbg += [0.0] * len(cons)
@@ -237,7 +272,8 @@ class OcpSolver:
             "nu": [nu] * N + [0],
             "ng": [nx] + [n_fov // N] * (N - 1) + [n_fov // N + 1],
         }
-        nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(p_x0, p_alpha), "f": cost, "g": ca.vertcat(*g)}
+        p_all = ca.vertcat(p_x0, p_alpha, p_c, p_psi, p_V, p_rho, p_dpsi)
+        nlp = {"x": ca.vertcat(*w), "p": p_all, "f": cost, "g": ca.vertcat(*g)}
         self._lbw, self._ubw = np.array(lbw), np.array(ubw)
         self._lbg, self._ubg = np.array(lbg), np.array(ubg)
         self._ng = len(lbg)
@@ -329,20 +365,34 @@ class OcpSolver:
         return X, U
 
     # -- evaluation -----------------------------------------------------------------
-    def cost_of(self, states: npt.ArrayLike, controls: npt.ArrayLike) -> float:
-        """Return J_N (10a) of a trajectory (states (N+1, 4), controls (N, 3))."""
+    def _p(self, x0: npt.ArrayLike, alpha_f: float, params: OcpParams | None) -> FloatArray:
+        """Return the NLP's parameter vector (x0, alpha_f, c, psi_s, V_s, rho, dpsi)."""
+        pr = params or self.default_params
+        x0a = np.asarray(x0, dtype=float).reshape(4)
+        return np.concatenate([x0a, [alpha_f], pr.c, [pr.psi_s], pr.V_s, pr.rho, pr.dpsi])
+
+    def cost_of(
+        self, states: npt.ArrayLike, controls: npt.ArrayLike, params: OcpParams | None = None
+    ) -> float:
+        """Return J_N (10a) of a trajectory (states (N+1, 4), controls (N, 3)) with the
+        input target of ``params`` (default: no current)."""
         wv = self.pack(states, controls)
-        return float(self._cost_fn(wv, np.zeros(5)))
+        return float(self._cost_fn(wv, self._p(np.zeros(4), 0.0, params)))
 
     def max_violation(
-        self, states: npt.ArrayLike, controls: npt.ArrayLike, x0: npt.ArrayLike, alpha_f: float
+        self,
+        states: npt.ArrayLike,
+        controls: npt.ArrayLike,
+        x0: npt.ArrayLike,
+        alpha_f: float,
+        params: OcpParams | None = None,
     ) -> float:
         """Return the largest violation of (10b)-(10d) and the dynamics by a trajectory.
 
         Units are those of each constraint (m for the FOV edges); 0 when feasible.
         """
         wv = self.pack(states, controls)
-        p = np.concatenate([np.asarray(x0, dtype=float), [alpha_f]])
+        p = self._p(x0, alpha_f, params)
         gv = np.asarray(self._g_fn(wv, p)).ravel()
         viol_g = np.maximum(self._lbg - gv, gv - self._ubg)
         viol_w = np.maximum(self._lbw - wv, wv - self._ubw)
@@ -355,14 +405,16 @@ class OcpSolver:
         alpha_f: float,
         guess_states: npt.ArrayLike,
         guess_controls: npt.ArrayLike,
+        params: OcpParams | None = None,
     ) -> OcpSolution:
         """Solve the OCP from the measured state ``x0`` (G, m/rad) with terminal level
-        ``alpha_f`` (cost units), warm started at the given guess.
+        ``alpha_f`` (cost units) and ``params`` (the current estimate and the tightening;
+        default: :attr:`default_params`), warm started at the given guess.
 
         Never raises on a solver failure: returns ``ok=False`` with the status.
         """
         x0a = np.asarray(x0, dtype=float)
-        p = np.concatenate([x0a, [alpha_f]])
+        p = self._p(x0a, alpha_f, params)
         w0 = self.pack(guess_states, guess_controls)
         t0 = time.perf_counter()
         try:
@@ -387,10 +439,10 @@ class OcpSolver:
         controls = np.clip(controls, -self.bounds, self.bounds)
         finite = bool(np.all(np.isfinite(wv)))
         ok = success and finite and solve_ms <= self.cfg.mpc.time_budget_ms
-        if ok and self.max_violation(states, controls, x0a, alpha_f) > 1e-5:
+        if ok and self.max_violation(states, controls, x0a, alpha_f, params) > 1e-5:
             ok, status = False, f"{status} (constraint violation)"
         elif success and solve_ms > self.cfg.mpc.time_budget_ms:
             status = f"{status} (over time budget)"
-        cost = self.cost_of(states, controls) if finite else float("inf")
+        cost = self.cost_of(states, controls, params) if finite else float("inf")
         self.last = OcpSolution(controls, states, cost, ok, status, solve_ms, iters)
         return self.last

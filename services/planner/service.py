@@ -9,7 +9,8 @@ Owns the trigger loop of the distributed system in wall time:
 2. wake vision: ``PowerCommand(awake)`` with a new ``wake_id`` on ``planner/power``;
 3. wait up to ``planner.estimate_timeout_s`` for the first ``ok`` Estimate carrying that
    ``wake_id`` (estimates of other wakes are ignored and counted);
-4. predict the estimate forward to the step start, pass it through the jump gate, solve
+4. predict the estimate forward to the step start (with the current estimate), pass it
+   through the jump gate, solve from it with its error bound (the Estimate's covariance)
    and publish the Plan: the open-loop controls
    ``V*(k_i .. k_i + d_i - 1)``, ``k_start = k_i``, ``dt``, the predicted states, ``d_i``;
 5. send vision to sleep (``PowerCommand(asleep, until_k = k_i + d_i)``) and sleep until
@@ -262,9 +263,13 @@ class PlannerService:
                 self.cfg.planner.max_jump_rejects + 1,
                 verdict.reason,
             )
-        result = dec.plan(x_meas, k_plan)
+        bound = dec.error_bound(est.covariance, est.frame_stamp, self.clock.time_of(k_plan))
+        result = dec.plan(x_meas, k_plan, bound)
         self.count("solves")
-        self.count({"optimal": "optimal", "fallback": "fallbacks"}.get(result.status, "holds"))
+        names = {"optimal": "optimal", "suboptimal": "candidates_kept", "fallback": "fallbacks"}
+        self.count(names.get(result.status, "holds"))
+        if result.certificate is not None:
+            self.count(f"certificate_{result.certificate.condition}")
         # A plan published after its first step began late is trimmed to the steps still
         # ahead (the actuator refuses a k_start in the past); none left: retry now.
         skip = max(0, self.clock.step_now() - k_plan)

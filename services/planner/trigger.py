@@ -1,15 +1,20 @@
 """Trigger policies: after a solve, how many planned controls run open loop (d_i).
 
-Owns: the three policies behind one interface (:class:`TriggerPolicy`):
+Owns: the four policies behind one interface (:class:`TriggerPolicy`):
 
 - ``periodic``: classic MPC, d_i = 1 (first control only).
 - ``paper``: condition (19) exactly as printed, with d_i chosen as section III-A says:
   (19) is checked for d = 1, 2, ...; the first d at which it is violated is the next
   triggering instant (d_i = that d; d_i = d_max when it never is).
-- ``selftriggered``: the rule derived in docs/math.md section 5 from Lemma 2 and
-  (16)-(18): d_i is the largest d whose worst-case bound on J*(k_i + d) either decreases
-  J* by at least (1 - sigma) of the nominal stage costs (the form of (20)), or stays below
-  the ultimate level J_ub.
+- ``lipschitz``: the rule of issue 9 (docs/math.md section 5), kept for comparison:
+  d_i is the largest d whose bound on J*(k_i + d) with Lemma 2's L_f^j growth either
+  decreases J* by at least (1 - sigma) of the nominal stage costs, or stays below J_ub; it
+  returns d = 1 without a certificate when no d qualifies.
+- ``selftriggered`` (the default): the certified rule of docs/math.md section 8, computed
+  by :func:`services.planner.certificate.certify` for every plan: the largest d whose true
+  states stay in X, whose (15) candidate is feasible for the next OCP and whose bound on
+  the next cost, with the exact additive deviation and the estimate's jump, decreases by
+  (1 - sigma) L_Q(d) or stays below J_ub.
 
 Each policy is a pure function of a :class:`TriggerContext` built from one OCP solution.
 """
@@ -24,8 +29,10 @@ import numpy as np
 import numpy.typing as npt
 
 from common.model import Constants, deviation_bounds
+from services.planner.certificate import Certificate
 
 __all__ = [
+    "LipschitzPolicy",
     "PaperPolicy",
     "PeriodicPolicy",
     "SelfTriggeredPolicy",
@@ -47,7 +54,8 @@ class TriggerContext:
 
     ``errors`` (N+1, 4): e_hat(k_i+j|k_i) = x_hat - x_d; ``controls`` (N, 3);
     ``cost``: J*(k_i); ``Q``, ``R``, ``P``: cost diagonals; ``consts``: the constant set;
-    ``sigma``; ``d_max``: the largest allowed d (<= N - 1); ``ultimate_level``: J_ub.
+    ``sigma``; ``d_max``: the largest allowed d (<= N - 1); ``ultimate_level``: J_ub;
+    ``certificate``: the plan's certificate (docs/math.md section 8), None without one.
     """
 
     errors: FloatArray
@@ -60,6 +68,7 @@ class TriggerContext:
     sigma: float
     d_max: int
     ultimate_level: float
+    certificate: Certificate | None = None
 
     @property
     def N(self) -> int:
@@ -211,11 +220,11 @@ def selftriggered_bounds(ctx: TriggerContext) -> tuple[FloatArray, FloatArray]:
     return ext + dev_stage + dev_ext + dev_term, decrease
 
 
-class SelfTriggeredPolicy:
-    """The derived rule: the largest d with a certified decrease or a certified stay in
-    the ultimate set {J* <= J_ub}."""
+class LipschitzPolicy:
+    """The rule of issue 9: the largest d with a decrease or a stay in the ultimate set
+    {J* <= J_ub} under Lemma 2's L_f^j bound (no estimate, no feasibility check)."""
 
-    name = "selftriggered"
+    name = "lipschitz"
 
     def decide(self, ctx: TriggerContext) -> TriggerDecision:
         """Return the largest admissible d in 1..d_max (1 when none is admissible)."""
@@ -236,13 +245,31 @@ class SelfTriggeredPolicy:
         return TriggerDecision(best, reason, lhs, rhs)
 
 
+class SelfTriggeredPolicy:
+    """The certified rule (docs/math.md section 8): the d its certificate chose."""
+
+    name = "selftriggered"
+
+    def decide(self, ctx: TriggerContext) -> TriggerDecision:
+        """Return the certificate's d (1 when the plan has no certificate)."""
+        cert = ctx.certificate
+        if cert is None:
+            return TriggerDecision(1, "no certificate: re-solve next step")
+        return TriggerDecision(cert.d, f"{cert.condition}: {cert.reason}")
+
+
+#: The policies by name.
+POLICIES: dict[str, type[TriggerPolicy]] = {
+    "periodic": PeriodicPolicy,
+    "paper": PaperPolicy,
+    "lipschitz": LipschitzPolicy,
+    "selftriggered": SelfTriggeredPolicy,
+}
+
+
 def make_policy(name: str) -> TriggerPolicy:
-    """Return the policy called ``name`` ("periodic", "paper" or "selftriggered")."""
-    policies: dict[str, type[PeriodicPolicy] | type[PaperPolicy] | type[SelfTriggeredPolicy]] = {
-        "periodic": PeriodicPolicy,
-        "paper": PaperPolicy,
-        "selftriggered": SelfTriggeredPolicy,
-    }
+    """Return the policy called ``name`` (a key of :data:`POLICIES`)."""
+    policies = POLICIES
     try:
         return policies[name]()
     except KeyError:

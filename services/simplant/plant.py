@@ -7,8 +7,11 @@ Disturbances (docs/math.md section 2):
 - sway v (m/s) along the body's starboard axis: a Munk-like coupling of surge and yaw rate
   plus a slowly varying term, clipped to ``sway_bar`` and faded out near x_d, so that it is
   a bounded perturbation that vanishes at the origin of the error (paper, after (2));
-- current delta_c (m/s): an Ornstein-Uhlenbeck variation around ``current_mean`` clipped
-  to [0, ``current_bar``], with the fixed direction (beta, alpha) of (5).
+- current delta_c (m/s): an Ornstein-Uhlenbeck variation around ``current_mean``, followed
+  no faster than ``current_rate_bar`` (m/s^2: the "slowly varying" current of the paper,
+  formalised as a rate bound, docs/math.md section 7) and clipped to [0, ``current_bar``],
+  with the fixed direction (beta, alpha) of (5); ``current_steps`` add deliberate steps of
+  the speed at given mission times (they break the rate bound on purpose: fault injection).
 """
 
 from __future__ import annotations
@@ -49,6 +52,9 @@ class Plant:
         self._rng = np.random.default_rng(cfg.scenario.seed if seed is None else seed)
         self._x = np.asarray(cfg.scenario.x_in if x0 is None else x0, dtype=float).copy()
         self._delta_c = min(self._dist.current_mean, self._dist.current_bar)
+        self._ou = self._delta_c  # the OU variation that the current follows, rate limited
+        self._mean = self._dist.current_mean  # moved by current_steps
+        self._steps_done = 0  # steps of the plant taken (mission time = steps * dt)
         self._sway_slow = 0.0
         self._beta = math.radians(self._dist.current_beta_deg)
         self._alpha = math.radians(self._dist.current_alpha_deg)
@@ -60,14 +66,35 @@ class Plant:
         return self._x.copy()
 
     def _advance_current(self) -> float:
-        """Advance the OU current speed by one step and return it, m/s, in [0, bar]."""
+        """Advance the current speed by one step and return it, m/s, in [0, bar].
+
+        The OU variation moves around the mean; the speed follows it by at most
+        ``current_rate_bar * dt`` per step (the rate bound the certificate assumes), except
+        at a step of ``current_steps``, which moves the mean and the speed at once.
+        """
         d = self._dist
+        t = self._steps_done * self._dt
+        for t_step, change in d.current_steps:
+            if t - 0.5 * self._dt < t_step <= t + 0.5 * self._dt:
+                self._mean += change
+                self._ou += change
+                self._delta_c += change
         if d.current_variation > 0:
             a = math.exp(-self._dt / d.current_tau_s)
             noise = d.current_variation * math.sqrt(1 - a * a) * self._rng.standard_normal()
-            self._delta_c = d.current_mean + a * (self._delta_c - d.current_mean) + noise
+            self._ou = self._mean + a * (self._ou - self._mean) + noise
+        else:
+            self._ou = self._mean
+        limit = d.current_rate_bar * self._dt
+        self._delta_c += float(np.clip(self._ou - self._delta_c, -limit, limit))
         self._delta_c = float(np.clip(self._delta_c, 0.0, d.current_bar))
         return self._delta_c
+
+    def current_velocity(self, speed: float | None = None) -> FloatArray:
+        """Return the current's velocity in G (m/s, 3 entries) at ``speed`` (m/s; default
+        the speed of the last step), eq. (5) divided by dt."""
+        v = (self.last.delta_c if self.last else self._delta_c) if speed is None else speed
+        return current_step(v, self._beta, self._alpha, 1.0)[:3]
 
     def _sway(self, V: FloatArray) -> float:
         """Return the sway velocity v (m/s) for this step: bounded by sway_bar, vanishing
@@ -93,5 +120,6 @@ class Plant:
         delta = current_step(delta_c, self._beta, self._alpha, self._dt)
         omega = g + delta
         self._x = np.asarray(nominal_step(self._x, Vc, self._dt), dtype=np.float64) + omega
+        self._steps_done += 1
         self.last = DisturbanceSample(v, delta_c, (omega[0], omega[1], omega[2], omega[3]))
         return self._x.copy()

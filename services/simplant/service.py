@@ -19,7 +19,6 @@ Owns, in one real-time loop on the mission clock (``scenario.t0``, ``scenario.dt
 from __future__ import annotations
 
 import logging
-import math
 import threading
 from argparse import Namespace
 from collections.abc import Callable, Sequence
@@ -32,7 +31,7 @@ from common.bus import Bus, Inbox
 from common.clock import StepClock, now
 from common.config import Config
 from common.messages import Frame, Health, PowerCommand, Truth
-from common.model import current_step, nominal_step
+from common.model import nominal_step
 from common.service_main import StopEvent, serve
 from services.simplant.camera import UnderwaterCamera
 from services.simplant.plant import Plant
@@ -153,15 +152,11 @@ class SimplantService:
                 k=self.k,
                 state=[float(v) for v in x],
                 sway=float(dist.v) if dist else 0.0,
-                current=self._current_velocity(dist.delta_c if dist else 0.0),
+                current=[
+                    float(v) for v in self.plant.current_velocity(dist.delta_c if dist else 0.0)
+                ],
             ),
         )
-
-    def _current_velocity(self, speed: float) -> list[float]:
-        """Return the current's velocity in G (m/s) for ``speed``, eq. (5) divided by dt."""
-        d = self.cfg.disturbance
-        beta, alpha = math.radians(d.current_beta_deg), math.radians(d.current_alpha_deg)
-        return [float(v) for v in current_step(speed, beta, alpha, 1.0)[:3]]
 
     def _health(self, t: float) -> None:
         if t - self._last_health < self.cfg.planner.health_period_s:

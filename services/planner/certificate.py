@@ -1,0 +1,532 @@
+"""The certificate of a trigger: exact deviation bounds, the next candidate and the rule.
+
+Owns the pure computations of docs/math.md section 8 (no solver, no I/O):
+
+- :func:`deviation`: per step of an open-loop sequence, the bound of |x_true - x_hat| per
+  axis (chi, y, z) and of the heading: additive (the plant and the model share psi and the
+  disturbance has no psi part, so f(x, V) - f(x', V) = x - x' in position when the headings
+  agree), from the observer's errors (filtered state and current estimate, propagated
+  j steps: :meth:`~services.planner.disturbance.CurrentEstimator.prediction_bound`), the
+  current's drift under its rate bound, the sway (bounded, vanishing at x_d), what a heading
+  error does to the surge's direction, and the thrust lag (first order, ``vehicle.thrust_tau_s``);
+- :func:`tightening`: the tightened sets X_j the OCP is solved with (a ball of the same
+  bound with the worst-case sway and allowances for the lag and the surge's heading error);
+- :func:`certify`: for every d, whether the true states of the open-loop interval and one
+  step beyond stay in X (safe; the step beyond is the (15) candidate's first, which the
+  next trigger may apply whatever its solve does: feasible), and the bound
+  ``J(k_i + d) <= J - L_Q(d) + I(d)`` on the cost of the plan applied at the next trigger,
+  with the observer's update and the estimate's jump there; the decision d_i and the
+  condition that certified it.
+
+Units: m, rad, m/s, rad/s, cost units; arrays per step j of the interval.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from common.config import Config
+from common.constraints import FovGeometry, state_constraints
+from common.model import nominal_step
+
+__all__ = [
+    "BoundSettings",
+    "Certificate",
+    "Deviation",
+    "Observer",
+    "certify",
+    "deviation",
+    "lag_after",
+    "safe_steps",
+    "steady_target",
+    "target_change",
+    "tightening",
+]
+
+FloatArray = npt.NDArray[np.float64]
+
+#: The conditions a trigger can be certified by, and "none".
+Condition = Literal["decrease", "ultimate", "partial", "none"]
+CONDITIONS: tuple[Condition, ...] = ("decrease", "ultimate", "partial", "none")
+
+
+@dataclass(frozen=True)
+class BoundSettings:
+    """The numbers of the bounds, taken once from a Config (SI units).
+
+    ``sway`` (m/step): v_bar dt; ``sway_scale`` (m): below this error the sway bound fades
+    linearly to 0 at x_d; ``drift`` (m/step^2): current_rate_bar dt^2; ``tau`` (s): the
+    thrust lag; ``box``: (u_bar, w_bar, r_bar); ``Q``, ``R``, ``P``: cost diagonals.
+    """
+
+    dt: float
+    sway: float
+    sway_scale: float
+    drift: float
+    tau: float
+    x_d: FloatArray
+    box: FloatArray
+    Q: FloatArray
+    R: FloatArray
+    P: FloatArray
+    geo: FovGeometry
+    sigma: float
+    J_ub: float
+    c0: float = 0.0
+    max_jump: float = math.inf
+    max_turn_rate: float = math.inf
+    psi_range: tuple[float, float] = (-math.pi / 2, math.pi / 2)
+
+    @classmethod
+    def from_config(cls, cfg: Config, J_ub: float) -> BoundSettings:
+        """Return the settings of ``cfg`` with the ultimate level ``J_ub``; the target's
+        headings are those the view allows at x_d (``feasibility``), 5 deg inside."""
+        from services.planner.feasibility import allowed_headings
+
+        dt, d = cfg.scenario.dt, cfg.disturbance
+        lo, hi = allowed_headings(cfg)
+        margin = math.radians(5.0)
+        xd3 = float(cfg.scenario.x_d[3])
+        lo, hi = (lo + margin, hi - margin) if hi - lo > 2 * margin else (xd3, xd3)
+        return cls(
+            dt=dt,
+            sway=d.sway_bar * dt,
+            sway_scale=d.sway_scale_m,
+            drift=d.current_rate_bar * dt * dt,
+            tau=max(0.0, cfg.vehicle.thrust_tau_s),
+            x_d=np.asarray(cfg.scenario.x_d, dtype=float),
+            box=np.array([cfg.limits.u_bar, cfg.limits.w_bar, cfg.limits.r_bar]),
+            Q=np.asarray(cfg.cost.Q, dtype=float),
+            R=np.asarray(cfg.cost.R, dtype=float),
+            P=np.asarray(cfg.cost.P, dtype=float),
+            geo=FovGeometry.from_config(cfg),
+            sigma=cfg.trigger.sigma,
+            J_ub=J_ub,
+            c0=cfg.estimator.heading_min_current * dt,
+            max_jump=cfg.estimator.max_jump * dt,
+            max_turn_rate=math.radians(cfg.estimator.max_turn_rate_deg_s) * dt,
+            psi_range=(lo, hi),
+        )
+
+    def target(self, c: FloatArray, psi_prev: float, steps: int) -> tuple[float, FloatArray]:
+        """Return :func:`steady_target` (psi_s, V_s) of the per-step current ``c``, the
+        heading target moved from ``psi_prev`` by at most ``max_turn_rate`` per step over
+        the ``steps`` steps since it was set."""
+        turn = self.max_turn_rate * max(0, steps)
+        psi_d = float(self.x_d[3])
+        return steady_target(c, psi_d, self.psi_range, self.c0, self.dt, self.box, psi_prev, turn)
+
+
+def steady_target(
+    c: FloatArray,
+    psi_d: float,
+    psi_range: tuple[float, float],
+    c0: float,
+    dt: float,
+    box: FloatArray,
+    psi_prev: float | None = None,
+    max_turn: float = math.inf,
+) -> tuple[float, FloatArray]:
+    """Return (psi_s, V_s): the steady state that holds x_d's position against the
+    per-step current ``c`` (3,) m: the heading psi_s (rad) whose surge cancels the
+    current's horizontal part, and V_s = [u_s, w_s, 0] (m/s) in the box (9).
+
+    psi_s - psi_d = atan(c_perp / c_along) for a current well above ``c0`` (m/step) along
+    the heading psi_d, smoothly 0 for a current below it (atan of c_along c_perp /
+    (c_along^2 + c0^2)): a weak, poorly known current does not turn the vehicle;
+    clipped to ``psi_range`` (the headings the view allows at x_d), and moved from
+    ``psi_prev`` (when given) by at most ``max_turn`` (rad): the target heading follows the
+    estimate slowly, so that its change between triggers is bounded. u_s is then the
+    current's component along psi_s, w_s the heave that cancels its vertical part.
+    """
+    h_d = np.array([math.cos(psi_d), -math.sin(psi_d)])
+    s_d = np.array([math.sin(psi_d), math.cos(psi_d)])
+    along = -float(h_d @ c[:2])  # the current against the heading psi_d (> 0: it pushes back)
+    perp = float(s_d @ c[:2])  # to starboard of it
+    turn = math.atan2(perp * along, along * along + c0 * c0) if along * along > 0 else 0.0
+    psi = float(np.clip(psi_d + turn, psi_range[0], psi_range[1]))
+    if psi_prev is not None:
+        psi = float(np.clip(psi, psi_prev - max_turn, psi_prev + max_turn))
+    h = np.array([math.cos(psi), -math.sin(psi)])
+    u = -float(h @ c[:2]) / dt
+    w = -float(c[2]) / dt
+    return psi, np.clip(np.array([u, w, 0.0]), -box, box)
+
+
+def target_change(
+    c: FloatArray,
+    jump: FloatArray,
+    psi_d: float,
+    c0: float,
+    dt: float,
+    max_turn: npt.ArrayLike = math.inf,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Return bounds (each (D,)) of the change of :func:`steady_target` at the next trigger
+    when the current moves by at most ``jump`` (D, 3) per axis from ``c`` (m/step): of
+    psi_s (rad), u_s and w_s (m/s). The heading moves by at most ``max_turn`` (per d), and by the
+    mean value theorem with |atan'| <= 1 on the box by at most L_perp j_perp + L_along
+    j_along (the clipping only shrinks a change); |d (u_s dt)| <= j_along + j_perp +
+    (|along| + |perp|) |d psi|."""
+    h_d = np.array([math.cos(psi_d), -math.sin(psi_d)])
+    s_d = np.array([math.sin(psi_d), math.cos(psi_d)])
+    along, perp = -float(h_d @ c[:2]), float(s_d @ c[:2])
+    j_along = np.abs(h_d[0]) * jump[:, 0] + np.abs(h_d[1]) * jump[:, 1]
+    j_perp = np.abs(s_d[0]) * jump[:, 0] + np.abs(s_d[1]) * jump[:, 1]
+    a_min = np.maximum(0.0, abs(along) - j_along)
+    a_max = abs(along) + j_along
+    p_max = abs(perp) + j_perp
+    c02 = c0 * c0
+    # |d/d perp| of p a / (a^2 + c0^2) <= a / (a^2 + c0^2), which is at most 1 / (2 c0)
+    # and at most a_max / (a_min^2 + c0^2) on the box
+    L_perp = np.minimum(
+        1.0 / (2.0 * c0) if c0 > 0 else np.inf, a_max / (a_min * a_min + c02 + 1e-300)
+    )
+    # |d/d a| of p a / (a^2 + c0^2) = p |c0^2 - a^2| / (a^2 + c0^2)^2 <= p / (a_min^2 + c0^2)
+    L_along = p_max / (a_min * a_min + c02 + 1e-300)
+    dpsi = np.minimum(np.minimum(L_perp * j_perp + L_along * j_along, math.pi), max_turn)
+    du = (j_along + j_perp + (a_max + p_max) * dpsi) / dt
+    return dpsi, du, jump[:, 2] / dt
+
+
+def lag_after(
+    controls: FloatArray, V_prev: FloatArray, lag0: FloatArray, tau: float, dt: float
+) -> FloatArray:
+    """Return the thrust lag's velocity error V - v (len(controls) + 1, 3), signed, just
+    before each step's command (entry 0: ``lag0``), first order with ``tau`` (s): the
+    command steps by V_l - V_(l-1) at each step start and the error decays as
+    exp(-t / tau); m/s, m/s, rad/s."""
+    out = np.empty((controls.shape[0] + 1, 3))
+    out[0] = lag0
+    decay = math.exp(-dt / tau) if tau > 0 else 0.0
+    prev = np.asarray(V_prev, dtype=float)
+    for j in range(controls.shape[0]):
+        out[j + 1] = (out[j] + controls[j] - prev) * decay
+        prev = controls[j]
+    return out
+
+
+@dataclass(frozen=True)
+class Deviation:
+    """Bounds along an open-loop sequence, per step j = 0..M: ``pos`` (M+1, 3) of
+    |x_true - x_hat| in chi, y, z (m), ``psi`` (M+1,) of the heading (rad), ``other``
+    (M+1, 4) the part from the sway, the heading error and the lag (m, m, m, rad): what
+    the observer sees besides its own errors and the drift."""
+
+    pos: FloatArray
+    psi: FloatArray
+    other: FloatArray
+
+
+def deviation(
+    states: FloatArray,
+    controls: FloatArray,
+    base: FloatArray,
+    V_prev: FloatArray,
+    lag0: FloatArray,
+    s: BoundSettings,
+) -> Deviation:
+    """Return the deviation bounds of the true states from ``states`` (M+1, 4) under the
+    open-loop ``controls`` (M, 3) (docs/math.md section 8.1).
+
+    ``base`` (M+1, 4): the bound of what the initial errors (the filtered state's, the
+    current estimate's) do to the prediction j steps ahead; ``V_prev`` the control applied
+    in the step before, ``lag0`` the lag's velocity error then (signed, 3,). On top, per
+    step l: the drift of the current, ``l drift``; the sway, at most
+    ``s.sway min(1, (||x_hat_l - x_d|| + ||dev_l||) / s.sway_scale)`` along the starboard
+    axis (chi and y); the surge's heading error ``|u_l| dt dpsi_l``. The lag's deficit up to
+    step j is tau (lag0 + V_(j-1) - V_prev - e_j) exactly for a constant heading (e_j the
+    lag before step j, :func:`lag_after`); in the chi-y plane the heading's turn over the
+    interval adds tau (|lag0| + sum |V_l - V_(l-1)|) max |psi - psi_0|.
+    """
+    M = controls.shape[0]
+    dt = s.dt
+    tau = s.tau
+    e = lag_after(controls, V_prev, lag0, tau, dt)
+    S = np.vstack([np.zeros(3), lag0[None, :] + controls - V_prev[None, :]])
+    deficit = tau * np.abs(S - e)  # (M + 1, 3)
+    deficit[0] = 0.0
+    steps = np.abs(np.diff(np.vstack([V_prev, controls]), axis=0))
+    spread = tau * (np.abs(lag0[0]) + np.concatenate([[0.0], np.cumsum(steps[:, 0])]))
+    psi = base[: M + 1, 3] + deficit[:, 2]
+    turn = np.maximum.accumulate(np.abs(states[: M + 1, 3] - states[0, 3])) + psi
+    lag_xy = deficit[:, 0] + spread * turn
+    pos = np.empty((M + 1, 3))
+    other = np.zeros((M + 1, 4))
+    other[:, 3] = deficit[:, 2]
+    pos[0] = base[0, :3]
+    err = np.linalg.norm(states - s.x_d, axis=1)
+    sway = yaw = 0.0
+    for j in range(M):
+        dev4 = math.sqrt(float(pos[j] @ pos[j]) + float(psi[j]) ** 2)
+        scale = 1.0 if s.sway_scale <= 0 else min(1.0, (err[j] + dev4) / s.sway_scale)
+        sway += s.sway * scale
+        yaw += abs(float(controls[j, 0])) * dt * float(psi[j])
+        xy = sway + yaw + lag_xy[j + 1]
+        other[j + 1, :3] = (xy, xy, deficit[j + 1, 1])
+        n = j + 1
+        pos[j + 1] = base[j + 1, :3] + n * (n - 1) / 2.0 * s.drift + other[j + 1, :3]
+    return Deviation(pos, psi, other)
+
+
+def safe_steps(
+    states: FloatArray,
+    controls: FloatArray,
+    base: FloatArray,
+    V_prev: FloatArray,
+    lag0: FloatArray,
+    s: BoundSettings,
+) -> int:
+    """Return how many steps (0..len(controls)) of the open-loop ``controls`` from
+    ``states[0]`` keep the true state in X under :func:`deviation`'s bound."""
+    dev = deviation(states, controls, base, V_prev, lag0, s)
+    rad = np.linalg.norm(dev.pos[1:], axis=1)
+    g = np.array(state_constraints(states[1:].T, s.geo, rad, np, dev.psi[1:]))
+    ok = np.logical_and.accumulate(np.min(g, axis=0) >= 0.0)
+    return int(np.sum(ok))
+
+
+def tightening(
+    base: FloatArray, lag0: FloatArray, s: BoundSettings
+) -> tuple[FloatArray, FloatArray]:
+    """Return (rho (N,), dpsi (N,)) of the OCP's tightened sets X_j, j = 1..N (m, rad), for
+    the initial errors' bound ``base`` (N+1, 4) (:func:`deviation`).
+
+    The ball of :func:`deviation`'s bound for any plan in the box (9): the worst-case sway
+    ``s.sway`` per step, the surge's heading error at ``u_bar``, and lag allowances of one
+    full-box change ``tau (|lag0| + box)``. What a plan really needs is checked after the
+    solve (:func:`certify`); this only has to be large enough for most plans.
+    """
+    N = base.shape[0] - 1
+    j = np.arange(1, N + 1, dtype=float)
+    u_bar, w_bar, r_bar = (float(v) for v in s.box)
+    dpsi = base[1:, 3] + s.tau * (abs(float(lag0[2])) + r_bar)
+    lag_u = s.tau * (abs(float(lag0[0])) + u_bar)
+    lag_w = s.tau * (abs(float(lag0[1])) + w_bar)
+    yaw = u_bar * s.dt * np.cumsum(dpsi)
+    drift = j * (j - 1) / 2.0 * s.drift
+    chi = base[1:, 0] + j * s.sway + drift + yaw + lag_u
+    y = base[1:, 1] + j * s.sway + drift + yaw + lag_u
+    z = base[1:, 2] + drift + lag_w
+    return np.sqrt(chi * chi + y * y + z * z), dpsi
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """The certificate of one trigger for the open-loop length ``d``, and per candidate
+    d = 1..D the figures it came from.
+
+    ``condition``: "decrease" (J(k_i + d) <= J - (1 - sigma) L_Q(d)), "ultimate"
+    (J(k_i + d) <= J_ub), "partial" (sigma missed, a smaller decrease certified:
+    J(k_i + d) <= J - (1 - fraction) L_Q(d) with fraction = I(d) / L_Q(d) in (sigma, 1)),
+    or "none" (not certified; ``reason`` says why); J(k_i + d) is the cost of the plan
+    applied at the next trigger. ``fraction``: I(d) / L_Q(d). Arrays (D,): ``increase``
+    I(d), ``decrease`` L_Q(d), ``safe`` (the true states of steps 1..d in X), ``feasible``
+    (the candidate at k_i + d can be applied: its first step safe, its inputs in (9));
+    ``best``: the rule's d: the largest certified by "decrease" or "ultimate", else the
+    one with the largest certified decrease L_Q(d) - I(d) > 0, 0 when none is.
+    ``shift`` (D, 4) and ``jump`` (D, 4): the bounds of the observer's move at the next
+    trigger the bound assumed (the update keeps them: its promise).
+    """
+
+    d: int
+    condition: Condition
+    fraction: float
+
+    reason: str
+    J: float = 0.0
+    sigma: float = 0.5
+    J_ub: float = 0.0
+    increase: FloatArray = field(default_factory=lambda: np.zeros(0))
+    decrease: FloatArray = field(default_factory=lambda: np.zeros(0))
+    safe: npt.NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    feasible: npt.NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    best: int = 0
+    shift: FloatArray = field(default_factory=lambda: np.zeros((0, 4)))
+    jump: FloatArray = field(default_factory=lambda: np.zeros((0, 4)))
+
+    def promise(self) -> tuple[FloatArray, FloatArray] | None:
+        """Return (shift (4,), jump (4,)) the bound of :attr:`d` assumed, or None."""
+        if not 1 <= self.d <= self.shift.shape[0]:
+            return None
+        return self.shift[self.d - 1], self.jump[self.d - 1]
+
+    @property
+    def certified(self) -> bool:
+        """Whether a condition certified the trigger."""
+        return self.condition != "none"
+
+    def at(self, d: int) -> Certificate:
+        """Return the certificate of the same trigger for open-loop length ``d`` (>= 1)."""
+        if self.increase.size == 0 or not 1 <= d <= self.increase.size:
+            return Certificate(d, "none", math.nan, f"no bound for d = {d}", self.J)
+        i = d - 1
+        inc, dec = float(self.increase[i]), float(self.decrease[i])
+        frac = inc / dec if dec > 0 else math.inf
+        ok = bool(self.safe[i] and self.feasible[i]) and math.isfinite(self.J)
+        cond: Condition
+        if ok and inc <= self.sigma * dec:
+
+            cond, why = "decrease", "decrease certified"
+        elif ok and self.J - dec + inc <= self.J_ub:
+            cond, why = "ultimate", "stays in the ultimate set"
+        elif ok and frac < 1.0:
+            cond, why = "partial", f"sigma missed: I({d}) = {frac:.3f} L_Q({d})"
+        elif not self.safe[i]:
+            cond, why = "none", f"the deviation bound leaves X within {d} step(s)"
+        elif not self.feasible[i]:
+            cond, why = "none", f"the candidate at k_i + {d} is not certified feasible"
+        else:
+            cond, why = "none", f"no decrease certified: I({d}) = {frac:.3f} L_Q({d})"
+        return Certificate(
+            d,
+            cond,
+            frac,
+            why,
+            self.J,
+            self.sigma,
+            self.J_ub,
+            self.increase,
+            self.decrease,
+            self.safe,
+            self.feasible,
+            self.best,
+            self.shift,
+            self.jump,
+        )
+
+    def chosen(self) -> Certificate:
+        """Return the certificate of the rule's choice :attr:`best` (d = 1 when none)."""
+        return self.at(self.best or 1)
+
+
+class Observer(Protocol):
+    """What the certificate needs of the observer (:mod:`services.planner.disturbance`)."""
+
+    def prediction_bound(self, j: npt.ArrayLike) -> FloatArray:
+        """The bound (len(j), 4) of what the initial errors do j steps ahead."""
+        ...
+
+    def gains(
+        self, steps: npt.ArrayLike, eta_now: npt.ArrayLike, w_det: npt.ArrayLike
+    ) -> tuple[FloatArray, FloatArray]:
+        """The gains (K_p, K_c), each (..., 4), of an update ``steps`` steps from now."""
+        ...
+
+
+def _extended(
+    states: FloatArray, controls: FloatArray, c: FloatArray, V_s: FloatArray, extra: int, dt: float
+) -> tuple[FloatArray, FloatArray]:
+    """Return the plan continued by ``extra`` steps of h = V_s under the model with ``c``."""
+    N = controls.shape[0]
+    xs = np.empty((N + extra + 1, 4))
+    xs[: N + 1] = states
+    us = np.vstack([controls, np.tile(V_s, (extra, 1))])
+    cc = np.array([c[0], c[1], c[2], 0.0])
+    for j in range(N, N + extra):
+        xs[j + 1] = np.asarray(nominal_step(xs[j], us[j], dt), dtype=float) + cc
+    return xs, us
+
+
+def certify(
+    states: FloatArray,
+    controls: FloatArray,
+    J: float,
+    c: FloatArray,
+    psi_s: float,
+    V_s: FloatArray,
+    eta: FloatArray,
+    observer: Observer,
+    V_prev: FloatArray,
+    lag0: FloatArray,
+    d_max: int,
+    s: BoundSettings,
+) -> Certificate:
+    """Return the certificate of the plan (``states`` (N+1, 4), ``controls`` (N, 3), cost
+    ``J`` with the current ``c`` (3,) m/step and the target heading ``psi_s`` and input
+    ``V_s``), planned from the observer's state after a measurement with error bound
+    ``eta`` (4,) (docs/math.md section 8).
+
+    For each d = 1..d_max: safe(d) (the true states of steps 1..d in X), feasible(d) (the
+    candidate's first step too, and its inputs in (9)), L_Q(d) and I(d), with the next
+    measurement as good as this one; the chosen d is the largest with safe and feasible and
+    (I(d) <= sigma L_Q(d) or J - L_Q(d) + I(d) <= J_ub); else the safe and feasible d with
+    the largest certified decrease L_Q(d) - I(d) > 0 ("partial"); else d = 1, "none".
+    """
+    N = controls.shape[0]
+    D = max(1, min(d_max, N - 1))
+    dt = s.dt
+    x_s = np.array([*s.x_d[:3], psi_s])  # the target state
+    xs, us = _extended(states, controls, c, V_s, D, dt)
+    geo = s.geo
+    # safe(j): the true states of steps 1..j in X, j = 1..D + 1 (one step beyond d: the
+    # candidate's first step, which the next trigger may apply whatever its solve does)
+    base = observer.prediction_bound(np.arange(D + 2))
+    dev = deviation(states[: D + 2], controls[: D + 1], base, V_prev, lag0, s)
+    rad = np.linalg.norm(dev.pos[1:], axis=1)
+    g = np.array(state_constraints(states[1 : D + 2].T, geo, rad, np, dev.psi[1:]))
+    safe_all = np.logical_and.accumulate(np.min(g, axis=0) >= 0.0)  # (D + 1,)
+    safe = safe_all[:D]
+    d = np.arange(1, D + 1)
+    # the next trigger: its innovation, the observer's update (the next measurement as good
+    # as this one), the shift of the candidate's start and the current's jump
+    nu = eta[:3][None, :] + dev.pos[1 : D + 1]  # (D, 3)
+    nu_psi = eta[3] + dev.psi[1 : D + 1]  # (D,)
+    Kp, Kc = observer.gains(d, eta, dev.other[1 : D + 1])  # (D, 4) each
+    shift = Kp[:, :3] * nu  # the candidate's start moves by K_p nu
+    jump = np.minimum(Kc[:, :3] * nu, s.max_jump)  # |c_next - c| per step
+    shift_psi = Kp[:, 3] * nu_psi
+    dpsi_s, du_s, dw_s = target_change(c, jump, float(s.x_d[3]), s.c0, dt, s.max_turn_rate * d)
+    # the candidate at k_i + d, stage m = 0..N at absolute index d + m
+    m = np.arange(N + 1)[None, :]
+    idx = d[:, None] + m  # (D, N + 1)
+    u_abs = np.concatenate([[0.0], np.cumsum(np.abs(us[:, 0]) * dt)])  # sum_{l<i} |u_l| dt
+    yaw = shift_psi[:, None] * (u_abs[idx] - u_abs[d][:, None])
+    tail = np.maximum(0, idx - N)  # tail steps (h = V_s) before the stage
+    dev_xy = shift[:, None, :2] + m[..., None] * jump[:, None, :2] + yaw[..., None]
+    dev_xy = dev_xy + (tail * (du_s[:, None] * dt))[..., None]
+    dev_z = shift[:, None, 2] + m * jump[:, None, 2] + tail * (dw_s[:, None] * dt)
+    dev_pos = np.concatenate([dev_xy, dev_z[..., None]], axis=2)  # (D, N + 1, 3)
+    e = xs[idx] - x_s  # nominal errors of the candidate's stages
+    e_pos, e_psi = np.abs(e[..., :3]), np.abs(e[..., 3])
+    W = np.broadcast_to(s.Q, (N + 1, 4)).copy()
+    W[N] = s.P
+    inc_x = np.sum(W[None, :, :3] * (2 * e_pos * dev_pos + dev_pos**2), axis=2)
+    dev_psi = (shift_psi + dpsi_s)[:, None]  # the heading's shift and the target's change
+    inc_x += W[None, :, 3] * (2 * e_psi * dev_psi + dev_psi**2)
+    in_horizon = idx[:, :N] < N
+    Ve = np.abs(us[idx[:, :N]] - V_s)  # (D, N, 3)
+    dV = np.stack([du_s, dw_s, np.zeros(D)], axis=1)[:, None, :]
+    inc_u = np.sum(s.R * (2 * Ve * dV + dV**2), axis=2) * in_horizon
+    increase_dev = np.sum(inc_x, axis=1) + np.sum(inc_u, axis=1)
+    # the nominal continuation: the tail's stage costs and terminal cost, minus E(e_N)
+    ex = xs - x_s
+    Fq = np.sum(s.Q * ex * ex, axis=1)
+    Ex = np.sum(s.P * ex * ex, axis=1)
+    F = Fq[:N] + np.sum(s.R * (controls - V_s) ** 2, axis=1)
+    decrease = np.cumsum(F)[:D]
+    tail_cost = np.cumsum(Fq[N : N + D]) + Ex[N + 1 : N + D + 1] - Ex[N]
+    increase = tail_cost + increase_dev
+    # feasible(d): the candidate at k_i + d can be applied: its first step keeps the truth in
+    # X (safe(d + 1)) and its inputs, the tail's V_s of the next estimate too, are in (9)
+    box_ok = (np.abs(V_s[0]) + du_s <= s.box[0] + 1e-12) & (
+        np.abs(V_s[1]) + dw_s <= s.box[1] + 1e-12
+    )
+    feasible = safe_all[1 : D + 1] & box_ok
+    ok = safe & feasible
+    good = np.flatnonzero(
+        ok & ((increase <= s.sigma * decrease) | (J - decrease + increase <= s.J_ub))
+    )
+    best = int(good[-1]) + 1 if good.size and math.isfinite(J) else 0
+    if not best and math.isfinite(J):  # sigma missed: the largest certified decrease, if any
+        gain = np.where(ok & (increase < decrease), decrease - increase, -np.inf)
+        best = int(np.argmax(gain)) + 1 if np.isfinite(np.max(gain)) else 0
+    promise_shift = np.concatenate([shift, shift_psi[:, None]], axis=1)
+    promise_jump = np.concatenate([jump, np.zeros((D, 1))], axis=1)
+    full = Certificate(best or 1, "none", 0.0, "", J, s.sigma, s.J_ub, increase, decrease, safe,
+                       feasible, best, promise_shift, promise_jump)  # fmt: skip
+    return full.chosen()
