@@ -16,7 +16,7 @@ import re
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import msgspec
 
@@ -288,10 +288,15 @@ class Mpc(_Section):
     ``disturbance_model``: "estimate" (offset-free: the current estimated at every trigger
     is in the model and the input target, its residual bound in the tightening) or "none"
     (the nominal model (3), the whole disturbance bound in the tightening).
+    ``terminal_cost``: "lqr" (the Riccati cost-to-go of the model at the station against
+    a surge ``terminal_surge_mps``, m/s) or "P" (the paper's diag(cost.P)); the terminal set
+    (10d) is diag(cost.P)'s either way.
     """
 
     N: int
     disturbance_model: Literal["estimate", "none"]
+    terminal_cost: Literal["lqr", "P"]
+    terminal_surge_mps: float
     constants: Literal["tight", "paper"]
     eps_0: float
     terminal_radius_m: float
@@ -299,6 +304,12 @@ class Mpc(_Section):
     jit: bool
     max_iter: int
     time_budget_ms: float
+
+
+#: The trigger policies (``services.planner.trigger``): the certified default, periodic,
+#: the paper's (19) as printed and the rule of issue 9.
+TriggerPolicyName = Literal["periodic", "paper", "lipschitz", "selftriggered"]
+TRIGGER_POLICIES: tuple[str, ...] = get_args(TriggerPolicyName)
 
 
 class Trigger(_Section):
@@ -310,7 +321,7 @@ class Trigger(_Section):
     (common.model.ultimate_level).
     """
 
-    policy: Literal["periodic", "paper", "lipschitz", "selftriggered"]
+    policy: TriggerPolicyName
     n_sigma: float
     sigma: float
     max_open_loop_steps: int
@@ -908,6 +919,7 @@ def validate(cfg: Config) -> None:
         "mpc.time_budget_ms": cfg.mpc.time_budget_ms,
         "trigger.ultimate_reference_mps": cfg.trigger.ultimate_reference_mps,
         "trigger.n_sigma": cfg.trigger.n_sigma,
+        "mpc.terminal_surge_mps": cfg.mpc.terminal_surge_mps,
         "estimator.random_walk": cfg.estimator.random_walk,
         "estimator.max_jump": cfg.estimator.max_jump,
         "estimator.heading_min_current": cfg.estimator.heading_min_current,
@@ -950,6 +962,7 @@ def validate(cfg: Config) -> None:
     _validate_bus(cfg.bus)
     _validate_vision(cfg)
 
+    _validate_horizon(cfg)
     names = ("chi", "y", "z", "psi")
     for key, vec in (("scenario.x_in", sc.x_in), ("scenario.x_d", sc.x_d)):
         values = state_constraint_values(vec, cfg)
@@ -962,7 +975,46 @@ def validate(cfg: Config) -> None:
                 )
 
 
+def _validate_horizon(cfg: Config) -> None:
+    """Refuse a horizon whose tightened set X_N leaves x_d outside even with an exact
+    measurement and estimate (docs/math.md section 8.2): the terminal state could never be
+    at x_d. The floor of rho_N is the sway, the current's drift, the surge's heading error
+    and the lag allowance over N steps; without the estimate (``mpc.disturbance_model =
+    "none"``) also the whole current bound at every step."""
+    import numpy as np
+
+    from common.constraints import FovGeometry, state_constraints, tightening
+
+    d, N, dt = cfg.disturbance, cfg.mpc.N, cfg.scenario.dt
+    base = np.zeros((N + 1, 4))
+    if cfg.mpc.disturbance_model == "none":
+        base[:, 0] = np.arange(N + 1) * d.current_bar * dt
+    box = (cfg.limits.u_bar, cfg.limits.w_bar, cfg.limits.r_bar)
+    rho, dpsi = tightening(base, np.zeros(3), dt=dt, sway=d.sway_bar * dt,
+                           drift=d.current_rate_bar * dt * dt,
+                           tau=max(0.0, cfg.vehicle.thrust_tau_s), box=box)  # fmt: skip
+    geo = FovGeometry.from_config(cfg)
+    xd = [float(v) for v in cfg.scenario.x_d]
+    vals = state_constraints(xd, geo, float(rho[-1]), np, float(dpsi[-1]))
+    worst = int(np.argmin(vals))
+    if vals[worst] < 0:
+        from common.constraints import CONSTRAINT_NAMES
+
+        floor = (
+            "with an exact measurement and the whole current bound (no estimate)"
+            if cfg.mpc.disturbance_model == "none"
+            else "even with an exact measurement and estimate"
+        )
+        raise ConfigError(
+            f"'mpc.N' = {N}: the tightened set X_N (rho_N = {rho[-1]:.3f} m, dpsi_N = "
+            f"{dpsi[-1]:.3f} rad {floor}) leaves "
+            f"'scenario.x_d' outside ({CONSTRAINT_NAMES[worst]} short by {-vals[worst]:.3f}); "
+            "choose a shorter horizon or smaller disturbance bounds (docs/math.md 8.2)"
+        )
+
+
 _ZENOH_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
+
 _ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/\S+")
 
 

@@ -37,6 +37,7 @@ __all__ = [
     "state_constraint_values",
     "state_constraints",
     "state_violation",
+    "tightening",
 ]
 
 #: Names of the state constraints, in the order ``state_constraints`` returns them.
@@ -101,6 +102,39 @@ def state_constraints(
     g_psi_1 = geo.psi_max - psi - dpsi
     g_psi_2 = geo.psi_max + psi - dpsi
     return [g_8a_1, g_8a_2, g_8b_1, g_8b_2, g_8c, g_psi_1, g_psi_2]
+
+
+def tightening(
+    base: npt.ArrayLike,
+    lag0: npt.ArrayLike,
+    *,
+    dt: float,
+    sway: float,
+    drift: float,
+    tau: float,
+    box: Sequence[float],
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Return (rho (N,), dpsi (N,)), the tightening of X_1..X_N (m, rad) (docs/math.md 8.2).
+
+    ``base`` (N+1, 4): the bound of what the initial errors (measurement, estimate) do to
+    the prediction j steps ahead, per axis (chi, y, z, psi); ``lag0`` (3,) the thrust lag's
+    velocity error now; ``sway`` (m/step) the sway's bound, ``drift`` (m/step^2) the
+    current's rate bound, ``tau`` (s) the thrust lag, ``box`` (u_bar, w_bar, r_bar). rho_j =
+    ||base_j|| + j sway + j(j-1)/2 drift + the surge's heading error at u_bar + a lag
+    allowance of one full-box change tau (|lag0| + box); dpsi_j = base_j,psi + tau (|lag0_r|
+    + r_bar). What a plan really needs is checked after the solve
+    (``services.planner.certificate.certify``); this only has to be large enough for most.
+    """
+    b = np.asarray(base, dtype=float)
+    lag = np.abs(np.asarray(lag0, dtype=float))
+    N = b.shape[0] - 1
+    j = np.arange(1, N + 1, dtype=float)
+    u_bar, w_bar, r_bar = (float(v) for v in box)
+    dpsi = b[1:, 3] + tau * (lag[2] + r_bar)
+    yaw = u_bar * dt * np.cumsum(dpsi)
+    lag_pos = tau * (lag[0] + u_bar) + tau * (lag[1] + w_bar)
+    rho = np.linalg.norm(b[1:, :3], axis=1) + j * sway + j * (j - 1) / 2.0 * drift + yaw + lag_pos
+    return rho, dpsi
 
 
 def state_constraint_values(x: Sequence[float], cfg: Config) -> dict[str, float]:

@@ -72,6 +72,7 @@ class DistributedRecord:
     """What the observer saw, by message type (appended from Zenoh's threads)."""
 
     truth: dict[int, list[float]] = field(default_factory=dict)
+    truth_current: dict[int, list[float]] = field(default_factory=dict)  # m/s, in G
     commands: dict[int, Command] = field(default_factory=dict)
     command_log: list[Command] = field(default_factory=list)  # every Command, in order
     plans: list[Plan] = field(default_factory=list)
@@ -86,6 +87,7 @@ class DistributedRecord:
     def on_truth(self, m: Truth) -> None:
         with self.lock:
             self.truth[m.k] = list(m.state)
+            self.truth_current[m.k] = list(m.current)
 
     def on_command(self, m: Command) -> None:
         with self.lock:
@@ -202,7 +204,9 @@ def mission_result(cfg: Config, policy: str, rec: DistributedRecord, steps: int)
         triggered[p.k_start] = 1
     t = np.arange(steps + 1, dtype=np.float64) * cfg.scenario.dt
     result = MissionResult(cfg, policy, t, states, controls, triggered)
+    result.currents = np.array([rec.truth_current.get(k + 1, [0.0] * 3) for k in range(steps)])
     result.plans = plans
+
     result.measured = [
         (e.k, np.asarray(e.state, dtype=float)) for e in rec.estimates if e.ok and 0 <= e.k <= steps
     ]

@@ -75,6 +75,52 @@ def errors_of(result: MissionResult) -> np.ndarray:
     return np.linalg.norm(result.states - xd, axis=1)
 
 
+def position_errors_of(result: MissionResult) -> np.ndarray:
+    """Return the position error ||(chi, y, z)_k - x_d|| (m), k = 0..steps."""
+    xd = np.asarray(result.cfg.scenario.x_d, dtype=float)
+    return np.linalg.norm(result.states[:, :3] - xd[:3], axis=1)
+
+
+def certificates_of(plans: Sequence[Any], sigma: float) -> dict[str, Any]:
+    """Return the ``certificates`` of summary.json from the Plan messages: how many triggers
+    a condition certified (decrease, ultimate, partial) and how many none did, per
+    condition, and for "partial" (sigma missed) the certified fraction I(d) / L_Q(d)
+    (docs/math.md section 8); plans made before the certificate existed count as "none"."""
+    by = {c: 0 for c in ("decrease", "ultimate", "partial", "none")}
+    fractions: list[float] = []
+    for p in plans:
+        cond = getattr(p, "certificate", "") or "none"
+        by[cond] = by.get(cond, 0) + 1
+        if cond == "partial":
+            fractions.append(float(p.certificate_fraction))
+    out: dict[str, Any] = {
+        "certified": len(plans) - by["none"],
+        "uncertified": by["none"],
+        "by_condition": by,
+        "sigma": sigma,
+    }
+    if fractions:
+        out["partial_fraction"] = {"median": float(np.median(fractions)),
+                                   "max": float(np.max(fractions))}  # fmt: skip
+    return out
+
+
+def current_estimate_of(result: MissionResult) -> dict[str, Any] | None:
+    """Return the ``current_estimate`` of summary.json: the planner's last estimate of the
+    current's velocity in G (m/s), the true one during the last step and the norm of their
+    difference (m/s); None without an estimate in the plans."""
+    last = next((p for p in reversed(result.plans) if getattr(p, "current", None)), None)
+    if last is None:
+        return None
+    final = [float(v) for v in last.current]
+    out: dict[str, Any] = {"final": final}
+    if result.currents is not None and len(result.currents):
+        truth = [float(v) for v in result.currents[-1]]
+        out["truth"] = truth
+        out["error"] = float(np.linalg.norm(np.asarray(final) - np.asarray(truth)))
+    return out
+
+
 def time_to_reach(result: MissionResult, radius: float) -> float | None:
     """Return the first time (s) after which the error stays below ``radius``, or None."""
     err = errors_of(result)
@@ -86,7 +132,15 @@ def time_to_reach(result: MissionResult, radius: float) -> float | None:
 
 
 def build_summary(result: MissionResult) -> dict[str, Any]:
-    """Return the summary.json content of a run (fields documented in docs/outputs.md)."""
+    """Return the summary.json content of a run (fields documented in docs/outputs.md).
+
+    Position and heading errors are kept apart (``settled_position_error`` m,
+    ``settled_yaw_error`` rad; ``settled_error`` mixes them as the paper's norm does);
+    ``converged`` compares the position error with ``scenario.tolerance_m``;
+    ``certificates`` counts the triggers by the condition that certified them and
+    ``current_estimate`` compares the planner's last estimate with the truth.
+    """
+
     cfg = result.cfg
     geo = FovGeometry.from_config(cfg)
     err = errors_of(result)
@@ -94,14 +148,22 @@ def build_summary(result: MissionResult) -> dict[str, Any]:
     bounds = (cfg.limits.u_bar, cfg.limits.w_bar, cfg.limits.r_bar)
     statuses = [p.status for p in result.plans]
     settled = float(np.mean(err[-settle_n:]))
+    settled_pos = float(np.mean(position_errors_of(result)[-settle_n:]))
+    yaw = np.abs(np.angle(np.exp(1j * (result.states[:, 3] - cfg.scenario.x_d[3]))))
     summary: dict[str, Any] = {
         "policy": result.policy,
         "steps": result.steps,
         "solves": len(result.plans),
-        "fallbacks": sum(s != "optimal" for s in statuses),
+        "fallbacks": sum(s in ("fallback", "hold") for s in statuses),
+        "candidates_kept": sum(s == "suboptimal" for s in statuses),
         "final_error": float(err[-1]),
         "settled_error": settled,
-        "converged": bool(settled <= cfg.scenario.tolerance_m),
+        "settled_position_error": settled_pos,
+        "settled_yaw_error": float(np.mean(yaw[-settle_n:])),
+        "converged": bool(settled_pos <= cfg.scenario.tolerance_m),
+        "certificates": certificates_of(result.plans, cfg.trigger.sigma),
+        "current_estimate": current_estimate_of(result),
+        "observer": dict(result.observer),
         "time_to_5cm_s": time_to_reach(result, 0.05),
         "max_state_violation": state_violation(result.states, geo),
         "max_input_violation": input_violation(result.controls, bounds),
@@ -263,10 +325,13 @@ def write_comparison(results: Sequence[MissionResult], out: Path) -> list[dict[s
 
 
 def print_table(summaries: Sequence[dict[str, Any]]) -> None:
-    """Print one line per run: policy, solves, errors, violations, solve times."""
+    """Print one line per run: policy, solves, errors (settled: the paper's norm, and the
+    position's), certified triggers, violations, solve times."""
+
     head = (
         f"{'policy':<14}{'steps':>6}{'solves':>7}{'fallbk':>7}{'final[m]':>10}"
-        f"{'settled[m]':>11}{'viol_x':>8}{'viol_u':>8}{'ms med':>8}{'ms p95':>8}"
+        f"{'settled[m]':>11}{'pos[m]':>8}{'certif':>8}{'viol_x':>8}{'viol_u':>8}"
+        f"{'ms med':>8}{'ms p95':>8}"
     )
     print(head)
     print("-" * len(head))
@@ -274,6 +339,7 @@ def print_table(summaries: Sequence[dict[str, Any]]) -> None:
         print(
             f"{s['policy']:<14}{s['steps']:>6}{s['solves']:>7}{s['fallbacks']:>7}"
             f"{s['final_error']:>10.4f}{s['settled_error']:>11.4f}"
+            f"{s['settled_position_error']:>8.4f}{s['certificates']['certified']:>8d}"
             f"{s['max_state_violation']:>8.3g}{s['max_input_violation']:>8.3g}"
             f"{s['solve_ms']['median']:>8.2f}{s['solve_ms']['p95']:>8.2f}"
         )

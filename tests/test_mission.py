@@ -6,6 +6,7 @@ import csv
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from common.config import default_config
@@ -66,6 +67,10 @@ def test_sim_command_writes_summary_trajectory_and_figures(tmp_path: Path) -> No
         "solves",
         "final_error",
         "settled_error",
+        "settled_position_error",
+        "settled_yaw_error",
+        "certificates",
+        "current_estimate",
         "max_state_violation",
         "max_input_violation",
         "solve_ms",
@@ -94,6 +99,16 @@ def test_sim_command_writes_summary_trajectory_and_figures(tmp_path: Path) -> No
     ):
         assert key in summary["params"]
     assert set(summary["solve_ms"]) == {"median", "p95", "max"}
+    cert = summary["certificates"]
+    assert set(cert["by_condition"]) == {"decrease", "ultimate", "partial", "none"}
+    assert cert["certified"] + cert["uncertified"] == summary["solves"]
+    assert sum(cert["by_condition"].values()) == summary["solves"]
+    est = summary["current_estimate"]
+    assert len(est["final"]) == 3 and len(est["truth"]) == 3
+    assert est["error"] == pytest.approx(
+        float(np.linalg.norm(np.subtract(est["final"], est["truth"])))
+    )
+    assert summary["settled_position_error"] <= summary["settled_error"]
     with (out / "trajectory.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     assert list(rows[0]) == ["k", "t", "chi", "y", "z", "psi", "u", "w", "r", "triggered"]
@@ -104,11 +119,12 @@ def test_sim_command_writes_summary_trajectory_and_figures(tmp_path: Path) -> No
         assert (out / png).stat().st_size > 10_000
 
 
-def test_compare_command_runs_the_three_policies(tmp_path: Path) -> None:
+def test_compare_command_runs_every_policy(tmp_path: Path) -> None:
     rc = main(["compare", "--out", str(tmp_path), "--duration", "15"])
     assert rc == 0
     data = json.loads((tmp_path / "comparison.json").read_text())
-    assert [d["policy"] for d in data] == ["periodic", "paper", "selftriggered"]
+    assert [d["policy"] for d in data] == ["periodic", "paper", "lipschitz", "selftriggered"]
+
     assert (tmp_path / "comparison.png").exists()
 
 
@@ -119,3 +135,43 @@ def test_broken_config_is_refused_with_exit_code_2(
     f.write_text("[limits]\nu_bar = -1.0\n")
     assert main(["sim", "--config", str(f), "--out", str(tmp_path / "o")]) == 2
     assert "limits.u_bar" in capsys.readouterr().err
+
+
+def test_offset_free_station_keeping_holds_x_d_within_a_centimetre(
+    reference: dict[str, dict],
+) -> None:
+    """The current is estimated and cancelled: both policies settle within 1 cm of x_d in
+    position (the current's estimate within 3 mm/s of the truth), and the self-triggered
+    rule needs at most 12 % of periodic's solves."""
+    for s in reference.values():
+        assert s["settled_position_error"] <= 0.01, s["settled_position_error"]
+        assert s["current_estimate"]["error"] <= 0.003
+    assert reference["selftriggered"]["solves"] <= 0.12 * reference["periodic"]["solves"]
+
+
+@pytest.mark.parametrize("N", [10, 20, 30])
+def test_every_horizon_settles_within_one_and_a_half_centimetres(N: int) -> None:
+    cfg = default_config(mpc__N=N, trigger__max_open_loop_steps=N - 1)
+    s = build_summary(run_mission(cfg, "selftriggered", seed=3))
+    assert s["settled_position_error"] <= 0.015, (N, s["settled_position_error"])
+    assert s["max_state_violation"] == 0.0
+
+
+def test_a_current_step_is_re_estimated_and_the_error_recovers_within_ten_seconds() -> None:
+    """A step of -0.02 m/s at 30 s (beyond the rate bound: the innovation check catches
+    it): through vision the estimate catches up and the position error is back under 1.5
+    cm within 10 s, for good."""
+    from seaservo.loop.vision import VisionMeasurer
+
+    cfg = default_config(disturbance__current_steps=[[30.0, -0.02]])
+    result = run_mission(cfg, "selftriggered", measurer=VisionMeasurer(cfg, 1), seed=1)
+    s = build_summary(result)
+    xd = np.asarray(cfg.scenario.x_d)
+    err = np.linalg.norm(result.states[:, :3] - xd[:3], axis=1)
+    k_step = round(30.0 / cfg.scenario.dt)
+    assert err[k_step + 10 :].max() > 0.015  # the step does push the vehicle off
+    late = np.flatnonzero(err[k_step:] >= 0.015)
+    assert (late[-1] + 1) * cfg.scenario.dt <= 10.0
+    assert s["current_estimate"]["error"] <= 0.003
+    assert result.currents is not None and abs(result.currents[-1][0]) < 0.015
+    assert s["max_state_violation"] == 0.0

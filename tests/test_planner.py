@@ -2,17 +2,22 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
-from common.config import ConfigError, default_config
+from common.config import TRIGGER_POLICIES, ConfigError, default_config
 from common.constraints import state_constraints
 from common.model import Constants, constants_from_config, rollout
-from services.planner.core import Planner
+from services.planner.certificate import Certificate
+from services.planner.core import Planner, rollout_with
+
 from services.planner.ocp import OcpSolution
 from services.planner.trigger import (
+    POLICIES,
+    LipschitzPolicy,
     PaperPolicy,
     SelfTriggeredPolicy,
     TriggerContext,
@@ -52,13 +57,14 @@ def test_forced_solver_failure_yields_the_shifted_plan_of_15(
     first = planner.plan(np.array(CFG.scenario.x_in), 0)
     assert first.status == "optimal"
     monkeypatch.setattr(planner.ocp, "solve", _failed)
-    x3 = rollout(CFG.scenario.x_in, first.controls[:3], CFG.scenario.dt)[-1]
+    x3 = planner.predicted_at(3)  # where the plan left the vehicle (then neutral), exactly
+    assert x3 is not None
     res = planner.plan(x3, 3)
     assert res.status == "fallback"
     assert res.d == 1  # re-solve at the next step from a fresh measurement
     assert np.allclose(res.controls[:-3], first.controls[3:])  # V*(k+j | k-m), shifted
-    assert np.allclose(res.controls[-3:], 0.0)  # completed by h(x) = 0
-    assert np.allclose(res.states, rollout(x3, res.controls, CFG.scenario.dt))
+    assert np.allclose(res.controls[-3:], res.target)  # completed by h(x) = V_s
+    assert np.allclose(res.states, rollout_with(x3, res.controls, res.current, CFG.scenario.dt))
 
 
 def test_solver_exception_never_reaches_the_loop(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -139,12 +145,18 @@ def test_paper_policy_triggers_at_the_first_violation_of_19() -> None:
     assert dec.d == 1 and "violated at d=1" in dec.reason
 
 
-def test_selftriggered_bound_really_bounds_the_next_optimal_cost() -> None:
-    """J*(k_i + d) <= J*(k_i) - L_Q(d) + increase(d) for the d the policy picks, on the
-    perturbed plant (the derivation of docs/math.md section 5)."""
+def test_lipschitz_bound_really_bounds_the_next_optimal_cost() -> None:
+    """The rule of issue 9 without the estimate: J*(k_i + d) <= J*(k_i) - L_Q(d) +
+    increase(d) for the d it picks, on the perturbed plant (docs/math.md section 5)."""
     # A generous time budget: this checks the bound, not the speed (a loaded CI machine).
-    cfg = default_config(trigger__ultimate_level=0.0, mpc__time_budget_ms=10_000.0)
-    planner = Planner(cfg, policy="selftriggered")
+    cfg = default_config(
+        trigger__ultimate_level=0.0,
+        mpc__time_budget_ms=10_000.0,
+        mpc__disturbance_model="none",
+        mpc__terminal_cost="P",
+    )
+
+    planner = Planner(cfg, policy="lipschitz")
     checker = Planner(cfg, policy="periodic")
     plant = Plant(cfg, seed=5)
     consts = constants_from_config(cfg)
@@ -167,12 +179,28 @@ def test_selftriggered_bound_really_bounds_the_next_optimal_cost() -> None:
     assert checked >= 2
 
 
-def test_selftriggered_is_periodic_when_nothing_can_be_certified() -> None:
+def test_lipschitz_is_periodic_when_nothing_can_be_certified() -> None:
     consts = constants_from_config(CFG, "paper")  # L_f = 3: hopeless bounds
     N = CFG.mpc.N
     errors = np.full((N + 1, 4), 0.05)
-    dec = SelfTriggeredPolicy().decide(_ctx(errors, np.zeros((N, 3)), consts, d_max=19))
+    dec = LipschitzPolicy().decide(_ctx(errors, np.zeros((N, 3)), consts, d_max=19))
     assert dec.d == 1
+
+
+def test_selftriggered_applies_its_certificate_and_re_solves_without_one() -> None:
+    consts = constants_from_config(CFG)
+    N = CFG.mpc.N
+    ctx = _ctx(np.zeros((N + 1, 4)), np.zeros((N, 3)), consts, d_max=19)
+    assert SelfTriggeredPolicy().decide(ctx).d == 1
+    cert = Certificate(7, "ultimate", 2.0, "stays in the ultimate set")
+    ctx = dataclasses.replace(ctx, certificate=cert)
+    assert SelfTriggeredPolicy().decide(ctx).d == 7
+
+
+def test_the_config_and_the_planner_know_the_same_policies() -> None:
+    assert set(TRIGGER_POLICIES) == set(POLICIES)
+    for name in TRIGGER_POLICIES:
+        assert make_policy(name).name == name
 
 
 def test_unknown_policy_is_refused() -> None:
@@ -182,7 +210,7 @@ def test_unknown_policy_is_refused() -> None:
 
 @pytest.mark.parametrize("kind", ["tight", "paper"])
 @pytest.mark.parametrize("N,d_max", [(20, 19), (10, 9), (30, 19), (20, 4)])
-def test_selftriggered_bounds_equal_the_per_d_bound(kind: str, N: int, d_max: int) -> None:
+def test_lipschitz_bounds_equal_the_per_d_bound(kind: str, N: int, d_max: int) -> None:
     """The vectorised bounds the policy uses are selftriggered_bound(ctx, d) for every d,
     and the decision is the one the per-d loop would make."""
     consts = constants_from_config(CFG, kind)
@@ -200,7 +228,7 @@ def test_selftriggered_bounds_equal_the_per_d_bound(kind: str, N: int, d_max: in
             assert decrease[d - 1] == pytest.approx(dec, rel=1e-12, abs=1e-15)
             if inc <= ctx.sigma * dec or cost - dec + inc <= ctx.ultimate_level:
                 best = d
-        assert SelfTriggeredPolicy().decide(ctx).d == best
+        assert LipschitzPolicy().decide(ctx).d == best
 
 
 def test_ultimate_level_fixed_or_scaled_with_the_disturbance_bound() -> None:

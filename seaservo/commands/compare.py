@@ -1,4 +1,5 @@
-"""``seaservo compare``: periodic, paper (19) and self-triggered on one scenario and seed."""
+"""``seaservo compare``: every trigger rule on one scenario and seed: periodic, the paper's
+(19), the rule of issue 9 (``lipschitz``) and the certified self-triggered default."""
 
 from __future__ import annotations
 
@@ -7,8 +8,8 @@ from pathlib import Path
 
 from seaservo.commands._common import add_mission_arguments, config_from_args, measurer_for
 
-HELP = "Run the three trigger policies on the same scenario and seed, side by side."
-POLICIES = ("periodic", "paper", "selftriggered")
+HELP = "Run every trigger policy on the same scenario and seed, side by side."
+POLICIES = ("periodic", "paper", "lipschitz", "selftriggered")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -17,7 +18,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the three missions; return 0 when all kept the constraints."""
+    """Run one mission per policy; return 0 when all kept the constraints."""
+
     from seaservo.loop.mission import run_mission
     from seaservo.report import print_table, write_comparison, write_run
 

@@ -14,7 +14,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from common.config import ConfigError
+from common.config import TRIGGER_POLICIES, ConfigError
 
 HELP = "Run the paper's experiment with the four services over Zenoh and MAVLink."
 POLICIES = ("selftriggered", "periodic")
@@ -24,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of ``seaservo demo``."""
     parser.add_argument(
         "--policy",
-        choices=["periodic", "paper", "selftriggered"],
+        choices=list(TRIGGER_POLICIES),
         help="one policy (default: selftriggered and periodic, side by side)",
     )
     parser.add_argument("--config", help="TOML file merged over the defaults")

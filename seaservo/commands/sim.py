@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from common.config import Config
+from common.config import TRIGGER_POLICIES, Config
 from seaservo.commands._common import add_mission_arguments, config_from_args, measurer_for
 
 if TYPE_CHECKING:
@@ -17,9 +17,7 @@ HELP = "Run the closed loop in one process; write summary.json, trajectory.csv a
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of ``seaservo sim``."""
-    parser.add_argument(
-        "--policy", choices=["periodic", "paper", "selftriggered"], help="trigger policy"
-    )
+    parser.add_argument("--policy", choices=list(TRIGGER_POLICIES), help="trigger policy")
     add_mission_arguments(parser, "runs/sim")
     from seaservo.viewer import add_recording_arguments
 

@@ -140,6 +140,9 @@ class MissionResult:
     wall_s: float = 0.0
     #: (steps, 3): the true current's velocity in G during step k (m/s), None if unknown
     currents: FloatArray | None = None
+    #: the planner's observer: updates, innovations beyond the bound (an assumption failed)
+    #: and beyond the filter's spread (a change of the current); empty if unknown
+    observer: dict[str, int] = field(default_factory=dict)
 
     @property
     def steps(self) -> int:
@@ -228,6 +231,10 @@ def run_mission(
         currents[k] = plant.current_velocity()
         if on_step is not None:
             on_step(k, states[k + 1], cmd, plan, m)
+    est = dec.planner.estimator
+    result.observer = {"updates": est.updates, "violations": est.violations,
+                       "changes": getattr(est, "changes", 0)}  # fmt: skip
     result.frames = meas.frames
+
     result.wall_s = time.perf_counter() - t_wall
     return result

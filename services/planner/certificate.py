@@ -32,6 +32,7 @@ import numpy.typing as npt
 
 from common.config import Config
 from common.constraints import FovGeometry, state_constraints
+from common.constraints import tightening as constraint_tightening
 from common.model import nominal_step
 
 __all__ = [
@@ -55,13 +56,50 @@ Condition = Literal["decrease", "ultimate", "partial", "none"]
 CONDITIONS: tuple[Condition, ...] = ("decrease", "ultimate", "partial", "none")
 
 
+def terminal_weight(cfg: Config) -> FloatArray:
+    """Return the terminal cost's weight P_f (4, 4) of ``mpc.terminal_cost``.
+
+    "P": diag(cost.P), the paper's. "lqr": the infinite-horizon cost-to-go of the model
+    linearised at x_d moving with the surge ``mpc.terminal_surge_mps`` along x_d's heading
+    (the y-heading coupling of a station against a current: dy = -u cos(psi_d) dpsi dt),
+    the solution of the discrete Riccati equation with the stage weights Q, R. With it a
+    finite horizon plans a y correction that it does not undo at its end (docs/math.md 7.3).
+    """
+    if cfg.mpc.terminal_cost == "P":
+        return np.diag(np.asarray(cfg.cost.P, dtype=float))
+    dt = cfg.scenario.dt
+    psi = float(cfg.scenario.x_d[3])
+    u = cfg.mpc.terminal_surge_mps
+    A = np.eye(4)
+    A[0, 3] = -u * math.sin(psi) * dt
+    A[1, 3] = -u * math.cos(psi) * dt
+    B = np.zeros((4, 3))
+    B[0, 0], B[1, 0], B[2, 1], B[3, 2] = math.cos(psi) * dt, -math.sin(psi) * dt, dt, dt
+    Qm, Rm = (
+        np.diag(np.asarray(cfg.cost.Q, dtype=float)),
+        np.diag(np.asarray(cfg.cost.R, dtype=float)),
+    )
+    P = np.diag(np.asarray(cfg.cost.P, dtype=float))
+    for _ in range(
+        100_000
+    ):  # value iteration of the Riccati equation (converges: (A, B) stabilisable)
+        K = np.linalg.solve(Rm + B.T @ P @ B, B.T @ P @ A)
+        nxt = Qm + A.T @ P @ (A - B @ K)
+        nxt = 0.5 * (nxt + nxt.T)
+        if np.max(np.abs(nxt - P)) <= 1e-10 * max(1.0, float(np.max(np.abs(nxt)))):
+            return nxt
+        P = nxt
+    return P
+
+
 @dataclass(frozen=True)
 class BoundSettings:
     """The numbers of the bounds, taken once from a Config (SI units).
 
     ``sway`` (m/step): v_bar dt; ``sway_scale`` (m): below this error the sway bound fades
     linearly to 0 at x_d; ``drift`` (m/step^2): current_rate_bar dt^2; ``tau`` (s): the
-    thrust lag; ``box``: (u_bar, w_bar, r_bar); ``Q``, ``R``, ``P``: cost diagonals.
+    thrust lag; ``box``: (u_bar, w_bar, r_bar); ``Q``, ``R``, ``P``: cost diagonals (``P``
+    the terminal set's); ``P_f`` (4, 4): the terminal cost's weight (:func:`terminal_weight`).
     """
 
     dt: float
@@ -74,6 +112,7 @@ class BoundSettings:
     Q: FloatArray
     R: FloatArray
     P: FloatArray
+    P_f: FloatArray
     geo: FovGeometry
     sigma: float
     J_ub: float
@@ -104,6 +143,7 @@ class BoundSettings:
             Q=np.asarray(cfg.cost.Q, dtype=float),
             R=np.asarray(cfg.cost.R, dtype=float),
             P=np.asarray(cfg.cost.P, dtype=float),
+            P_f=terminal_weight(cfg),
             geo=FovGeometry.from_config(cfg),
             sigma=cfg.trigger.sigma,
             J_ub=J_ub,
@@ -215,11 +255,15 @@ class Deviation:
     """Bounds along an open-loop sequence, per step j = 0..M: ``pos`` (M+1, 3) of
     |x_true - x_hat| in chi, y, z (m), ``psi`` (M+1,) of the heading (rad), ``other``
     (M+1, 4) the part from the sway, the heading error and the lag (m, m, m, rad): what
-    the observer sees besides its own errors and the drift."""
+    the observer sees besides its own errors and the drift; ``radius`` (M+1,) the bound of
+    the position deviation's norm (m), with the directed terms (sway along the starboard
+    axis, the drift of the current's velocity vector, the surge's heading error and lag
+    along the heading) added as norms rather than per axis."""
 
     pos: FloatArray
     psi: FloatArray
     other: FloatArray
+    radius: FloatArray
 
 
 def deviation(
@@ -259,18 +303,21 @@ def deviation(
     other = np.zeros((M + 1, 4))
     other[:, 3] = deficit[:, 2]
     pos[0] = base[0, :3]
+    radius = np.empty(M + 1)
+    radius[0] = float(np.linalg.norm(base[0, :3]))
     err = np.linalg.norm(states - s.x_d, axis=1)
     sway = yaw = 0.0
     for j in range(M):
-        dev4 = math.sqrt(float(pos[j] @ pos[j]) + float(psi[j]) ** 2)
-        scale = 1.0 if s.sway_scale <= 0 else min(1.0, (err[j] + dev4) / s.sway_scale)
+        scale = 1.0 if s.sway_scale <= 0 else min(1.0, (err[j] + radius[j] + psi[j]) / s.sway_scale)
         sway += s.sway * scale
         yaw += abs(float(controls[j, 0])) * dt * float(psi[j])
         xy = sway + yaw + lag_xy[j + 1]
         other[j + 1, :3] = (xy, xy, deficit[j + 1, 1])
         n = j + 1
-        pos[j + 1] = base[j + 1, :3] + n * (n - 1) / 2.0 * s.drift + other[j + 1, :3]
-    return Deviation(pos, psi, other)
+        drift = n * (n - 1) / 2.0 * s.drift
+        pos[j + 1] = base[j + 1, :3] + drift + other[j + 1, :3]
+        radius[j + 1] = float(np.linalg.norm(base[j + 1, :3])) + drift + xy + deficit[j + 1, 1]
+    return Deviation(pos, psi, other, radius)
 
 
 def safe_steps(
@@ -284,7 +331,7 @@ def safe_steps(
     """Return how many steps (0..len(controls)) of the open-loop ``controls`` from
     ``states[0]`` keep the true state in X under :func:`deviation`'s bound."""
     dev = deviation(states, controls, base, V_prev, lag0, s)
-    rad = np.linalg.norm(dev.pos[1:], axis=1)
+    rad = dev.radius[1:]
     g = np.array(state_constraints(states[1:].T, s.geo, rad, np, dev.psi[1:]))
     ok = np.logical_and.accumulate(np.min(g, axis=0) >= 0.0)
     return int(np.sum(ok))
@@ -294,25 +341,10 @@ def tightening(
     base: FloatArray, lag0: FloatArray, s: BoundSettings
 ) -> tuple[FloatArray, FloatArray]:
     """Return (rho (N,), dpsi (N,)) of the OCP's tightened sets X_j, j = 1..N (m, rad), for
-    the initial errors' bound ``base`` (N+1, 4) (:func:`deviation`).
-
-    The ball of :func:`deviation`'s bound for any plan in the box (9): the worst-case sway
-    ``s.sway`` per step, the surge's heading error at ``u_bar``, and lag allowances of one
-    full-box change ``tau (|lag0| + box)``. What a plan really needs is checked after the
-    solve (:func:`certify`); this only has to be large enough for most plans.
-    """
-    N = base.shape[0] - 1
-    j = np.arange(1, N + 1, dtype=float)
-    u_bar, w_bar, r_bar = (float(v) for v in s.box)
-    dpsi = base[1:, 3] + s.tau * (abs(float(lag0[2])) + r_bar)
-    lag_u = s.tau * (abs(float(lag0[0])) + u_bar)
-    lag_w = s.tau * (abs(float(lag0[1])) + w_bar)
-    yaw = u_bar * s.dt * np.cumsum(dpsi)
-    drift = j * (j - 1) / 2.0 * s.drift
-    chi = base[1:, 0] + j * s.sway + drift + yaw + lag_u
-    y = base[1:, 1] + j * s.sway + drift + yaw + lag_u
-    z = base[1:, 2] + drift + lag_w
-    return np.sqrt(chi * chi + y * y + z * z), dpsi
+    the initial errors' bound ``base`` (N+1, 4): :func:`common.constraints.tightening` with
+    the bounds of ``s``."""
+    return constraint_tightening(base, lag0, dt=s.dt, sway=s.sway, drift=s.drift, tau=s.tau,
+                                 box=tuple(s.box))  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -370,7 +402,6 @@ class Certificate:
         ok = bool(self.safe[i] and self.feasible[i]) and math.isfinite(self.J)
         cond: Condition
         if ok and inc <= self.sigma * dec:
-
             cond, why = "decrease", "decrease certified"
         elif ok and self.J - dec + inc <= self.J_ub:
             cond, why = "ultimate", "stays in the ultimate set"
@@ -467,7 +498,7 @@ def certify(
     # candidate's first step, which the next trigger may apply whatever its solve does)
     base = observer.prediction_bound(np.arange(D + 2))
     dev = deviation(states[: D + 2], controls[: D + 1], base, V_prev, lag0, s)
-    rad = np.linalg.norm(dev.pos[1:], axis=1)
+    rad = dev.radius[1:]
     g = np.array(state_constraints(states[1 : D + 2].T, geo, rad, np, dev.psi[1:]))
     safe_all = np.logical_and.accumulate(np.min(g, axis=0) >= 0.0)  # (D + 1,)
     safe = safe_all[:D]
@@ -494,7 +525,7 @@ def certify(
     e = xs[idx] - x_s  # nominal errors of the candidate's stages
     e_pos, e_psi = np.abs(e[..., :3]), np.abs(e[..., 3])
     W = np.broadcast_to(s.Q, (N + 1, 4)).copy()
-    W[N] = s.P
+    W[N] = 0.0  # the terminal stage: the full matrix P_f below
     inc_x = np.sum(W[None, :, :3] * (2 * e_pos * dev_pos + dev_pos**2), axis=2)
     dev_psi = (shift_psi + dpsi_s)[:, None]  # the heading's shift and the target's change
     inc_x += W[None, :, 3] * (2 * e_psi * dev_psi + dev_psi**2)
@@ -502,11 +533,18 @@ def certify(
     Ve = np.abs(us[idx[:, :N]] - V_s)  # (D, N, 3)
     dV = np.stack([du_s, dw_s, np.zeros(D)], axis=1)[:, None, :]
     inc_u = np.sum(s.R * (2 * Ve * dV + dV**2), axis=2) * in_horizon
-    increase_dev = np.sum(inc_x, axis=1) + np.sum(inc_u, axis=1)
+    # terminal: (e + dev)' P_f (e + dev) - e' P_f e <= 2 sum |P_f e| dev + dev' |P_f| dev
+    e_N = e[:, N, :]  # (D, 4), signed
+    dev_N = np.concatenate([dev_pos[:, N, :], dev_psi], axis=1)  # (D, 4)
+    inc_term = 2 * np.sum(np.abs(e_N @ s.P_f) * dev_N, axis=1)
+    inc_term += np.einsum("ja,ab,jb->j", dev_N, np.abs(s.P_f), dev_N)
+    increase_dev = np.sum(inc_x, axis=1) + np.sum(inc_u, axis=1) + inc_term
+
     # the nominal continuation: the tail's stage costs and terminal cost, minus E(e_N)
     ex = xs - x_s
     Fq = np.sum(s.Q * ex * ex, axis=1)
-    Ex = np.sum(s.P * ex * ex, axis=1)
+    Ex = np.einsum("ja,ab,jb->j", ex, s.P_f, ex)
+
     F = Fq[:N] + np.sum(s.R * (controls - V_s) ** 2, axis=1)
     decrease = np.cumsum(F)[:D]
     tail_cost = np.cumsum(Fq[N : N + D]) + Ex[N + 1 : N + D + 1] - Ex[N]

@@ -130,6 +130,10 @@ class Planner:
         self._Q = np.asarray(cfg.cost.Q, dtype=float)
         self._R = np.asarray(cfg.cost.R, dtype=float)
         self._P = np.asarray(cfg.cost.P, dtype=float)
+        #: the terminal weights the rules of TriggerContext see: the largest eigenvalue of
+        #: the terminal cost's P_f on every axis, a valid bound for their diagonal formulas
+        self._P_bound = np.full(4, float(np.max(np.linalg.eigvalsh(self.ocp.P_terminal))))
+
         self.alpha_min = cfg.mpc.terminal_radius_m**2
         self.d_max = max(1, min(self.N - 1, cfg.trigger.max_open_loop_steps))
         #: offset-free MPC (``mpc.disturbance_model = "estimate"``): the observer filters the
@@ -247,14 +251,16 @@ class Planner:
             )
             shift_max, jump_max = promise if promise is not None else (None, None)
             x0a, update = self.estimator.update(y, pred, n, eta, other, shift_max, jump_max)
-            if update.violated:
+            if update.violated or update.changed:
                 log.warning(
-                    "step %d: innovation %s beyond its bound %s: an assumption failed; "
-                    "the observer is re-anchored",
+                    "step %d: innovation %s beyond its %s %s: %s; the observer is re-anchored",
                     k,
                     np.round(update.innovation, 4),
+                    "bound" if update.violated else "filter's spread within the bound",
                     np.round(update.innovation_bound, 4),
+                    "an assumption failed" if update.violated else "the current changed",
                 )
+
         else:
             x0a = self.estimator.anchor(y, eta)
         est = self.estimator.estimate()
@@ -307,7 +313,7 @@ class Planner:
                 cost=cost,
                 Q=self._Q,
                 R=self._R,
-                P=self._P,
+                P=self._P_bound,
                 consts=self.consts,
                 sigma=self.cfg.trigger.sigma,
                 d_max=self.d_max,

@@ -75,7 +75,8 @@ class EstimateUpdate:
     """What one update saw: ``innovation`` (4,) (m, m, m, rad), its bound
     ``innovation_bound`` (4,), ``steps`` n since the plan's start, ``gain_p`` (4,) and
     ``gain_c`` (4,) the gains used, ``violated``: an axis beyond its bound (an assumption
-    failed: the observer was re-anchored)."""
+    failed), ``changed``: an axis beyond the filter's spread (a change of the current the
+    bound may still cover); either re-anchors the observer."""
 
     innovation: FloatArray
     innovation_bound: FloatArray
@@ -83,6 +84,7 @@ class EstimateUpdate:
     gain_p: FloatArray
     gain_c: FloatArray
     violated: bool
+    changed: bool = False
 
 
 class CurrentEstimator:
@@ -114,6 +116,7 @@ class CurrentEstimator:
         self.gain = np.zeros(3)
         self.updates = 0
         self.violations = 0
+        self.changes = 0
 
     # -- terms ---------------------------------------------------------------------------
 
@@ -165,16 +168,30 @@ class CurrentEstimator:
         The gains are those of a Kalman filter whose noises have the bounds themselves as
         standard deviations (a slow, robust filter: the bound holds for any gain)."""
 
+        Ppp, Ppc = self._predicted(steps, w_det)
+        R = np.asarray(eta_now, dtype=float) ** 2 + 1e-18
+        S = Ppp + R
+        return Ppp / S, self._has_c * Ppc / S
+
+    def spread(self, steps: int, eta_now: npt.ArrayLike, w_det: npt.ArrayLike) -> FloatArray:
+        """Return the filter's standard deviation (4,) of the innovation after ``steps``
+        steps (its model's: the bounds as standard deviations)."""
+        Ppp, _ = self._predicted(max(1, int(steps)), w_det)
+        return np.sqrt(Ppp + np.asarray(eta_now, dtype=float) ** 2)
+
+    def _predicted(
+        self, steps: npt.ArrayLike, w_det: npt.ArrayLike
+    ) -> tuple[FloatArray, FloatArray]:
+        """Return (P_pp, P_pc), each (..., 4), of the filter's covariance predicted over
+        ``steps`` steps (F = [[1, n], [0, 1]]) with the process noise: the deterministic
+        bound ``w_det`` spread over the steps, and the random walk of the current."""
         n = np.maximum(1, np.asarray(steps, dtype=float))[..., None]  # (..., 1)
         P = self.P
-        # predicted covariance over n steps (F = [[1, n], [0, 1]]) plus the process noise
         qp = (np.asarray(w_det, dtype=float) / n) ** 2
         qc = self.q * self._has_c
         Ppp = P[:, 0, 0] + 2 * n * P[:, 0, 1] + n * n * P[:, 1, 1] + n * qp + n**3 * qc / 3
         Ppc = P[:, 0, 1] + n * P[:, 1, 1] + n * n * qc / 2
-        R = np.asarray(eta_now, dtype=float) ** 2 + 1e-18
-        S = Ppp + R
-        return Ppp / S, self._has_c * Ppc / S
+        return Ppp, Ppc
 
     def anchor(self, y: npt.ArrayLike, eta: npt.ArrayLike) -> FloatArray:
         """Re-anchor the filtered state at the measurement ``y`` (4,) with error bound
@@ -231,19 +248,33 @@ class CurrentEstimator:
         bound = self.innovation_bound(n, eta, w)
         finite = bool(np.all(np.isfinite(nu)))
         violated = (not finite) or bool(np.any(np.abs(nu) > bound + 1e-12))
-        if violated:
-            self.violations += 1
+        # a change the bound may still cover but the filter's own model does not: the
+        # innovation beyond the filter's spread (whose noises are the bounds themselves)
+        # a change the bound may still cover but the filter's own model hardly does: beyond
+        # its spread the filter is made fast again; beyond twice its spread the current is
+        # taken to have stepped, as when the bound fails (the observer is re-anchored)
+        spread = self.spread(n, eta, w)[:3]
+        changed = finite and bool(np.any(np.abs(nu[:3]) > spread))
+        stepped = finite and bool(np.any(np.abs(nu[:3]) > 2.0 * spread))
+        if changed and not (violated or stepped):  # keep the bound, make the filter fast
+            self.changes += 1
+            self.P[:, 1, 1] = np.maximum(self.P[:, 1, 1], self._has_c * self.prior**2)
+        if violated or stepped:
+            self.violations += int(violated)
+            self.changes += int(not violated)
+
             self.updates += 1
+            # the current changed (or a measurement was beyond its bound): restart from the
+            # mean drift of the interval, within the current's bound, and the prior's bound
             if finite:
-                step = np.clip(nu / n, -self.max_jump, self.max_jump) * self._has_c
-                self.c4 = self.c4 + step
+                self.c4 = np.clip(self.c4 + nu / n, -self.prior, self.prior) * self._has_c
             self._V = np.zeros((0, 4, 2))
             self._B = np.zeros((0, 4))
             self._add(np.array([0.0, 1.0]), self._has_c * (np.abs(self.c4) + self.prior))
             self.P[:, 1, 1] = self._has_c * self.prior**2
             self.anchor(ya, eta)
             zeros = np.zeros(4)
-            return self.x.copy(), EstimateUpdate(nu, bound, n, zeros, zeros, True)
+            return self.x.copy(), EstimateUpdate(nu, bound, n, zeros, zeros, violated, changed)
         Kp, Kc = (g.reshape(4) for g in self.gains(n, eta, w))
         # the current's jump and the state's shift are capped (the same as smaller gains,
         # for which the bound holds too): by max_jump and by the last certificate's promise

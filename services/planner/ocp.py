@@ -10,8 +10,11 @@ Decision variables, stage-wise (x_0, u_0, x_1, u_1, ..., x_N):
 - model:         x_{j+1} = f(x_j, V_j) + c, the nominal model (3) plus the current's estimated
                  displacement per step c (a parameter; 0 without the estimate), offset-free
                  MPC (docs/math.md section 7)
-- cost (10a):    sum_{j<N} e_j' Q e_j + (V_j - V_s)' R (V_j - V_s)  +  e_N' P e_N, with the
-                 steady-state input target V_s = [u_s, w_s, 0] that holds x_d against c
+- cost (10a):    sum_{j<N} e_j' Q e_j + (V_j - V_s)' R (V_j - V_s)  +  e_N' P_f e_N, with
+                 the steady-state target (x_d's position, the heading psi_s, the input V_s)
+                 that holds x_d against c, and the terminal weight P_f of
+                 ``mpc.terminal_cost`` (the Riccati cost-to-go at the station, or diag(P))
+
 - (10b):         g_i(x_j; rho_j, dpsi_j) >= 0 for j = 1..N: the FOV and range constraints
                  (8a)-(8c) tightened by the deviation bounds rho_j (position) and dpsi_j
                  (heading), parameters (``services.planner.certificate.tightening``)
@@ -46,7 +49,7 @@ import numpy.typing as npt
 from common.config import Config
 from common.constraints import FovGeometry, state_constraints
 from common.model import nominal_step
-from services.planner.certificate import BoundSettings, tightening
+from services.planner.certificate import BoundSettings, terminal_weight, tightening
 
 __all__ = ["OcpParams", "OcpSolution", "OcpSolver"]
 
@@ -193,8 +196,10 @@ class OcpSolver:
         #: the parameters of a solve without an estimate: c = 0, and the tightening of a
         #: perfect measurement with the whole current bound as the residual (m per step)
         bs = BoundSettings.from_config(cfg, 0.0)
+        # |c| <= current_bar as a norm: its per-step bound on one axis of the ball's base
         j = np.arange(self.N + 1, dtype=float)[:, None]
-        base = j * np.array([1.0, 1.0, 1.0, 0.0]) * cfg.disturbance.current_bar * self.dt
+        base = j * np.array([1.0, 0.0, 0.0, 0.0]) * cfg.disturbance.current_bar * self.dt
+
         rho, dpsi = tightening(base, np.zeros(3), bs)
         self.default_params = OcpParams(np.zeros(3), rho, dpsi, float(self.x_d[3]), np.zeros(3))
         #: rho_j, j = 0..N, of :attr:`default_params` (m)
@@ -202,6 +207,8 @@ class OcpSolver:
         self._Q = np.asarray(cfg.cost.Q, dtype=float)
         self._R = np.asarray(cfg.cost.R, dtype=float)
         self._P = np.asarray(cfg.cost.P, dtype=float)
+        #: the terminal cost's weight (4, 4): ``mpc.terminal_cost`` (certificate.terminal_weight)
+        self.P_terminal = terminal_weight(cfg)
         self._build()
 
     # -- construction -------------------------------------------------------------------
@@ -220,6 +227,7 @@ class OcpSolver:
         V_s = p_V
         c4 = ca.vertcat(p_c, 0.0)
         Q, R, P = ca.diag(ca.DM(self._Q)), ca.diag(ca.DM(self._R)), ca.diag(ca.DM(self._P))
+        P_f = ca.DM(self.P_terminal)
         X = [ca.SX.sym(f"x{j}", nx) for j in range(N + 1)]
         U = [ca.SX.sym(f"u{j}", nu) for j in range(N)]
         w: list[ca.SX] = []
@@ -260,8 +268,8 @@ class OcpSolver:
                 lbg += [0.0] * len(cons)
                 ubg += [inf] * len(cons)
             if j == N:
-                terminal = ca.mtimes([e.T, P, e])
-                cost += terminal
+                cost += ca.mtimes([e.T, P_f, e])  # the terminal cost (terminal_weight)
+                terminal = ca.mtimes([e.T, P, e])  # the terminal set (10d): e'Pe <= alpha_f
                 g.append(terminal - p_alpha)
                 lbg.append(-inf)
                 ubg.append(0.0)

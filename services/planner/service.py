@@ -270,6 +270,10 @@ class PlannerService:
         self.count(names.get(result.status, "holds"))
         if result.certificate is not None:
             self.count(f"certificate_{result.certificate.condition}")
+        if result.update is not None:
+            self.count("observer_violations", int(result.update.violated))
+            self.count("observer_changes", int(result.update.changed))
+
         # A plan published after its first step began late is trimmed to the steps still
         # ahead (the actuator refuses a k_start in the past); none left: retry now.
         skip = max(0, self.clock.step_now() - k_plan)
