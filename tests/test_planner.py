@@ -1,4 +1,4 @@
-"""The OCP, the (15) fallback and the three trigger policies."""
+"""The OCP, the (15) fallback and the trigger policies."""
 
 from __future__ import annotations
 
@@ -13,7 +13,6 @@ from common.constraints import state_constraints
 from common.model import Constants, constants_from_config, rollout
 from services.planner.certificate import Certificate
 from services.planner.core import Planner, rollout_with
-
 from services.planner.ocp import OcpSolution
 from services.planner.trigger import (
     POLICIES,

@@ -231,9 +231,9 @@ def run_mission(
         currents[k] = plant.current_velocity()
         if on_step is not None:
             on_step(k, states[k + 1], cmd, plan, m)
-    est = dec.planner.estimator
-    result.observer = {"updates": est.updates, "violations": est.violations,
-                       "changes": getattr(est, "changes", 0)}  # fmt: skip
+    observer = dec.planner.estimator
+    result.observer = {"updates": observer.updates, "violations": observer.violations,
+                       "changes": getattr(observer, "changes", 0)}  # fmt: skip
     result.frames = meas.frames
 
     result.wall_s = time.perf_counter() - t_wall
