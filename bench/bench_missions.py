@@ -1,4 +1,5 @@
-"""Per mission: periodic against self-triggered on the same seeds, through vision (issue 9).
+"""Per mission: periodic against self-triggered on the same seeds, through vision (issues
+9 and 15).
 
 For each current strength (mean magnitude with its bound ``current_bar`` 1.17 x the mean,
 as in the defaults: 0.03 / 0.035 and 0.015 / 0.0175 m/s), each seed and each policy, the
@@ -6,8 +7,10 @@ reference mission of ``common/default.toml`` (60 s, x_in -> x_d) runs in one pro
 (:func:`seaservo.loop.mission.run_mission`) with the vision pipeline in the loop
 (:class:`seaservo.loop.vision.VisionMeasurer`: render the frame at the true state,
 estimate the pose from it). Per mission: solves, frames processed, fallbacks, failed
-measurements, final error |x_end - x_d|, settled error (mean of the last 5 s), time after
-which the error stays below 5 cm, and the **in-process CPU seconds** of
+measurements, final error |x_end - x_d|, settled error (mean of the last 5 s; the paper's
+norm, and the position's alone), the triggers the certificate certified and not (and by
+which condition), the current estimate's error at the end, the observer's resets, time
+after which the error stays below 5 cm, and the **in-process CPU seconds** of
 
 - vision: ``time.process_time()`` accumulated around every ``measure`` call (render +
   detection + pose);
@@ -20,11 +23,15 @@ Then, once per policy (one seed, the default current), the distributed system
 over Zenoh) gives the CPU seconds of each **process** over the mission window, which
 include the services' idle loops, Zenoh and the messages.
 
+Two checks of issue 15 follow (``--no-checks`` leaves them out): the horizons N = 10, 20
+and 30 (self-triggered, seeds 1-3, the default current) and a current step of -0.02 m/s
+at 30 s (seeds 1-5): how long until the position error stays below 1.5 cm.
+
 Averages over the seeds per (current, policy) and the ratios self-triggered / periodic
-of the averages. ``python -m bench.bench_missions [--seeds 5] [--no-distributed]
-[--set section__key=value ...] [--key NAME]``: ``--set`` changes the config of every
-mission (e.g. ``trigger__ultimate_level=0.2``, to show a trade-off), ``--key`` saves the
-result under another name (``bench_missions_<NAME>``) next to the default run.
+of the averages. ``python -m bench.bench_missions [--seeds 10] [--no-distributed]
+[--no-checks] [--set section__key=value ...] [--key NAME]``: ``--set`` changes the config
+of every mission (e.g. ``trigger__ultimate_level=1.0``, to show a trade-off), ``--key``
+saves the result under another name (``bench_missions_<NAME>``) next to the default run.
 """
 
 from __future__ import annotations
@@ -54,7 +61,16 @@ from services.planner.core import Planner, PlanResult
 POLICIES = ("periodic", "selftriggered")
 #: (current_mean, current_bar) in m/s
 CURRENTS = ((0.03, 0.035), (0.015, 0.0175))
-SEEDS = (1, 2, 3, 4, 5)
+#: the run of record (issue 15): ten seeds
+SEEDS = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10)
+#: the horizons of the horizon check (issue 15: N = 10, 20, 30), seeds 1..HORIZON_SEEDS
+HORIZONS = (10, 20, 30)
+HORIZON_SEEDS = 3
+#: the current step of the step check: (t_s, change m/s) at the default current
+CURRENT_STEP = (30.0, -0.02)
+STEP_SEEDS = 5
+#: a position error below this after the step counts as recovered (m)
+RECOVERED_M = 0.015
 
 
 class CpuMeter:
@@ -71,10 +87,13 @@ class CpuMeter:
         meter = self
 
         class TimedPlanner(Planner):
-            def plan(self, x0: npt.ArrayLike, k: int) -> PlanResult:
+            def plan(
+                self, x0: npt.ArrayLike, k: int, error_bound: npt.ArrayLike | None = None
+            ) -> PlanResult:
                 t0 = time.process_time()
                 try:
-                    return super().plan(x0, k)
+                    return super().plan(x0, k, error_bound)
+
                 finally:
                     meter.planner_s += time.process_time() - t0
                     meter.plans += 1
@@ -138,6 +157,8 @@ def one_mission(
         )
     total_cpu = time.process_time() - t_cpu
     s = build_summary(result)
+    cert = s["certificates"]
+    est = s["current_estimate"] or {}
     return {
         "policy": policy,
         "seed": seed,
@@ -147,8 +168,16 @@ def one_mission(
         "failed_measurements": s["failed_measurements"],
         "final_error_m": round(s["final_error"], 5),
         "settled_error_m": round(s["settled_error"], 5),
+        "settled_position_error_m": round(s["settled_position_error"], 5),
+        "settled_yaw_error_rad": round(s["settled_yaw_error"], 5),
+        "certified": cert["certified"],
+        "uncertified": cert["uncertified"],
+        "by_condition": cert["by_condition"],
+        "current_error_mps": round(est.get("error", float("nan")), 5),
+        "observer": s["observer"],
         "time_to_5cm_s": s["time_to_5cm_s"],
         "max_state_violation": s["max_state_violation"],
+        "max_input_violation": s["max_input_violation"],
         "cpu_vision_s": round(meter.vision_s, 4),
         "cpu_planner_s": round(meter.planner_s, 4),
         "cpu_mission_s": round(total_cpu, 4),
@@ -178,6 +207,11 @@ def aggregate(missions: list[dict[str, Any]]) -> dict[str, Any]:
                     "failed_measurements",
                     "final_error_m",
                     "settled_error_m",
+                    "settled_position_error_m",
+                    "settled_yaw_error_rad",
+                    "current_error_mps",
+                    "certified",
+                    "uncertified",
                     "cpu_vision_s",
                     "cpu_planner_s",
                     "cpu_mission_s",
@@ -186,7 +220,20 @@ def aggregate(missions: list[dict[str, Any]]) -> dict[str, Any]:
             "cpu_vision_planner_s": _mean([m["cpu_vision_s"] + m["cpu_planner_s"] for m in ms]),
             "time_to_5cm_s": _mean(reached),
             "reached_5cm": len(reached),
+            "settled_position_error_max_m": max(
+                (m["settled_position_error_m"] for m in ms), default=float("nan")
+            ),
+            "certified_fraction": round(
+                sum(m["certified"] for m in ms) / max(1, sum(m["solves"] for m in ms)), 4
+            ),
+            "by_condition": {
+                c: sum(m["by_condition"].get(c, 0) for m in ms)
+                for c in ("decrease", "ultimate", "partial", "none")
+            },
+            "max_state_violation": max((m["max_state_violation"] for m in ms), default=0.0),
+            "max_input_violation": max((m["max_input_violation"] for m in ms), default=0.0),
         }
+
     p, s = out["periodic"], out["selftriggered"]
 
     def ratio(key: str) -> float:
@@ -209,6 +256,74 @@ def aggregate(missions: list[dict[str, Any]]) -> dict[str, Any]:
         "final_error_diff_max_m": round(max(diffs), 5) if diffs else float("nan"),
     }
     return out
+
+
+def horizons(
+    seeds: tuple[int, ...], duration_s: float, current: tuple[float, float]
+) -> list[dict[str, Any]]:
+    """Return, per horizon N of :data:`HORIZONS`, the self-triggered missions through
+    vision on ``seeds`` (d_max = N - 1) and their mean and worst settled position error."""
+    out = []
+    for N in HORIZONS:
+        cfg = mission_config(current, mpc__N=N, trigger__max_open_loop_steps=N - 1)
+        ms = [one_mission(cfg, "selftriggered", seed, duration_s) for seed in seeds]
+        pos = [m["settled_position_error_m"] for m in ms]
+        out.append({
+            "N": N,
+            "missions": ms,
+            "settled_position_error_m": _mean(pos),
+            "settled_position_error_max_m": max(pos),
+            "solves": _mean([m["solves"] for m in ms]),
+            "uncertified": _mean([m["uncertified"] for m in ms]),
+        })  # fmt: skip
+        print(f"horizon N = {N}: settled {_mean(pos):.4f} m (worst {max(pos):.4f})",
+              file=sys.stderr, flush=True)  # fmt: skip
+    return out
+
+
+def current_step(seeds: tuple[int, ...], duration_s: float) -> dict[str, Any]:
+    """Return the step check: the default current steps by :data:`CURRENT_STEP` mid-mission
+    (beyond the rate bound on purpose); per seed, through vision, self-triggered: the
+    time after the step until the position error stays below :data:`RECOVERED_M`, the
+    largest error after the step, and the estimate's error at the end."""
+    t_step, change = CURRENT_STEP
+    cfg = mission_config(CURRENTS[0], disturbance__current_steps=[[t_step, change]])
+    k_step = round(t_step / cfg.scenario.dt)
+    xd = np.asarray(cfg.scenario.x_d, dtype=float)
+    rows = []
+    for seed in seeds:
+        result = seaservo.loop.mission.run_mission(
+            cfg, "selftriggered", measurer=VisionMeasurer(cfg, seed), duration_s=duration_s,
+            seed=seed,
+        )  # fmt: skip
+        s = build_summary(result)
+        err = np.linalg.norm(result.states[k_step:, :3] - xd[:3], axis=1)
+        late = np.flatnonzero(err >= RECOVERED_M)
+        recovered = 0.0 if late.size == 0 else float((late[-1] + 1) * cfg.scenario.dt)
+        if err.size == 0 or (late.size and late[-1] == err.size - 1):
+            recovered = None  # the mission ended before the step, or before the recovery
+        rows.append({
+            "seed": seed,
+            "recovered_s": recovered,
+            "peak_error_m": round(float(err.max()), 5) if err.size else float("nan"),
+
+            "current_error_mps": round((s["current_estimate"] or {}).get("error", float("nan")), 5),
+            "solves": s["solves"],
+            "observer": s["observer"],
+            "max_state_violation": s["max_state_violation"],
+        })  # fmt: skip
+        print(f"current step seed {seed}: recovered after {rows[-1]['recovered_s']} s, peak "
+              f"{rows[-1]['peak_error_m']:.4f} m", file=sys.stderr, flush=True)  # fmt: skip
+    times = [r["recovered_s"] for r in rows]
+    return {
+        "t_step_s": t_step,
+        "change_mps": change,
+        "current_mean": CURRENTS[0][0],
+        "recovered_m": RECOVERED_M,
+        "missions": rows,
+        "recovered_max_s": max(times) if None not in times else None,
+        "recovered_mean_s": _mean([t for t in times if t is not None]),
+    }
 
 
 def distributed(seed: int, duration_s: float, current: tuple[float, float]) -> dict[str, Any]:
@@ -234,6 +349,11 @@ def distributed(seed: int, duration_s: float, current: tuple[float, float]) -> d
             "frames": s["vision_frames"],
             "frames_rendered": s.get("frames_rendered"),
             "final_error_m": round(s["final_error"], 5),
+            "settled_position_error_m": round(s["settled_position_error"], 5),
+            "certified": s["certificates"]["certified"],
+            "uncertified": s["certificates"]["uncertified"],
+            "fallbacks": s["fallbacks"],
+            "max_state_violation": s["max_state_violation"],
             "time_to_5cm_s": s["time_to_5cm_s"],
             "cpu_s": cpu,
             "cpu_vision_planner_s": round(cpu.get("vision", 0.0) + cpu.get("planner", 0.0), 3),
@@ -253,6 +373,7 @@ def run(
     with_distributed: bool = True,
     distributed_s: float = 60.0,
     overrides: dict[str, Any] | None = None,
+    with_checks: bool = True,
 ) -> dict[str, Any]:
     """Return the per-mission comparison (see the module docstring); ``overrides``
     (``section__key`` -> value) change the config of the one-process missions."""
@@ -288,6 +409,9 @@ def run(
         "overrides": dict(overrides or {}),
         "cases": cases,
     }
+    if with_checks:
+        out["horizons"] = horizons(seeds[:HORIZON_SEEDS], duration_s, currents[0])
+        out["current_step"] = current_step(seeds[:STEP_SEEDS], duration_s)
     if with_distributed:
         out["distributed"] = distributed(seeds[0], distributed_s, currents[0])
     out["machine"]["loadavg_after"] = [round(v, 2) for v in os.getloadavg()]
@@ -322,6 +446,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=len(SEEDS), help="seeds 1..S")
     ap.add_argument("--duration", type=float, default=60.0, help="mission length, s")
     ap.add_argument("--no-distributed", action="store_true", help="skip the distributed runs")
+    ap.add_argument("--no-checks", action="store_true", help="skip the horizon and step checks")
     ap.add_argument("--no-save", action="store_true", help="do not write bench/results.json")
     ap.add_argument("--set", action="append", default=[], help="section__key=value override")
     ap.add_argument("--key", default="", help="save as bench_missions_<KEY>")
@@ -331,6 +456,7 @@ def main(argv: list[str] | None = None) -> int:
         duration_s=args.duration,
         with_distributed=not args.no_distributed,
         overrides=parse_overrides(args.set),
+        with_checks=not args.no_checks,
     )
     result["command"] = " ".join(["python -m bench.bench_missions", *(argv or sys.argv[1:])])
     print(report(result))

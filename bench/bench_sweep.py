@@ -42,7 +42,7 @@ CURRENT_BARS = (0.0, 0.0175, 0.035, 0.045, 0.055)
 MEAN_OVER_BAR = 0.03 / 0.035
 SIGMAS = (0.2, 0.35, 0.5, 0.65, 0.8, 0.95)
 HORIZONS = (10, 15, 20, 25, 30)
-ULTIMATE_LEVELS = (0.1, 0.2, 0.35, 0.5, 0.8)
+ULTIMATE_LEVELS = (0.5, 1.0, 2.0, 4.0, 8.0)  # J_ub of the certified rule (issue 15)
 PLOT = Path(__file__).resolve().parents[1] / "docs" / "savings_sweep.png"
 
 

@@ -70,6 +70,8 @@ def _margin(value: float, limit: float, kind: str) -> tuple[str, str]:
     """Return (verdict, margin text) of ``value`` against an upper (``<=``) limit."""
     if not math.isfinite(value):
         return "no figure", "-"
+    if kind == "<=" and limit == 0:
+        return ("met" if value <= 0 else "**missed**"), f"{value:+g}"
     if kind == "<=":
         ok = value <= limit
         rel = (value - limit) / limit * 100 if limit else float("inf")
@@ -78,7 +80,8 @@ def _margin(value: float, limit: float, kind: str) -> tuple[str, str]:
 
 
 def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
-    """Return the issue 9 targets with the measured figure, verdict and margin."""
+    """Return the targets of issues 9, 13 and 15 with the measured figure, verdict and
+    margin."""
     rows: list[tuple[str, float, float, str]] = []
     nmpc = results.get("bench_nmpc", {})
     for c in nmpc.get("cases", []):
@@ -156,6 +159,7 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
             ("distributed, 1 seed: CPU vision + planner processes self / periodic",
              dist["cpu_vision_planner_s"], 0.35, "ratio")
         )  # fmt: skip
+    rows += issue15_targets(results.get("bench_missions", {}))
     out = []
     for name, value, limit, unit in rows:
         verdict, margin = _margin(float(value), limit, "<=")
@@ -164,6 +168,48 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
              "verdict": verdict, "margin": margin}
         )  # fmt: skip
     return out
+
+
+def issue15_targets(res: dict[str, Any]) -> list[tuple[str, float, float, str]]:
+    """Return the targets of issue 15 from a bench_missions result (none when absent)."""
+    rows: list[tuple[str, float, float, str]] = []
+    for case in res.get("cases", []):
+        sm, cur = case["summary"], f"current {case['current_mean']}"
+        if "settled_position_error_m" not in sm.get("periodic", {}):
+            continue
+        for policy in ("periodic", "selftriggered"):
+            a = sm[policy]
+            rows += [
+                (f"{cur}: {policy} settled position error (mean), cm",
+                 100 * a["settled_position_error_m"], 1.0, "cm"),
+                (f"{cur}: {policy} triggers not certified, of {a['solves'] * a['missions']:.0f}",
+                 a["uncertified"] * a["missions"], 0.0, "count"),
+                (f"{cur}: {policy} largest state constraint violation, m",
+                 a["max_state_violation"], 0.0, "m"),
+            ]  # fmt: skip
+        r = sm["ratio"]
+        rows += [
+            (f"{cur}: solves self / periodic (issue 15)", r["solves"], 0.12, "ratio"),
+            (f"{cur}: frames self / periodic (issue 15)", r["frames"], 0.12, "ratio"),
+        ]
+    for h in res.get("horizons", []):
+        rows.append((f"N = {h['N']}: settled position error (mean), cm",
+                     100 * h["settled_position_error_m"], 1.5, "cm"))  # fmt: skip
+    step = res.get("current_step")
+    if step:
+        worst = step["recovered_max_s"]
+        rows.append((f"current step {step['change_mps']:+g} m/s: back under "
+                     f"{100 * step['recovered_m']:g} cm after, worst seed, s",
+                     math.inf if worst is None else worst, 10.0, "s"))  # fmt: skip
+    dist = res.get("distributed", {})
+    st = dist.get("selftriggered", {})
+    if "settled_position_error_m" in st:
+        rows += [
+            ("distributed: self-triggered settled position error, cm",
+             100 * st["settled_position_error_m"], 1.5, "cm"),
+            ("distributed: solves self / periodic", dist["ratio"]["solves"], 0.15, "ratio"),
+        ]  # fmt: skip
+    return rows
 
 
 def targets_section(results: dict[str, Any]) -> str:
@@ -379,9 +425,9 @@ def missions_section(res: dict[str, Any]) -> str:
         "`Planner.plan` (solve + candidate + trigger rule).",
         "",
         "| current mean / bound m/s | policy | solves | frames | CPU vision s | CPU planner s "
-        "| CPU vision + planner s | final error cm | settled error cm | time to 5 cm s "
-        "(reached) | fallbacks |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| CPU vision + planner s | final error cm | settled error cm | settled position cm "
+        "(worst) | certified (of solves) | time to 5 cm s (reached) | fallbacks |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for case in res["cases"]:
         sm = case["summary"]
@@ -392,7 +438,8 @@ def missions_section(res: dict[str, Any]) -> str:
                 f"| {cur} | {policy} | {_f(a['solves'], 1)} | {_f(a['frames'], 1)} "
                 f"| {_f(a['cpu_vision_s'], 3)} | {_f(a['cpu_planner_s'], 3)} "
                 f"| {_f(a['cpu_vision_planner_s'], 3)} | {_f(100 * a['final_error_m'])} "
-                f"| {_f(100 * a['settled_error_m'])} | {_f(a['time_to_5cm_s'], 1)} "
+                f"| {_f(100 * a['settled_error_m'])} | {_position(a)} | {_certified(a)} "
+                f"| {_f(a['time_to_5cm_s'], 1)} "
                 f"({a['reached_5cm']}/{a['missions']}) | {_f(a['fallbacks'], 1)} |"
             )
         r = sm["ratio"]
@@ -401,7 +448,7 @@ def missions_section(res: dict[str, Any]) -> str:
             f"| {_f(r['cpu_vision'], 3)} | {_f(r['cpu_planner'], 3)} "
             f"| **{_f(r['cpu_vision_planner'], 3)}** "
             f"| {100 * r['final_error_diff_m']:+.2f} "
-            f"(worst seed {100 * r['final_error_diff_max_m']:+.2f}) | | | |"
+            f"(worst seed {100 * r['final_error_diff_max_m']:+.2f}) | | | | | |"
         )  # fmt: skip
     rows += ["", "Per seed (solves, final error cm), periodic -> self-triggered:", ""]
     rows.append("| current | " + " | ".join(f"seed {s}" for s in res["seeds"]) + " |")
@@ -452,6 +499,64 @@ def missions_section(res: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
+def _position(a: dict[str, Any]) -> str:
+    """Return the settled position error cell (cm): mean (worst seed), or '-'."""
+    if "settled_position_error_m" not in a:
+        return "-"
+    return (
+        f"{_f(100 * a['settled_position_error_m'])} ({_f(100 * a['settled_position_error_max_m'])})"
+    )
+
+
+def _certified(a: dict[str, Any]) -> str:
+    """Return the certified triggers cell: the fraction and the count by condition."""
+    if "certified_fraction" not in a:
+        return "-"
+    by = a["by_condition"]
+    parts = ", ".join(f"{c} {by[c]}" for c in ("decrease", "partial", "ultimate", "none"))
+    return f"{100 * a['certified_fraction']:.0f} % ({parts})"
+
+
+def checks_section(res: dict[str, Any]) -> str:
+    """Return the horizon and current-step checks of issue 15 (bench_missions)."""
+    rows: list[str] = []
+    hz = res.get("horizons")
+    if hz:
+        rows += [
+            f"Horizons: self-triggered through vision, seeds 1-{len(hz[0]['missions'])}, "
+            f"current {res['cases'][0]['current_mean']} m/s, d_max = N - 1.",
+            "",
+            "| N | solves | settled position cm (worst) | not certified |",
+            "|---:|---:|---:|---:|",
+        ]
+        for h in hz:
+            rows.append(
+                f"| {h['N']} | {_f(h['solves'], 1)} | {_f(100 * h['settled_position_error_m'])} "
+                f"({_f(100 * h['settled_position_error_max_m'])}) | {_f(h['uncertified'], 1)} |"
+            )
+    st = res.get("current_step")
+    if st:
+        rows += [
+            "",
+            f"Current step: {st['change_mps']:+g} m/s at {st['t_step_s']:g} s from "
+            f"{st['current_mean']} m/s (beyond the rate bound on purpose), self-triggered "
+            f"through vision: seconds after the step until the position error stays below "
+            f"{100 * st['recovered_m']:g} cm.",
+            "",
+            "| seed | recovered after s | peak error cm | estimate error at the end mm/s "
+            "| observer: violations / changes | solves |",
+            "|---:|---:|---:|---:|---:|---:|",
+        ]
+        for m in st["missions"]:
+            ob = m["observer"]
+            rows.append(
+                f"| {m['seed']} | {_f(m['recovered_s'], 1)} | {_f(100 * m['peak_error_m'])} "
+                f"| {_f(1000 * m['current_error_mps'], 1)} "
+                f"| {ob.get('violations', '-')} / {ob.get('changes', '-')} | {m['solves']} |"
+            )
+    return "\n".join(rows)
+
+
 def sweep_section(res: dict[str, Any]) -> str:
     """Return the sweep table and the plot."""
     rows = [
@@ -486,6 +591,7 @@ SECTIONS: tuple[tuple[str, str, Callable[[dict[str, Any]], str]], ...] = (
     ("bench_stream", "Camera stream: vision asleep and awake", stream_section),
     ("bench_trigger", "Trigger latency, distributed system", trigger_section),
     ("bench_missions", "Per mission: periodic against self-triggered", missions_section),
+    ("bench_missions", "Horizons and a current step (issue 15)", checks_section),
     ("bench_sweep", "Savings against the disturbance bound, sigma, N and J_ub", sweep_section),
     ("bench_nmpc_variants", "NMPC solver variants (run of record of `--all`)", variants_section),
 )
@@ -498,7 +604,7 @@ def render(results: dict[str, Any]) -> str:
         "",
         machine_section(results),
         "",
-        "### Targets (issues 9 and 13)",
+        "### Targets (issues 9, 13 and 15)",
         "",
         targets_section(results),
     ]
@@ -514,8 +620,11 @@ def render(results: dict[str, Any]) -> str:
         res = results.get(key)
         if not res:
             continue
-        parts += ["", f"### {title}", ""]
-        parts.append(f"Error: {res['error']}" if "error" in res else fn(res))
+        text = f"Error: {res['error']}" if "error" in res else fn(res)
+        if not text:
+            continue
+        parts += ["", f"### {title}", "", text]
+
         if key == "bench_vision":
             parts += ["", "### Actuator step", "", actuator_section(results)]
     return "\n".join(parts)

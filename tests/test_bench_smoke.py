@@ -23,6 +23,9 @@ def test_missions_sweep_and_report_tiny(tmp_path: Path) -> None:
     missions = bench_missions.run(
         seeds=(1,), currents=((0.015, 0.0175),), duration_s=3.0, with_distributed=False
     )
+    assert [h["N"] for h in missions["horizons"]] == [10, 20, 30]
+    assert len(missions["current_step"]["missions"]) == 1
+
     case = missions["cases"][0]
     assert {m["policy"] for m in case["missions"]} == {"periodic", "selftriggered"}
     per = case["summary"]["periodic"]
@@ -46,7 +49,7 @@ def test_missions_sweep_and_report_tiny(tmp_path: Path) -> None:
     text = doc.read_text()
     assert "STALE-BLOCK" not in text
     assert text.startswith("# Performance") and text.endswith("after\n")
-    assert "### Targets (issues 9 and 13)" in text and "self / periodic" in text
+    assert "### Targets (issues 9, 13 and 15)" in text and "self / periodic" in text
     assert "/home/" not in json.dumps(merged) and str(Path.cwd()) not in json.dumps(merged)
 
 
