@@ -11,6 +11,7 @@ resulting :class:`Config` is passed in to whatever needs it.
 
 from __future__ import annotations
 
+import copy
 import math
 import re
 import tomllib
@@ -716,7 +717,7 @@ def build_config(
     ``overrides`` maps dotted keys (``"trigger.policy"``) to values. Raises ConfigError
     naming the offending key or the violated constraint.
     """
-    user: dict[str, Any] = dict(table or {})
+    user: dict[str, Any] = copy.deepcopy(table or {})  # the caller's nested tables stay as they are
     for dotted, value in (overrides or {}).items():
         _set_path(user, dotted, value)
     merged = _merge(_default_table(), user)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from common.config import ConfigError, default_config, load_config
+from common.config import ConfigError, build_config, default_config, load_config
 
 
 def test_defaults_are_the_papers_experiment() -> None:
@@ -67,3 +67,18 @@ def test_override_merges_over_defaults(tmp_path: Path) -> None:
     cfg = load_config(f)
     assert cfg.mpc.N == 10
     assert cfg.scenario.dt == 0.15
+
+
+def test_building_a_config_leaves_the_callers_table_as_it_was() -> None:
+    table = {"scenario": {"seed": 3}}
+    build_config(table, {"scenario.t0": 5.0})
+    assert table == {"scenario": {"seed": 3}}
+
+
+def test_a_horizon_whose_tightened_set_leaves_x_d_outside_is_refused_by_name() -> None:
+    """Without the estimate the whole current bound enters every step of the tightening:
+    N = 30 leaves x_d outside X_N and is refused naming mpc.N; with it N = 30 is fine."""
+    default_config(mpc__N=30, trigger__max_open_loop_steps=29)
+    with pytest.raises(ConfigError, match=r"'mpc\.N' = 30"):
+        default_config(mpc__N=30, mpc__disturbance_model="none")
+    default_config(mpc__N=20, mpc__disturbance_model="none")

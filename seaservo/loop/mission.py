@@ -185,6 +185,7 @@ def run_mission(
     mode = "guided" if cfg.mavlink.command_mode == "guided_velocity" else "manual"
     next_trigger = 0
     had_plan = False
+    beyond = 0  # measurements whose error exceeded their bound (the truth is known here)
     t_wall = time.perf_counter()
     for k in range(steps):
         plan: Plan | None = None
@@ -204,6 +205,8 @@ def run_mission(
             else:
                 est = estimate_of(m, k, t_k, 0)  # vision's own message: its covariance
                 bound = dec.error_bound(est.covariance)
+                # (A1) checked against the truth: an error beyond the bound the certificate uses
+                beyond += int(np.any(np.abs(np.asarray(m.state) - plant.state) > bound + 1e-12))
                 solved = dec.plan(np.asarray(m.state, dtype=float), k, bound)
                 plan = dec.plan_message(solved, k, t_k)
                 dec.published()
@@ -233,7 +236,9 @@ def run_mission(
             on_step(k, states[k + 1], cmd, plan, m)
     observer = dec.planner.estimator
     result.observer = {"updates": observer.updates, "violations": observer.violations,
-                       "changes": getattr(observer, "changes", 0)}  # fmt: skip
+                       "changes": getattr(observer, "changes", 0),
+                       "measurements_beyond_bound": beyond}  # fmt: skip
+
     result.frames = meas.frames
 
     result.wall_s = time.perf_counter() - t_wall
