@@ -368,7 +368,6 @@ class Certificate:
     d: int
     condition: Condition
     fraction: float
-
     reason: str
     J: float = 0.0
     sigma: float = 0.5
