@@ -4,7 +4,7 @@
 A sender process streams simplant's camera as a BlueROV2 does (rendered frames of the
 target at 0.9 m, H.264 by libx264 ``ultrafast``, RTP over UDP on loopback, 15 fps, a
 keyframe every 15 frames = a 1 s GOP), each frame numbered in a corner patch, and prints
-its capture times. In this process vision's stream source (services/vision/stream.py) and
+its capture times. In this process vision's stream source (common/video.py) and
 the pose estimator read it as the vision service does:
 
 - **asleep**: nothing is asked of the source for ``--asleep`` s; the receiver thread keeps
@@ -15,7 +15,7 @@ the pose estimator read it as the vision service does:
   between): the time from the wake to an ok estimate, keyframe wait included (a wake
   before the first keyframe waits for it), and how many packets each wake decoded.
 - **latency of a frame**: exposure (the sender's capture time) to arrival of its packet
-  here, from the numbered frames: the minimum is what ``vision.stream_latency_s`` stands
+  here, from the numbered frames: the minimum is what ``stream.latency_s`` stands
   for; and the position error through the codec against the raw rendered frame.
 
 ``python -m bench.bench_stream [--asleep 10] [--awake 10] [--wakes 60]``; nothing asserts.
@@ -96,8 +96,8 @@ def _cpu_rate(fn: Any, seconds: float) -> float:
 
 def run(asleep_s: float = 10.0, awake_s: float = 10.0, wakes: int = 60) -> dict[str, Any]:
     """Run the benchmark and return its figures (see the module docstring)."""
+    from common.video import StreamSettings, StreamSource
     from services.vision.estimator import PoseEstimate, PoseEstimator, use_one_opencv_thread
-    from services.vision.stream import StreamSettings, StreamSource
 
     use_one_opencv_thread()
     cfg = default_config()
@@ -107,7 +107,7 @@ def run(asleep_s: float = 10.0, awake_s: float = 10.0, wakes: int = 60) -> dict[
         [sys.executable, "-m", "bench.bench_stream", "--sender", str(port), str(total)],
         stdout=subprocess.PIPE, text=True,
     )  # fmt: skip
-    src = StreamSource(f"rtp://127.0.0.1:{port}", StreamSettings.from_config(cfg.vision), 640, 480)
+    src = StreamSource(f"rtp://127.0.0.1:{port}", StreamSettings.from_config(cfg.stream), 640, 480)
     est = PoseEstimator(cfg)
     arrivals: dict[int, float] = {}  # packet seq -> arrival, of decoded frames' indices
     decoded_index: list[tuple[int, float]] = []  # (frame index, arrival)
@@ -193,7 +193,7 @@ def run(asleep_s: float = 10.0, awake_s: float = 10.0, wakes: int = 60) -> dict[
         "exposure_to_arrival_ms": stats(delays, 2)
         | {"min": round(min(delays), 2) if delays else float("nan")},
         "position_error_mm": stats([1e3 * e for e in errors], 3),
-        "stream_latency_s_config": cfg.vision.stream_latency_s,
+        "stream_latency_s_config": cfg.stream.latency_s,
         "counters": counters,
     }
 
@@ -214,7 +214,7 @@ def report(res: dict[str, Any]) -> str:
             f" ({w['n']} wakes; packets decoded per wake median"
             f" {res['packets_decoded_per_wake']['median']:g})",
             f"exposure -> arrival min {d['min']:.1f} ms, median {d['median']:.1f}"
-            f" (vision.stream_latency_s = {res['stream_latency_s_config']:g} s)",
+            f" (stream.latency_s = {res['stream_latency_s_config']:g} s)",
             f"position error through the codec median {res['position_error_mm']['median']:.2f} mm",
         ]
     )

@@ -9,9 +9,12 @@ Owns:
   ``[bus.ports]`` and connects to the other three), so one machine needs no router;
   client mode connects to a router; :func:`open_router` opens such a router;
 - :class:`Bus`, the only object a service talks to: :meth:`Bus.publish` encodes a
-  message, :meth:`Bus.subscribe` decodes, counts and drops bad payloads (logged once per
-  key and kind) and never lets an exception or a slow consumer into Zenoh's dispatch
-  thread, :meth:`Bus.watch_liveliness` reports peers appearing and disappearing;
+  message (and stamps it with Zenoh's source info: the session and publisher it came
+  from, a sequence number per publisher), :meth:`Bus.subscribe` decodes, counts and drops
+  bad payloads (logged once per key and kind) and never lets an exception or a slow
+  consumer into Zenoh's dispatch thread (:meth:`Bus.subscribe_with_source` also hands
+  over the sender's session id), :meth:`Bus.watch_liveliness` reports peers appearing
+  and disappearing;
 - :class:`Inbox`, the bounded queue that hands messages from Zenoh's thread to the
   service's own loop without ever blocking the producer.
 
@@ -36,17 +39,10 @@ from typing import Any, Generic, TypeVar
 import zenoh
 
 from common import keys
-from common.config import Bus as BusConfig
-from common.config import Config
+from common.config import BusSection, Config
 from common.messages import (
-    Command,
     DecodeError,
-    Estimate,
-    Frame,
     Message,
-    Plan,
-    PowerCommand,
-    VehicleStatus,
     decode,
     encode,
 )
@@ -76,7 +72,7 @@ class BusError(RuntimeError):
     """The session could not be opened, or a call was made on a closed :class:`Bus`."""
 
 
-def endpoints(bus: BusConfig, service: str) -> tuple[list[str], list[str]]:
+def endpoints(bus: BusSection, service: str) -> tuple[list[str], list[str]]:
     """Return the (listen, connect) Zenoh endpoints of ``service`` under ``bus``.
 
     In client mode the session listens nowhere and connects to ``bus.connect`` (or, if
@@ -101,7 +97,7 @@ def _insert(zc: zenoh.Config, key: str, value: Any) -> None:
     zc.insert_json5(key, json.dumps(value))
 
 
-def _base_config(bus: BusConfig, zenoh_file: str | None = None) -> zenoh.Config:
+def _base_config(bus: BusSection, zenoh_file: str | None = None) -> zenoh.Config:
     """Return the json5 file ``zenoh_file`` (default ``bus.zenoh_config``; none: Zenoh's
     defaults) with our options inserted over it."""
     path = bus.zenoh_config if zenoh_file is None else zenoh_file
@@ -212,22 +208,19 @@ class Subscription:
                 log.debug("undeclare %s: %s", self.key, exc)
 
 
-# Publication QoS per message type: (priority, congestion control, express).
-# Frames may be dropped when the link is congested (a fresher one follows); every other
-# message blocks the publisher until Zenoh's TX queue has room: with "drop", a message
-# queued behind a burst on a busy 2-core host was seen dropped after Zenoh's 1 ms
-# wait_before_drop. A dead link closes its transport, so "block" does not block forever.
-# Express sends at once instead of batching (lower latency for small messages).
-_DROP, _BLOCK = zenoh.CongestionControl.DROP, zenoh.CongestionControl.BLOCK
-_QOS: dict[type[Message], tuple[zenoh.Priority, zenoh.CongestionControl, bool]] = {
-    Frame: (zenoh.Priority.DATA, _DROP, False),
-    Estimate: (zenoh.Priority.INTERACTIVE_HIGH, _BLOCK, True),
-    Plan: (zenoh.Priority.INTERACTIVE_HIGH, _BLOCK, True),
-    PowerCommand: (zenoh.Priority.INTERACTIVE_HIGH, _BLOCK, True),
-    Command: (zenoh.Priority.INTERACTIVE_LOW, _BLOCK, True),
-    VehicleStatus: (zenoh.Priority.DATA, _BLOCK, True),
+# Publication QoS, per topic from the topic table (``keys.TOPICS``): frames may be dropped
+# when the link is congested (a fresher one follows); every other message blocks the
+# publisher until Zenoh's TX queue has room: with "drop", a message queued behind a burst
+# on a busy 2-core host was seen dropped after Zenoh's 1 ms wait_before_drop. A dead link
+# closes its transport, so "block" does not block forever. Express sends at once instead
+# of batching (lower latency for small messages).
+_PRIORITY = {
+    "interactive_high": zenoh.Priority.INTERACTIVE_HIGH,
+    "interactive_low": zenoh.Priority.INTERACTIVE_LOW,
+    "data": zenoh.Priority.DATA,
+    "data_low": zenoh.Priority.DATA_LOW,
 }
-_DEFAULT_QOS = (zenoh.Priority.DATA_LOW, _BLOCK, True)
+_CONGESTION = {"block": zenoh.CongestionControl.BLOCK, "drop": zenoh.CongestionControl.DROP}
 
 
 class Bus:
@@ -246,6 +239,7 @@ class Bus:
         self._lock = threading.Lock()
         self._closed = False
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._sn: collections.Counter[str] = collections.Counter()
         self._subscriptions: list[Subscription] = []
         self._token: zenoh.LivelinessToken | None = None
         self._counts: collections.Counter[str] = collections.Counter()
@@ -258,15 +252,19 @@ class Bus:
     # -- publishing ----------------------------------------------------------------
 
     def publish(self, key: str, msg: Message) -> None:
-        """Encode ``msg`` (msgpack) and put it on ``key``.
+        """Encode ``msg`` (msgpack) and put it on ``key``, with the source info of this
+        session's publisher and its sequence number (:meth:`subscribe_with_source`).
 
         Raises BusError when the bus is closed or Zenoh refuses the put, and DecodeError
         ("size") for a message above its type's size limit.
         """
         data = encode(msg)
         pub = self._publisher(key, type(msg))
+        with self._lock:
+            self._sn[key] += 1
+            sn = self._sn[key]
         try:
-            pub.put(data)
+            pub.put(data, source_info=zenoh.SourceInfo(pub.id, sn))
         except zenoh.ZError as exc:
             raise BusError(f"publish on {key}: {exc}") from exc
         self._count("tx")
@@ -280,15 +278,19 @@ class Bus:
         return bool(getattr(status, "matching", status))
 
     def _publisher(self, key: str, cls: type[Message]) -> zenoh.Publisher:
-        """Return the publisher of ``key``, declared with ``cls``'s QoS on first use."""
+        """Return the publisher of ``key`` (messages of type ``cls``), declared on first use
+        with the topic's QoS (``keys.qos_of``)."""
         with self._lock:
             if self._closed:
                 raise BusError(f"publish on {key} after close")
             pub = self._publishers.get(key)
             if pub is None:
-                priority, congestion, express = _QOS.get(cls, _DEFAULT_QOS)
+                priority, congestion, express = keys.qos_of(key)
                 pub = self.session.declare_publisher(
-                    key, priority=priority, congestion_control=congestion, express=express
+                    key,
+                    priority=_PRIORITY[priority],
+                    congestion_control=_CONGESTION[congestion],
+                    express=express,
                 )
                 self._publishers[key] = pub
             return pub
@@ -303,6 +305,21 @@ class Bus:
         ``callback`` is counted as ``callback_errors`` and logged once per key.
         Returns the :class:`Subscription` (undeclared by :meth:`close` at the latest).
         """
+        return self._subscribe(key, cls, lambda msg, _sample: callback(msg))
+
+    def subscribe_with_source(
+        self, key: str, cls: type[M], callback: Callable[[M, str | None], None]
+    ) -> Subscription:
+        """As :meth:`subscribe`, and hand ``callback`` the Zenoh session id (hex) of the
+        sender too (None when the message carries no source info: a peer that is not a
+        seaservo :class:`Bus`). It tells one publisher's messages from another's: a
+        service's own record (its Health) names its session."""
+        return self._subscribe(key, cls, lambda msg, sample: callback(msg, _source_of(sample)))
+
+    def _subscribe(
+        self, key: str, cls: type[M], deliver: Callable[[M, zenoh.Sample], None]
+    ) -> Subscription:
+        """Declare the subscriber of :meth:`subscribe`: decode, count, then ``deliver``."""
 
         def on_sample(sample: zenoh.Sample) -> None:
             try:
@@ -321,7 +338,7 @@ class Bus:
                 return
             self._count("rx")
             try:
-                callback(msg)
+                deliver(msg, sample)
             except Exception:
                 self._count("callback_errors")
                 self._log_once(key, "callback", f"callback for {key} raised", exc_info=True)
@@ -495,6 +512,12 @@ class Bus:
                 self._alive_watch = watch
                 return
         watch.undeclare()
+
+
+def _source_of(sample: zenoh.Sample) -> str | None:
+    """Return the Zenoh session id (hex) of ``sample``'s publisher, or None if unknown."""
+    info = sample.source_info
+    return None if info is None else str(info.source_id.zid)
 
 
 def open_session(cfg: Config, service: str, *, alive: bool = True) -> Bus:

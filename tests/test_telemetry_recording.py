@@ -16,7 +16,6 @@ from seaservo.recording import entity_rows, mission_from_recording, read_config,
 from services.recorder.telemetry import (
     ENTITY,
     Telemetry,
-    fov_entity,
     input_entity,
     open_stream,
     power_entity,
@@ -51,12 +50,11 @@ def test_sim_recording_has_one_row_per_message(sim_run: tuple[Path, object]) -> 
     assert plans >= 2
     assert rows[ENTITY["vehicle"]] == steps + 1  # truth at k = 0..steps
     assert rows[state_entity("psi", "true")] == steps + 1
-    assert rows[fov_entity("8c")] == steps + 1
+    assert rows[ENTITY["fov"]] == steps + 1  # the 7 margins in one row
     assert rows[ENTITY["plan"]] == plans  # one predicted trajectory per trigger
     assert rows[ENTITY["d_i"]] == plans
     assert rows[ENTITY["solve_ms"]] == plans
-    assert rows[input_entity("r")] == steps  # one command per step
-    assert rows[input_entity("r", "max")] == steps
+    assert rows[input_entity("r")] == steps  # one command per step, with the box (9)
     assert rows[ENTITY["mavlink"]] == steps
     assert rows[ENTITY["estimate"]] == len(result.measured)  # type: ignore[attr-defined]
     assert rows[power_entity("vision")] == 2 * plans  # awake, then asleep, at each trigger
@@ -152,8 +150,9 @@ def test_recorder_shows_the_pilot_the_live_camera_at_a_low_rate(tmp_path: Path) 
         [sys.executable, "-m", "services.recorder", "--config", str(cfg_file), "--rrd", str(rrd)],
         stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
+    t0 = time.monotonic()
     try:
-        time.sleep(6.0)
+        time.sleep(9.0)
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=20.0) == 0, proc.stderr.read() if proc.stderr else ""
     finally:
@@ -162,8 +161,11 @@ def test_recorder_shows_the_pilot_the_live_camera_at_a_low_rate(tmp_path: Path) 
             proc.wait()
         sender.close()
     stats = json.loads(Path(f"{rrd}.stats.json").read_text())
+    ran_s = time.monotonic() - t0
     live = stats["received"].get("live_frames", 0)
-    # ~5 s of keyframes at 1 per s (the GOP) although 4 per s were allowed: keyframes only
-    assert 3 <= live <= 7, stats
+    # keyframes at 1 per s (the GOP) once the recorder has started (a few seconds on a
+    # loaded machine), although 4 per s were allowed: keyframes only, never more than one
+    # per second it ran
+    assert 3 <= live <= ran_s + 1, (ran_s, stats)
     assert stats["logged"]["Frame"] == live
     assert entity_rows(rrd)[ENTITY["image"]] == live

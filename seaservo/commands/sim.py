@@ -4,12 +4,22 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from common.config import TRIGGER_POLICIES, Config
-from seaservo.commands._common import add_mission_arguments, config_from_args, measurer_for
+from seaservo.commands._common import (
+    Progress,
+    add_mission_arguments,
+    config_from_args,
+    error_to,
+    measurer_for,
+    print_json,
+    say,
+    warn,
+)
 
 if TYPE_CHECKING:
+    from seaservo.loop.mission import StepHook
     from seaservo.loop.telemetry import SimTelemetry
 
 HELP = "Run the closed loop in one process; write summary.json, trajectory.csv and plots."
@@ -17,15 +27,36 @@ HELP = "Run the closed loop in one process; write summary.json, trajectory.csv a
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of ``seaservo sim``."""
-    parser.add_argument("--policy", choices=list(TRIGGER_POLICIES), help="trigger policy")
+    parser.add_argument(
+        "--policy",
+        choices=list(TRIGGER_POLICIES),
+        help="trigger policy (default: trigger.policy)",
+    )
     add_mission_arguments(parser, "runs/sim")
     from seaservo.viewer import add_recording_arguments
 
     add_recording_arguments(parser)
 
 
+def progress_hook(cfg: Config, progress: Progress, then: StepHook | None = None) -> StepHook:
+    """Return an ``on_step`` hook of :func:`seaservo.loop.mission.run_mission` that shows
+    the progress (mission time, error to x_d, triggers so far) and then calls ``then``."""
+    triggers = 0
+    dt, x_d = cfg.scenario.dt, cfg.scenario.x_d
+
+    def on_step(k: int, x_next: Any, cmd: Any, plan: Any, measurement: Any) -> None:
+        nonlocal triggers
+        triggers += plan is not None
+        progress.update((k + 1) * dt, error_to(list(x_next), x_d), triggers)
+        if then is not None:
+            then(k, x_next, cmd, plan, measurement)
+
+    return on_step
+
+
 def run(args: argparse.Namespace) -> int:
-    """Run one mission; return 0 when it converged without any constraint violation."""
+    """Run one mission; return 0 when it converged without any constraint violation,
+    1 otherwise."""
     from seaservo.loop.mission import run_mission
     from seaservo.report import print_table, write_run
 
@@ -33,23 +64,33 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args, **overrides)
     measurer = measurer_for(args, cfg)
     telemetry = _telemetry(args, cfg)
+    progress = Progress(cfg.trigger.policy, cfg.scenario.duration_s, quiet=args.quiet)
     if telemetry is None:
-        result = run_mission(cfg, measurer=measurer)
+        result = run_mission(cfg, measurer=measurer, on_step=progress_hook(cfg, progress))
     else:
         try:
-            result = run_mission(cfg, measurer=measurer, on_step=telemetry.on_step)
+            hook = progress_hook(cfg, progress, telemetry.on_step)
+            result = run_mission(cfg, measurer=measurer, on_step=hook)
         finally:
             telemetry.close()
+    progress.done()
     summary = write_run(result, Path(args.out))
-    print_table([summary])
     sk = summary["station_keeping"]
-    if not sk["feasible"]:
-        print(f"warning: x_d cannot be held against the current: {sk['reason']}")
-    print(f"wrote {args.out}/summary.json, trajectory.csv, states.png, triggers.png, inputs.png")
-    if telemetry is not None and not args.no_recording:
-        print(f"wrote {args.out}/recording.rrd (seaservo view {args.out})")
+    if not sk["feasible"] and not args.quiet:
+        warn("sim", f"x_d cannot be held against the current: {sk['reason']}")
     ok = summary["converged"] and summary["max_state_violation"] == 0.0
-    return 0 if ok and summary["max_input_violation"] == 0.0 else 1
+    ok = ok and summary["max_input_violation"] == 0.0
+    if args.json:
+        print_json(summary)
+        return 0 if ok else 1
+    if not args.quiet:
+        print_table([summary])
+    say(
+        args, f"wrote {args.out}/summary.json, trajectory.csv, states.png, triggers.png, inputs.png"
+    )
+    if telemetry is not None and not args.no_recording:
+        say(args, f"wrote {args.out}/recording.rrd (seaservo view {args.out})")
+    return 0 if ok else 1
 
 
 def _telemetry(args: argparse.Namespace, cfg: Config) -> SimTelemetry | None:

@@ -40,7 +40,7 @@ from typing import Final
 
 from common import keys
 from common.bus import Bus, BusError, Inbox, PeerChange
-from common.clock import StepClock, now
+from common.clock import StepClock, now, process_cpu_ms
 from common.config import Config
 from common.messages import Health, Plan, VehicleStatus
 from services.actuator.buffer import PlanBuffer, command_message
@@ -104,7 +104,9 @@ class ActuatorService:
         self.buffer = PlanBuffer(
             cfg.scenario.dt, lim.u_bar, lim.w_bar, lim.r_bar, cfg.actuator.box_tolerance
         )
-        self.inbox: Inbox[_Arrived | PeerChange | _Stop] = Inbox(maxsize=64)
+        self.inbox: Inbox[_Arrived | PeerChange | _Stop] = Inbox(
+            maxsize=keys.inbox_depth("planner", "plan", "actuator")
+        )
         self.stop_event = threading.Event()
         self.clock: StepClock | None = (
             StepClock(cfg.scenario.t0, cfg.scenario.dt) if cfg.scenario.t0 >= 0 else None
@@ -182,7 +184,7 @@ class ActuatorService:
 
     def _report(self) -> None:
         """Publish VehicleStatus (every STATUS_PERIOD_S, and at once when the engagement
-        changes) and Health (every planner.health_period_s); go neutral (and raise the alarm)
+        changes) and Health (every services.health_period_s); go neutral (and raise the alarm)
         when the vehicle is lost or taken from us; handshake again when it is back (and, if
         it was taken, handed over); send the pilot's figures (``mavlink.named_value_hz``)."""
         t = now()
@@ -221,7 +223,7 @@ class ActuatorService:
                 self._next_named = t + self._named_period
                 self.link.send_named_values(self.named_values())
         if t >= self._next_health:
-            self._next_health = t + self.cfg.planner.health_period_s
+            self._next_health = t + self.cfg.services.health_period_s
             taken = self._taken_over and not self._pilot  # with a pilot, not an alarm
             if self._vehicle_lost or self._planner_lost or taken:
                 state = "degraded"
@@ -324,6 +326,7 @@ class ActuatorService:
         counters = {k: int(v) for k, v in self.counters.items()}
         counters["inbox_dropped"] = self.inbox.dropped  # plans / peer changes lost to a flood
         counters.update({f"bus.{k}": v for k, v in self.bus.counters().items()})
+        counters["cpu_ms"] = process_cpu_ms()
         try:
             self.bus.publish(
                 keys.health_key(self.cfg.bus.vehicle_id, "actuator"),

@@ -20,7 +20,7 @@ Without a good estimate in time no plan is published (never one from stale data)
 actuator runs out of controls and goes neutral; the wake is retried at the next step, no
 sooner than ``planner.retry_period_s`` after the failed one. A plan that is ready only
 after its first step has passed is trimmed to the steps still ahead. A Health message with
-the counters goes out every ``planner.health_period_s``. SIGINT / SIGTERM: vision is sent to
+the counters goes out every ``services.health_period_s``. SIGINT / SIGTERM: vision is sent to
 sleep, the liveliness token undeclared and the session closed; exit code 0.
 
 While the actuator reports the vehicle not engaged (``VehicleStatus.engaged`` False: the
@@ -48,7 +48,7 @@ import numpy as np
 
 from common import keys
 from common.bus import Bus, Inbox
-from common.clock import StepClock, now, sleep_until
+from common.clock import StepClock, now, process_cpu_ms, sleep_until
 from common.config import Config
 from common.messages import CAMERA_UNAVAILABLE, Estimate, Health, PowerCommand, VehicleStatus
 from common.service_main import StopEvent, serve
@@ -93,7 +93,9 @@ class PlannerService:
         self.decide = TriggerDecisions(cfg, planner)
         self._lock = threading.Lock()
         self._counts: Counter[str] = Counter()
-        self.estimates: Inbox[Estimate] = Inbox(maxsize=16)
+        self.estimates: Inbox[Estimate] = Inbox(
+            maxsize=keys.inbox_depth("vision", "estimate", "planner")
+        )
         bus.subscribe(keys.estimate_key(self.vid), Estimate, self.estimates.put)
         #: the actuator's last word on the engagement (None: never heard, as with no actuator)
         self.engaged: bool | None = None
@@ -136,6 +138,7 @@ class PlannerService:
             out.update(self._counts)
         out["estimates_dropped"] = self.estimates.dropped
         out.update({f"bus.{name}": n for name, n in self.bus.counters().items()})
+        out["cpu_ms"] = process_cpu_ms()
         return out
 
     def health(self, state: str | None = None) -> Health:
@@ -165,8 +168,8 @@ class PlannerService:
         )
 
     def _health_loop(self) -> None:
-        """Publish Health every ``planner.health_period_s`` until ``stop`` (own thread)."""
-        period = self.cfg.planner.health_period_s
+        """Publish Health every ``services.health_period_s`` until ``stop`` (own thread)."""
+        period = self.cfg.services.health_period_s
         while not self.stop.wait(period):
             try:
                 self.bus.publish(keys.health_key(self.vid, SERVICE), self.health())

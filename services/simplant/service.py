@@ -28,7 +28,7 @@ import numpy as np
 
 from common import keys
 from common.bus import Bus, Inbox
-from common.clock import StepClock, now
+from common.clock import StepClock, now, process_cpu_ms
 from common.config import Config
 from common.messages import Frame, Health, PowerCommand, Truth
 from common.model import nominal_step
@@ -69,7 +69,9 @@ class SimplantService:
                 rtsp=sp.stream_rtsp,
             )
         self.vehicle = ArduSubVehicle(cfg.vehicle)
-        self.requests: Inbox[PowerCommand] = Inbox(maxsize=16)
+        self.requests: Inbox[PowerCommand] = Inbox(
+            maxsize=keys.inbox_depth("vision", "camera", "simplant")
+        )
         bus.subscribe(keys.camera_key(self.vid), PowerCommand, self.requests.put)
         self.camera_on = False
         self.wake_id = 0
@@ -159,7 +161,7 @@ class SimplantService:
         )
 
     def _health(self, t: float) -> None:
-        if t - self._last_health < self.cfg.planner.health_period_s:
+        if t - self._last_health < self.cfg.services.health_period_s:
             return
         self._last_health = t
         counters = dict(self.counters)
@@ -171,6 +173,7 @@ class SimplantService:
             if self.streamer.rtsp is not None:
                 counters["stream.rtsp_playing"] = self.streamer.rtsp.playing
         counters.update({f"bus.{k}": v for k, v in self.bus.counters().items()})
+        counters["cpu_ms"] = process_cpu_ms()
         self.bus.publish(
             keys.health_key(self.vid, SERVICE),
             Health(stamp=t, k=max(-1, self.k), service=SERVICE, state="ok", counters=counters),

@@ -11,7 +11,7 @@ Frame sources (``vision.source``):
 
 - a camera stream (``rtsp://...``, ``rtp://HOST:PORT``, ``sdp:PATH``): H.264 as a
   BlueROV2 sends it, one persistent connection for the whole run
-  (``services.vision.stream``). Asleep, only the compressed packets since the last
+  (``common.video``). Asleep, only the compressed packets since the last
   keyframe are kept, nothing is decoded; at a wake the newest frame is decoded from them.
   A lost stream is reconnected with a backoff; a wake while it is down is answered at once
   with ``Estimate(ok=False, reason="camera_unavailable")`` and an alarm in Health;
@@ -41,17 +41,17 @@ import numpy.typing as npt
 
 from common import keys
 from common.bus import Bus, Inbox
-from common.clock import StepClock, now
+from common.clock import StepClock, now, process_cpu_ms
 from common.config import Config
 from common.messages import CAMERA_UNAVAILABLE, Estimate, Frame, Health, PowerCommand
 from common.service_main import StopEvent, serve
+from common.video import StreamSettings, StreamSource, is_stream_spec
 from services.vision.estimator import (
     PoseEstimate,
     PoseEstimator,
     estimate_message,
     use_one_opencv_thread,
 )
-from services.vision.stream import StreamSettings, StreamSource, is_stream_spec
 
 __all__ = ["VisionService", "frame_image", "main"]
 
@@ -102,8 +102,12 @@ class VisionService:
         self.wake_id = 0
         self.predicted: list[float] | None = None
         self.done = False  # an ok estimate of this wake was sent
-        self.power: Inbox[PowerCommand] = Inbox(maxsize=16)
-        self.frames: Inbox[Frame] = Inbox(maxsize=2)  # only the newest frames matter
+        self.power: Inbox[PowerCommand] = Inbox(
+            maxsize=keys.inbox_depth("planner", "power", "vision")
+        )
+        self.frames: Inbox[Frame] = Inbox(
+            maxsize=keys.inbox_depth("simplant", "frame", "vision")
+        )  # only the newest frames matter
         self.source_kind = cfg.vision.source
         self._source: Any = None
         sc = cfg.scenario
@@ -113,7 +117,7 @@ class VisionService:
         if is_stream_spec(self.source_kind):
             self.stream = StreamSource(
                 self.source_kind,
-                StreamSettings.from_config(cfg.vision),
+                StreamSettings.from_config(cfg.stream),
                 cfg.camera.width,
                 cfg.camera.height,
             )
@@ -319,6 +323,7 @@ class VisionService:
             counters.update({f"stream.{k}": v for k, v in self.stream.counters.items()})
             counters["stream.connected"] = int(self.stream.connected)
         counters.update({f"bus.{k}": v for k, v in self.bus.counters().items()})
+        counters["cpu_ms"] = process_cpu_ms()
         return counters
 
     def _alarms(self) -> list[str]:
@@ -340,7 +345,7 @@ class VisionService:
 
     def _health(self) -> None:
         t = now()
-        if t - self._last_health < self.cfg.planner.health_period_s:
+        if t - self._last_health < self.cfg.services.health_period_s:
             return
         self._last_health = t
         alarms = self._alarms()
@@ -378,7 +383,7 @@ class VisionService:
                     # health period, not per slice: each wake-up of an idle process costs
                     # ~0.3 ms of CPU on the machine of docs/performance.md).
                     # (+1 ms: wake just after the Health is due, not just before it)
-                    due = self._last_health + self.cfg.planner.health_period_s - now()
+                    due = self._last_health + self.cfg.services.health_period_s - now()
                     waited = self.power.get(timeout=min(max(due, 0.0), _ASLEEP_WAIT_MAX_S) + 1e-3)
                     if waited is not None:
                         self._apply_power(waited)
