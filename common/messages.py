@@ -242,6 +242,11 @@ class Plan(Message, tag="plan", kw_only=True):
     ``t_start`` is the time (the sender's monotonic s, the clock of ``stamp``) at which step
     ``k_start`` starts on the planner's step clock, or -1 when the sender does not say (a
     tool, a test): the actuator checks that its own step ``k_start`` starts then too.
+    ``certificate``: the condition that certified the trigger ("decrease", "ultimate",
+    "partial", "none"; "" when unknown), ``certificate_fraction`` I(d_i) / L_Q(d_i) (the
+    share of the nominal decrease the disturbance may take; -1 when undefined),
+    ``current`` the planner's estimate of the current's velocity in G (m/s, 3 entries, or
+    none).
     """
 
     plan_id: int
@@ -254,10 +259,16 @@ class Plan(Message, tag="plan", kw_only=True):
     status: Literal["optimal", "suboptimal", "fallback", "hold"]
     J: float
     t_start: float = -1.0
+    certificate: Literal["", "decrease", "ultimate", "partial", "none"] = ""
+    certificate_fraction: float = -1.0
+    current: list[float] = []
 
     def __post_init__(self) -> None:
         self._check_header()
         _finite("dt", self.dt)
+        _finite("certificate_fraction", self.certificate_fraction)
+        if self.current:
+            _speeds("current", self.current)
         if not 0.0 < self.dt <= 10.0:
             _fail("range", f"dt = {self.dt} outside (0, 10] s")
         if not 1 <= len(self.controls) <= MAX_STEPS:

@@ -86,6 +86,7 @@ class DistributedRecord:
     Health came from (a restarted service has a new one)."""
 
     truth: dict[int, list[float]] = field(default_factory=dict)
+    truth_current: dict[int, list[float]] = field(default_factory=dict)  # m/s, in G
     commands: dict[int, Command] = field(default_factory=dict)
     command_log: list[Command] = field(default_factory=list)  # every Command, in order
     command_sources: list[str | None] = field(default_factory=list)
@@ -103,6 +104,7 @@ class DistributedRecord:
     def on_truth(self, m: Truth) -> None:
         with self.lock:
             self.truth[m.k] = list(m.state)
+            self.truth_current[m.k] = list(m.current)
 
     def on_command(self, m: Command, source: str | None = None) -> None:
         with self.lock:
@@ -268,7 +270,9 @@ def mission_result(cfg: Config, policy: str, rec: DistributedRecord, steps: int)
         triggered[p.k_start] = 1
     t = np.arange(steps + 1, dtype=np.float64) * cfg.scenario.dt
     result = MissionResult(cfg, policy, t, states, controls, triggered)
+    result.currents = np.array([rec.truth_current.get(k + 1, [0.0] * 3) for k in range(steps)])
     result.plans = plans
+
     result.measured = [
         (e.k, np.asarray(e.state, dtype=float)) for e in rec.estimates if e.ok and 0 <= e.k <= steps
     ]

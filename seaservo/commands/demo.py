@@ -13,6 +13,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from common.config import TRIGGER_POLICIES
 from seaservo.commands._common import (
     Progress,
     add_config_arguments,
@@ -32,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of ``seaservo demo``."""
     parser.add_argument(
         "--policy",
-        choices=["periodic", "paper", "selftriggered"],
+        choices=list(TRIGGER_POLICIES),
         help="one policy (default: trigger.policy if a layer sets it, else selftriggered and"
         " periodic, side by side)",
     )

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from common.config import Config
+from common.config import TRIGGER_POLICIES, Config
 from seaservo.commands._common import (
     Progress,
     add_mission_arguments,
@@ -29,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of ``seaservo sim``."""
     parser.add_argument(
         "--policy",
-        choices=["periodic", "paper", "selftriggered"],
+        choices=list(TRIGGER_POLICIES),
         help="trigger policy (default: trigger.policy)",
     )
     add_mission_arguments(parser, "runs/sim")
