@@ -26,7 +26,7 @@ import logging
 import sys
 import threading
 import time
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -87,6 +87,7 @@ class DistributedRecord:
     Health came from (a restarted service has a new one)."""
 
     truth: dict[int, list[float]] = field(default_factory=dict)
+    truth_current: dict[int, list[float]] = field(default_factory=dict)  # m/s, in G
     commands: dict[int, Command] = field(default_factory=dict)
     command_log: list[Command] = field(default_factory=list)  # every Command, in order
     command_sources: list[str | None] = field(default_factory=list)
@@ -106,6 +107,7 @@ class DistributedRecord:
     def on_truth(self, m: Truth) -> None:
         with self.lock:
             self.truth[m.k] = list(m.state)
+            self.truth_current[m.k] = list(m.current)
 
     def on_command(self, m: Command, source: str | None = None) -> None:
         with self.lock:
@@ -273,7 +275,9 @@ def mission_result(cfg: Config, policy: str, rec: DistributedRecord, steps: int)
         triggered[p.k_start] = 1
     t = np.arange(steps + 1, dtype=np.float64) * cfg.scenario.dt
     result = MissionResult(cfg, policy, t, states, controls, triggered)
+    result.currents = np.array([rec.truth_current.get(k + 1, [0.0] * 3) for k in range(steps)])
     result.plans = plans
+
     result.measured = [
         (e.k, np.asarray(e.state, dtype=float)) for e in rec.estimates if e.ok and 0 <= e.k <= steps
     ]
@@ -460,6 +464,7 @@ def run_distributed(
     viewer_url: str | None = None,
     record: DistributedRecord | None = None,
     during: Callable[[ProcessGroup, float], Collection[str]] | None = None,
+    service_env: Mapping[str, Mapping[str, str]] | None = None,
 ) -> dict[str, Any]:
     """Run one distributed mission and return its summary (also written by the caller).
 
@@ -471,6 +476,8 @@ def run_distributed(
     ``during`` (fault injection, tests): called about every 0.1 s of the mission with the
     process group and the mission time (s after step 0); it returns the names of the
     services it has taken down on purpose, which do not count as died.
+    ``service_env``: extra environment variables by service name (tests: the clock of
+    another host, tests/clockshift).
     Raises RuntimeError when a service fails to start or dies during the mission.
     """
     out.mkdir(parents=True, exist_ok=True)
@@ -493,7 +500,8 @@ def run_distributed(
         observer.subscribe(keys.power_key(vid), PowerCommand, rec.on_power)
         observer.subscribe_with_source(keys.health_pattern(vid), Health, rec.on_health)
         observer.watch_liveliness(None, rec.on_peer)
-        specs = [ServiceSpec(n) for n in SERVICES]
+        env = service_env or {}
+        specs = [ServiceSpec(n, env=env.get(n, {})) for n in SERVICES]
         rrd = out / "recording.rrd"
         if recording or viewer_url:
             argv = [sys.executable, "-m", "services.recorder", "--config", str(cfg_path)]

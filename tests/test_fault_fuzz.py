@@ -80,6 +80,9 @@ def _valid(cls: type[Message]) -> Message:
     if cls is Plan:
         return Plan(stamp=0.0, k=0, plan_id=1, k_start=0, dt=0.15, controls=[[0.1, 0.0, 0.0]] * 2,
                     d_i=1, solve_ms=1.0, status="optimal", J=1.0)  # fmt: skip
+    if cls is Command:
+        return Command(stamp=0.0, k=-1, u=0.0, w=0.0, r=0.0, mode="guided", neutral=True,
+                       reason="start")  # fmt: skip
     raise AssertionError(cls)
 
 
@@ -183,8 +186,8 @@ def test_every_service_survives_10000_bad_payloads_per_key(tmp_path: Path) -> No
     plan_key = keys.plan_key(vid)
     plans = bad_plans(2000, cfg.limits.u_bar)
     # the camera streams off the bus (RTP): vision subscribes to its power commands only;
-    # the planner reads actuator/status (engaged)
-    assert len(payloads) == 5 and all(len(v) >= PER_KEY for v in payloads.values())
+    # the planner reads actuator/status (engaged) and actuator/command (its step clock)
+    assert len(payloads) == 6 and all(len(v) >= PER_KEY for v in payloads.values())
     payloads[plan_key] += plans  # 12,000 on the plan key
     print(f"generated {sum(map(len, payloads.values()))} payloads on {len(payloads)} keys in "
           f"{time.perf_counter() - t_gen:.1f} s")  # fmt: skip

@@ -99,7 +99,7 @@ def test_jit_without_compiler_falls_back(
     monkeypatch.setenv("SEASERVO_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.setenv("SEASERVO_CC", str(tmp_path / "no-such-compiler"))
     with caplog.at_level(logging.WARNING, logger="seaservo.planner.ocp"):
-        ocp = OcpSolver(cfg, solver="fatrop", N=5, jit=True)
+        ocp = OcpSolver(cfg, solver="fatrop", N=5, jit=True, codegen=False)
     assert ocp.jit is False
     assert "JIT build failed" in caplog.text
     sol = first_step(ocp, cfg)
@@ -113,7 +113,7 @@ def test_jit_with_unusable_cache_dir_falls_back(
     blocker = tmp_path / "a-file"
     blocker.write_text("not a directory")
     monkeypatch.setenv("SEASERVO_CACHE_DIR", str(blocker / "cache"))
-    ocp = OcpSolver(cfg, solver="ipopt", N=5, jit=True)
+    ocp = OcpSolver(cfg, solver="ipopt", N=5, jit=True, codegen=False)
     assert ocp.jit is False
     assert first_step(ocp, cfg).ok
 
@@ -128,16 +128,17 @@ def test_jit_build_is_cached_outside_the_working_dir_and_agrees(
     monkeypatch.setenv("SEASERVO_CACHE_DIR", str(cache))
     monkeypatch.delenv("SEASERVO_CC", raising=False)
     monkeypatch.chdir(work)
-    ocp = OcpSolver(cfg, solver="fatrop", N=5, jit=True)
+    ocp = OcpSolver(cfg, solver="fatrop", N=5, jit=True, codegen=False)
     assert ocp.jit is True
     libs = sorted(cache.glob("*.so"))
     assert len(libs) == 1
     sol = first_step(ocp, cfg)
     assert sol.ok, sol.status
     assert_feasible(ocp, cfg, sol)
-    plain = first_step(OcpSolver(cfg, solver="fatrop", N=5, jit=False), cfg)
+    plain = first_step(OcpSolver(cfg, solver="fatrop", N=5, jit=False, codegen=False), cfg)
     assert sol.cost == pytest.approx(plain.cost, rel=1e-8)
-    again = OcpSolver(cfg, solver="fatrop", N=5, jit=True)  # loads the cached library
+    # loads the cached library
+    again = OcpSolver(cfg, solver="fatrop", N=5, jit=True, codegen=False)
     assert again.jit is True
     assert sorted(cache.glob("*.so")) == libs
     assert list(work.iterdir()) == []

@@ -1,4 +1,5 @@
-"""``seaservo compare``: periodic, paper (19) and self-triggered on one scenario and seed."""
+"""``seaservo compare``: every trigger rule on one scenario and seed: periodic, the paper's
+(19), the rule of issue 9 (``lipschitz``) and the certified self-triggered default."""
 
 from __future__ import annotations
 
@@ -14,8 +15,8 @@ from seaservo.commands._common import (
     say,
 )
 
-HELP = "Run the three trigger policies on the same scenario and seed, side by side."
-POLICIES = ("periodic", "paper", "selftriggered")
+HELP = "Run every trigger policy on the same scenario and seed, side by side."
+POLICIES = ("periodic", "paper", "lipschitz", "selftriggered")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the three missions; return 0 when all kept the constraints, 1 otherwise."""
+    """Run one mission per policy; return 0 when all kept the constraints, 1 otherwise."""
     from seaservo.commands.sim import progress_hook
     from seaservo.loop.mission import run_mission
     from seaservo.report import print_table, write_comparison, write_run

@@ -53,7 +53,8 @@ class VehicleLink(Protocol):
     ``reconnect`` in progress (and any later one) raise at once: a stop request does not
     wait for a silent vehicle (safe from a signal handler); ``notify`` tells the pilot's
     GCS a change of state (STATUSTEXT, rate-limited); ``send_named_values`` sends figures
-    for the pilot's GCS (NAMED_VALUE_FLOAT).
+    for the pilot's GCS (NAMED_VALUE_FLOAT); ``counters`` returns the link's own counts
+    (what it dropped or ignored of the traffic it received), for the actuator's Health.
     """
 
     mode: str  # "guided" or "manual": how commands go out (Command.mode)
@@ -77,6 +78,8 @@ class VehicleLink(Protocol):
     def notify(self, text: str, severity: int) -> None: ...
 
     def send_named_values(self, values: Mapping[str, float]) -> None: ...
+
+    def counters(self) -> dict[str, int]: ...
 
 
 @dataclass(frozen=True, slots=True)
@@ -175,3 +178,7 @@ class LoggingLink:
 
     def send_named_values(self, values: Mapping[str, float]) -> None:
         """Nothing to send them to."""
+
+    def counters(self) -> dict[str, int]:
+        """Return no counts: nothing is received."""
+        return {}

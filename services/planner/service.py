@@ -9,7 +9,8 @@ Owns the trigger loop of the distributed system in wall time:
 2. wake vision: ``PowerCommand(awake)`` with a new ``wake_id`` on ``planner/power``;
 3. wait up to ``planner.estimate_timeout_s`` for the first ``ok`` Estimate carrying that
    ``wake_id`` (estimates of other wakes are ignored and counted);
-4. predict the estimate forward to the step start, pass it through the jump gate, solve
+4. predict the estimate forward to the step start (with the current estimate), pass it
+   through the jump gate, solve from it with its error bound (the Estimate's covariance)
    and publish the Plan: the open-loop controls
    ``V*(k_i .. k_i + d_i - 1)``, ``k_start = k_i``, ``dt``, the predicted states, ``d_i``;
 5. send vision to sleep (``PowerCommand(asleep, until_k = k_i + d_i)``) and sleep until
@@ -30,7 +31,13 @@ it). A planner that never heard a VehicleStatus (no actuator on a MAVLink link) 
 as it always did.
 
 The mission clock (docs/messages.md "Mission clock"): step 0 starts at ``scenario.t0``
-(monotonic s, written by the launcher), or when the planner is ready if ``t0 < 0``.
+(monotonic s, written by the launcher), or when the planner is ready if ``t0 < 0``; then,
+if an actuator is already flying the mission (its Commands come within
+``planner.join_wait_s``: this planner was restarted), the planner takes the actuator's step
+clock instead (its commands leave at the start of their steps; their stamps are taken to
+the planner's clock through a PeerClock), so that its plans are for the mission's steps.
+Vision's stamps (another host's clock on a tether) are taken to the planner's clock the same
+way, through a PeerClock measured from the estimates' arrivals.
 """
 
 from __future__ import annotations
@@ -40,16 +47,23 @@ import contextlib
 import logging
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 
 import numpy as np
 
 from common import keys
 from common.bus import Bus, Inbox
-from common.clock import StepClock, now, process_cpu_ms, sleep_until
+from common.clock import PeerClock, StepClock, now, process_cpu_ms, sleep_until
 from common.config import Config
-from common.messages import CAMERA_UNAVAILABLE, Estimate, Health, PowerCommand, VehicleStatus
+from common.messages import (
+    CAMERA_UNAVAILABLE,
+    Command,
+    Estimate,
+    Health,
+    PowerCommand,
+    VehicleStatus,
+)
 from common.service_main import StopEvent, serve
 from services.planner.core import Planner
 from services.planner.decisions import TriggerDecisions
@@ -64,6 +78,9 @@ VISION = "vision"
 _WAIT_SLICE_S = 0.1
 #: Consecutive failed wakes after which Health reports an alarm.
 _ALARM_FAILED_WAKES = 5
+#: Longest prediction of an estimate to its step start (s): a frame of the wake is at most
+#: the wake lead plus a frame interval old; a stamp further back is not the frame's.
+_MAX_PREDICTION_S = 1.0
 
 
 def mission_clock(cfg: Config, ready_at: float) -> StepClock:
@@ -95,13 +112,49 @@ class PlannerService:
         self.estimates: Inbox[Estimate] = Inbox(
             maxsize=keys.inbox_depth("vision", "estimate", "planner")
         )
-        bus.subscribe(keys.estimate_key(self.vid), Estimate, self.estimates.put)
+        #: vision's monotonic clock (another host's, on a tether) measured from its estimates
+        self.vision_clock = PeerClock()
+        bus.subscribe(keys.estimate_key(self.vid), Estimate, self._on_estimate)
         #: the actuator's last word on the engagement (None: never heard, as with no actuator)
         self.engaged: bool | None = None
         self._engaged_changed = threading.Event()
         if isinstance(stop, StopEvent):  # a stop ends the hold's wait at once
             stop.on_set(self._engaged_changed.set)
         bus.subscribe(keys.status_key(self.vid), VehicleStatus, self._on_status)
+        #: the actuator's clock and its latest commands (stamp, k): its step clock to join
+        self.actuator_clock = PeerClock()
+        self._commands: deque[tuple[float, int]] = deque(maxlen=32)
+        bus.subscribe(keys.command_key(self.vid), Command, self._on_command)
+
+    def _on_estimate(self, est: Estimate) -> None:
+        """Measure vision's clock by the estimate's arrival, then queue it (Zenoh's thread)."""
+        self.vision_clock.observe(est.stamp, now())
+        self.estimates.put(est)
+
+    def _on_command(self, cmd: Command) -> None:
+        """Note a command of the actuator and when it came (Zenoh's thread)."""
+        self.actuator_clock.observe(cmd.stamp, now())
+        if cmd.k >= 0:
+            with self._lock:
+                self._commands.append((cmd.stamp, cmd.k))
+
+    def mission_in_flight(self, wait_s: float) -> StepClock | None:
+        """Return the step clock of an actuator already flying a mission (on our clock),
+        listening up to ``wait_s`` s for its commands; None when none came (the mission has
+        not started). A command leaves just after its step starts: the earliest of
+        ``stamp - k dt`` over the commands heard, taken to our clock (late by at most the
+        smallest one-way delay), is step 0."""
+        deadline = now() + wait_s
+        while True:
+            with self._lock:
+                heard = list(self._commands)
+            if len(heard) >= 3 or now() >= deadline or self.stop.is_set():
+                break
+            self.stop.wait(0.05)
+        offset = self.actuator_clock.offset
+        if not heard or offset is None:
+            return None
+        return StepClock(min(stamp - offset - k * self.dt for stamp, k in heard), self.dt)
 
     def _on_status(self, status: VehicleStatus) -> None:
         """Note the actuator's engagement (Zenoh's thread: no blocking)."""
@@ -185,6 +238,15 @@ class PlannerService:
         health.start()
         lead = self.cfg.planner.wake_lead_s
         k = 0  # a step already past is caught up below (counted as a late trigger)
+        if self.cfg.scenario.t0 < 0:
+            joined = self.mission_in_flight(self.cfg.planner.join_wait_s)
+            if joined is not None:  # restarted mid-mission: the mission's steps, not ours
+                self.clock = joined
+                k = joined.step_at(now() + lead) + 1
+                self.count("missions_joined")
+                log.info("planner: joined the mission in flight at step %d (the actuator's"
+                         " step clock, its clock %+.3f s from ours)", k,
+                         self.actuator_clock.offset or 0.0)  # fmt: skip
         log.info("planner: t0 = %.3f s (monotonic), first trigger at step %d", self.clock.t0, k)
         try:
             while not self.stop.is_set():
@@ -248,13 +310,14 @@ class PlannerService:
         # The plan starts at the step of the measured frame (normally k itself); a frame
         # taken before that step starts (the wake lead, a stream's frame age) is predicted
         # forward to its start.
+        # The frame's stamp is vision's clock (the vehicle's, on a tether): taken to ours,
+        # and never predicted over more than _MAX_PREDICTION_S (a frame of this wake is
+        # younger: the lead plus a frame interval; an older stamp is a wrong one).
         k_plan = max(k, min(est.k, self.clock.step_now()))
-        x_meas = dec.advance(
-            np.asarray(est.state, dtype=float),
-            est.frame_stamp,
-            self.clock.time_of(k_plan),
-            self.clock,
-        )
+        t_step = self.clock.time_of(k_plan)
+        t_frame = self.vision_clock.to_local(est.frame_stamp)
+        t_frame = max(est.frame_stamp if t_frame is None else t_frame, t_step - _MAX_PREDICTION_S)
+        x_meas = dec.advance(np.asarray(est.state, dtype=float), t_frame, t_step, self.clock)
         verdict = dec.judge(x_meas, k_plan)
         if verdict.verdict != "plan":
             self.count("estimates_rejected_jump")
@@ -269,9 +332,17 @@ class PlannerService:
                 self.cfg.planner.max_jump_rejects + 1,
                 verdict.reason,
             )
-        result = dec.plan(x_meas, k_plan)
+        bound = dec.error_bound(est.covariance, est.frame_stamp, self.clock.time_of(k_plan))
+        result = dec.plan(x_meas, k_plan, bound)
         self.count("solves")
-        self.count({"optimal": "optimal", "fallback": "fallbacks"}.get(result.status, "holds"))
+        names = {"optimal": "optimal", "suboptimal": "candidates_kept", "fallback": "fallbacks"}
+        self.count(names.get(result.status, "holds"))
+        if result.certificate is not None:
+            self.count(f"certificate_{result.certificate.condition}")
+        if result.update is not None:
+            self.count("observer_violations", int(result.update.violated))
+            self.count("observer_changes", int(result.update.changed))
+
         # A plan published after its first step began late is trimmed to the steps still
         # ahead (the actuator refuses a k_start in the past); none left: retry now.
         skip = max(0, self.clock.step_now() - k_plan)
@@ -284,7 +355,8 @@ class PlannerService:
             self.publish_power("asleep", k_plan, wake_id, until_k=next_k)
             return next_k
         try:
-            plan = dec.plan_message(result, est.k, now(), skip)
+            t_start = self.clock.time_of(result.k_start + skip)
+            plan = dec.plan_message(result, est.k, now(), skip, t_start=t_start)
         except ValueError as exc:  # a plan the peers would reject is not sent
             self.count("plans_invalid")
             log.error("step %d: plan not publishable (%s)", k_plan, exc)
