@@ -46,7 +46,8 @@ from services.planner.core import Planner
 from services.planner.ocp import OcpSolver
 from services.simplant.plant import Plant
 
-#: variant name -> (mpc.solver, mpc.jit, nlpsol options over the built-in ones)
+#: variant name -> (mpc.solver, mpc.jit, nlpsol options over the built-in ones); every
+#: variant runs CasADi's solver (``mpc.codegen = false``) but those of :data:`CODEGEN`
 VARIANTS: dict[str, tuple[str, bool, dict[str, Any]]] = {
     "ipopt": ("ipopt", False, {}),
     "ipopt-jit": ("ipopt", True, {}),
@@ -66,7 +67,11 @@ VARIANTS: dict[str, tuple[str, bool, dict[str, Any]]] = {
     "fatrop-mu0.1": ("fatrop", False, {"fatrop.mu_init": 1e-1}),
     "sqp": ("sqp", False, {}),
     "sqp-jit": ("sqp", True, {}),
+    # the whole FATROP solver generated to C (services/planner/codegen.py, mpc.codegen)
+    "fatrop-codegen": ("fatrop", False, {}),
 }
+#: the variants that run the solver generated to C (``mpc.codegen = true``)
+CODEGEN = frozenset({"fatrop-codegen"})
 HORIZONS = (10, 20, 30)
 
 
@@ -120,9 +125,9 @@ def _env(name: str, value: str) -> Iterator[None]:
             os.environ[name] = old
 
 
-def variant_config(cfg: Config, solver: str, jit: bool, N: int) -> Config:
-    """Return ``cfg`` with ``mpc.solver``, ``mpc.jit`` and ``mpc.N`` replaced."""
-    mpc = msgspec.structs.replace(cfg.mpc, solver=solver, jit=jit, N=N)
+def variant_config(cfg: Config, solver: str, jit: bool, N: int, codegen: bool = False) -> Config:
+    """Return ``cfg`` with ``mpc.solver``, ``mpc.jit``, ``mpc.N`` and ``mpc.codegen`` replaced."""
+    mpc = msgspec.structs.replace(cfg.mpc, solver=solver, jit=jit, N=N, codegen=codegen)
     return msgspec.structs.replace(cfg, mpc=mpc)
 
 
@@ -133,20 +138,22 @@ def bench_case(
     N: int,
     repeats: int = 1,
     options: dict[str, Any] | None = None,
+    codegen: bool = False,
 ) -> dict[str, Any]:
-    """Return the figures of one (solver, jit, N, options) case over ``repeats`` loops.
+    """Return the figures of one (solver, jit, N, options, codegen) case over ``repeats``
+    loops.
 
     Times in ms; ``build_s``: OCP solver construction including any compilation or the
-    load of a cached compiled library (s).
+    load of a cached compiled library (s); ``codegen``: the solver generated to C ran.
     """
-    vcfg = variant_config(cfg, solver, jit, N)
+    vcfg = variant_config(cfg, solver, jit, N, codegen)
     planner = Planner(vcfg, policy="periodic")
     if options:
         planner.ocp = OcpSolver(vcfg, options=options)
     ocp = planner.ocp
     build_s = ocp.build_s
     compile_s = None
-    if jit:  # the first construction: compile into an empty cache
+    if jit or codegen:  # the first construction: compile into an empty cache
         with tempfile.TemporaryDirectory() as tmp, _env("SEASERVO_CACHE_DIR", tmp):
             compile_s = round(OcpSolver(vcfg, options=options).build_s, 3)
     dt = vcfg.scenario.dt
@@ -201,6 +208,7 @@ def bench_case(
     return {
         "solver": solver,
         "jit": bool(ocp.jit),
+        "codegen": bool(ocp.codegen),
         "jit_requested": jit,
         "N": N,
         "build_s": round(build_s, 3),
@@ -274,7 +282,10 @@ def stall_probe(n: int = 2400) -> dict[str, float]:
 def chosen_variant(cfg: Config) -> str:
     """Return the name of the variant that ``cfg`` (``mpc.solver``, ``mpc.jit``) selects."""
     for name, (solver, jit, options) in VARIANTS.items():
-        if solver == cfg.mpc.solver and jit == cfg.mpc.jit and not options:
+        codegen = name in CODEGEN
+        if codegen != (cfg.mpc.codegen and cfg.mpc.solver == "fatrop"):
+            continue
+        if solver == cfg.mpc.solver and (codegen or jit == cfg.mpc.jit) and not options:
             return name
     raise ValueError(f"no benchmark variant for solver {cfg.mpc.solver!r}, jit {cfg.mpc.jit}")
 
@@ -297,7 +308,7 @@ def run(
     for name in names:
         solver, jit, options = VARIANTS[name]
         for N in horizons:
-            case = bench_case(cfg, solver, jit, N, repeats, options)
+            case = bench_case(cfg, solver, jit, N, repeats, options, name in CODEGEN)
             case["variant"] = name
             case["options"] = options
             cases.append(case)

@@ -189,9 +189,10 @@ def steady_target(
     along = -float(h_d @ c[:2])  # the current against the heading psi_d (> 0: it pushes back)
     perp = float(s_d @ c[:2])  # to starboard of it
     turn = math.atan2(perp * along, along * along + c0 * c0) if along * along > 0 else 0.0
-    psi = float(np.clip(psi_d + turn, psi_range[0], psi_range[1]))
+    psi = min(max(psi_d + turn, psi_range[0]), psi_range[1])  # np.clip, on floats (lean)
     if psi_prev is not None:
-        psi = float(np.clip(psi, psi_prev - max_turn, psi_prev + max_turn))
+        psi = min(max(psi, psi_prev - max_turn), psi_prev + max_turn)
+    psi = float(psi)
     h = np.array([math.cos(psi), -math.sin(psi)])
     u = -float(h @ c[:2]) / dt
     w = -float(c[2]) / dt
@@ -240,14 +241,16 @@ def lag_after(
     before each step's command (entry 0: ``lag0``), first order with ``tau`` (s): the
     command steps by V_l - V_(l-1) at each step start and the error decays as
     exp(-t / tau); m/s, m/s, rad/s."""
-    out = np.empty((controls.shape[0] + 1, 3))
-    out[0] = lag0
     decay = math.exp(-dt / tau) if tau > 0 else 0.0
-    prev = np.asarray(V_prev, dtype=float)
-    for j in range(controls.shape[0]):
-        out[j + 1] = (out[j] + controls[j] - prev) * decay
-        prev = controls[j]
-    return out
+    e = [float(v) for v in np.asarray(lag0, dtype=float)[:3]]
+    prev = [float(v) for v in np.asarray(V_prev, dtype=float)[:3]]
+    rows = [e]
+    for V in np.asarray(controls, dtype=float).tolist():  # Python floats (lean), same sums
+        e = [(e[0] + V[0] - prev[0]) * decay, (e[1] + V[1] - prev[1]) * decay,
+             (e[2] + V[2] - prev[2]) * decay]  # fmt: skip
+        rows.append(e)
+        prev = V
+    return np.array(rows).reshape(-1, 3)
 
 
 @dataclass(frozen=True)
@@ -264,6 +267,8 @@ class Deviation:
     psi: FloatArray
     other: FloatArray
     radius: FloatArray
+    #: (M+1, 3) the thrust lag's velocity error before each step (:func:`lag_after`)
+    lag: FloatArray = field(default_factory=lambda: np.zeros((1, 3)))
 
 
 def deviation(
@@ -288,36 +293,66 @@ def deviation(
     interval adds tau (|lag0| + sum |V_l - V_(l-1)|) max |psi - psi_0|.
     """
     M = controls.shape[0]
-    dt = s.dt
-    tau = s.tau
-    e = lag_after(controls, V_prev, lag0, tau, dt)
-    S = np.vstack([np.zeros(3), lag0[None, :] + controls - V_prev[None, :]])
-    deficit = tau * np.abs(S - e)  # (M + 1, 3)
-    deficit[0] = 0.0
-    steps = np.abs(np.diff(np.vstack([V_prev, controls]), axis=0))
-    spread = tau * (np.abs(lag0[0]) + np.concatenate([[0.0], np.cumsum(steps[:, 0])]))
-    psi = base[: M + 1, 3] + deficit[:, 2]
-    turn = np.maximum.accumulate(np.abs(states[: M + 1, 3] - states[0, 3])) + psi
-    lag_xy = deficit[:, 0] + spread * turn
-    pos = np.empty((M + 1, 3))
-    other = np.zeros((M + 1, 4))
-    other[:, 3] = deficit[:, 2]
-    pos[0] = base[0, :3]
-    radius = np.empty(M + 1)
-    radius[0] = float(np.linalg.norm(base[0, :3]))
-    err = np.linalg.norm(states - s.x_d, axis=1)
+    dt, tau, fade, sway_bar, drift_bar = s.dt, s.tau, s.sway_scale, s.sway, s.drift
+    decay = math.exp(-dt / tau) if tau > 0 else 0.0
+    # one pass on Python floats (lean: a few dozen numpy calls on (M + 1, 3) arrays cost
+    # more than the arithmetic); the same operations in the same order as the array form
+    U = np.asarray(controls, dtype=float).tolist()
+    X = np.asarray(states, dtype=float)[: M + 1].tolist()
+    B = np.asarray(base, dtype=float)[: M + 1].tolist()
+    l0 = np.asarray(lag0, dtype=float)[:3].tolist()
+    vp = np.asarray(V_prev, dtype=float)[:3].tolist()
+    xd = s.x_d.tolist()
+
+    def norm3(v: list[float]) -> float:
+        return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+
+    def err_of(x: list[float]) -> float:
+        a, b, c, d = x[0] - xd[0], x[1] - xd[1], x[2] - xd[2], x[3] - xd[3]
+        return math.sqrt(a * a + b * b + c * c + d * d)
+
+    e = l0  # the lag before the step (lag_after)
+    prev = vp
+    lag_rows = [l0]
+    psi_l = [B[0][3] + 0.0]
+    rad_l = [norm3(B[0])]
+    pos_rows = [B[0][:3]]
+    other_rows = [[0.0, 0.0, 0.0, 0.0]]
+    psi0, turn_max, cum, lag_abs = X[0][3], 0.0, 0.0, abs(l0[0])
     sway = yaw = 0.0
     for j in range(M):
-        scale = 1.0 if s.sway_scale <= 0 else min(1.0, (err[j] + radius[j] + psi[j]) / s.sway_scale)
-        sway += s.sway * scale
-        yaw += abs(float(controls[j, 0])) * dt * float(psi[j])
-        xy = sway + yaw + lag_xy[j + 1]
-        other[j + 1, :3] = (xy, xy, deficit[j + 1, 1])
+        V = U[j]
+        e = [(e[0] + V[0] - prev[0]) * decay, (e[1] + V[1] - prev[1]) * decay,
+             (e[2] + V[2] - prev[2]) * decay]  # fmt: skip
+        lag_rows.append(e)
+        # the deficit tau |S - e| with S = lag0 + V_j - V_prev
+        d0 = tau * abs(l0[0] + V[0] - vp[0] - e[0])
+        d1 = tau * abs(l0[1] + V[1] - vp[1] - e[1])
+        d2 = tau * abs(l0[2] + V[2] - vp[2] - e[2])
+        cum += abs(V[0] - prev[0])
+        prev = V
+        psi_n = B[j + 1][3] + d2
+        turn_max = max(turn_max, abs(X[j + 1][3] - psi0))
+        lag_xy = d0 + tau * (lag_abs + cum) * (turn_max + psi_n)
+        # the sway's scale depends on the radius before
+        scale = 1.0 if fade <= 0 else min(1.0, (err_of(X[j]) + rad_l[j] + psi_l[j]) / fade)
+        sway += sway_bar * scale
+        yaw += abs(U[j][0]) * dt * psi_l[j]
+        xy = sway + yaw + lag_xy
         n = j + 1
-        drift = n * (n - 1) / 2.0 * s.drift
-        pos[j + 1] = base[j + 1, :3] + drift + other[j + 1, :3]
-        radius[j + 1] = float(np.linalg.norm(base[j + 1, :3])) + drift + xy + deficit[j + 1, 1]
-    return Deviation(pos, psi, other, radius)
+        drift = n * (n - 1) / 2.0 * drift_bar
+        b = B[j + 1]
+        pos_rows.append([b[0] + drift + xy, b[1] + drift + xy, b[2] + drift + d1])
+        other_rows.append([xy, xy, d1, d2])
+        psi_l.append(psi_n)
+        rad_l.append(norm3(b) + drift + xy + d1)
+    return Deviation(
+        np.array(pos_rows),
+        np.array(psi_l),
+        np.array(other_rows),
+        np.array(rad_l),
+        np.array(lag_rows).reshape(-1, 3),
+    )
 
 
 def safe_steps(
@@ -455,10 +490,25 @@ def _extended(
     N = controls.shape[0]
     xs = np.empty((N + extra + 1, 4))
     xs[: N + 1] = states
-    us = np.vstack([controls, np.tile(V_s, (extra, 1))])
-    cc = np.array([c[0], c[1], c[2], 0.0])
-    for j in range(N, N + extra):
-        xs[j + 1] = np.asarray(nominal_step(xs[j], us[j], dt), dtype=float) + cc
+    us = np.empty((N + extra, 3))
+    us[:N], us[N:] = controls, V_s
+    c0, c1, c2 = (float(v) for v in c[:3])
+    x = xs[N].tolist()
+    V = [float(v) for v in V_s[:3]]
+    rows = []
+    if V[2] == 0.0 and extra > 0:  # h holds the heading: the model's steps are constant
+        psi = x[3] + V[2] * dt
+        a0, a1, a2 = V[0] * math.cos(psi) * dt, V[0] * math.sin(psi) * dt, V[1] * dt
+        chi, y, z = x[0], x[1], x[2]
+        for _ in range(extra):  # (3) on Python floats (lean): the same arithmetic
+            chi, y, z = chi + a0 + c0, y - a1 + c1, z + a2 + c2
+            rows.append([chi, y, z, psi])
+    for _ in range(extra - len(rows)):  # on Python floats (lean): the same arithmetic
+        nxt = nominal_step(x, V, dt, math)
+        x = [nxt[0] + c0, nxt[1] + c1, nxt[2] + c2, nxt[3]]
+        rows.append(x)
+    if rows:
+        xs[N + 1 :] = rows
     return xs, us
 
 
@@ -475,6 +525,7 @@ def certify(
     lag0: FloatArray,
     d_max: int,
     s: BoundSettings,
+    base: FloatArray | None = None,
 ) -> Certificate:
     """Return the certificate of the plan (``states`` (N+1, 4), ``controls`` (N, 3), cost
     ``J`` with the current ``c`` (3,) m/step and the target heading ``psi_s`` and input
@@ -486,6 +537,8 @@ def certify(
     measurement as good as this one; the chosen d is the largest with safe and feasible and
     (I(d) <= sigma L_Q(d) or J - L_Q(d) + I(d) <= J_ub); else the safe and feasible d with
     the largest certified decrease L_Q(d) - I(d) > 0 ("partial"); else d = 1, "none".
+    ``base``: the observer's :meth:`~Observer.prediction_bound` at j = 0, 1, ... when the
+    caller has it already (at least D + 2 rows; computed here otherwise).
     """
     N = controls.shape[0]
     D = max(1, min(d_max, N - 1))
@@ -495,7 +548,8 @@ def certify(
     geo = s.geo
     # safe(j): the true states of steps 1..j in X, j = 1..D + 1 (one step beyond d: the
     # candidate's first step, which the next trigger may apply whatever its solve does)
-    base = observer.prediction_bound(np.arange(D + 2))
+    if base is None or base.shape[0] < D + 2:
+        base = observer.prediction_bound(np.arange(D + 2))
     dev = deviation(states[: D + 2], controls[: D + 1], base, V_prev, lag0, s)
     rad = dev.radius[1:]
     g = np.array(state_constraints(states[1 : D + 2].T, geo, rad, np, dev.psi[1:]))
@@ -512,35 +566,39 @@ def certify(
     shift_psi = Kp[:, 3] * nu_psi
     dpsi_s, du_s, dw_s = target_change(c, jump, float(s.x_d[3]), s.c0, dt, s.max_turn_rate * d)
     # the candidate at k_i + d, stage m = 0..N at absolute index d + m
-    m = np.arange(N + 1)[None, :]
-    idx = d[:, None] + m  # (D, N + 1)
-    u_abs = np.concatenate([[0.0], np.cumsum(np.abs(us[:, 0]) * dt)])  # sum_{l<i} |u_l| dt
-    yaw = shift_psi[:, None] * (u_abs[idx] - u_abs[d][:, None])
+    m = np.arange(N + 1)
+    idx = d[:, None] + m[None, :]  # (D, N + 1)
+    u_abs = np.zeros(N + D + 1)  # sum_{l<i} |u_l| dt
+    np.cumsum(np.abs(us[:, 0]) * dt, out=u_abs[1:])
     tail = np.maximum(0, idx - N)  # tail steps (h = V_s) before the stage
-    dev_xy = shift[:, None, :2] + m[..., None] * jump[:, None, :2] + yaw[..., None]
-    dev_xy = dev_xy + (tail * (du_s[:, None] * dt))[..., None]
-    dev_z = shift[:, None, 2] + m * jump[:, None, 2] + tail * (dw_s[:, None] * dt)
-    dev_pos = np.concatenate([dev_xy, dev_z[..., None]], axis=2)  # (D, N + 1, 3)
-    e = xs[idx] - x_s  # nominal errors of the candidate's stages
-    e_pos, e_psi = np.abs(e[..., :3]), np.abs(e[..., 3])
-    W = np.broadcast_to(s.Q, (N + 1, 4)).copy()
-    W[N] = 0.0  # the terminal stage: the full matrix P_f below
-    inc_x = np.sum(W[None, :, :3] * (2 * e_pos * dev_pos + dev_pos**2), axis=2)
-    dev_psi = (shift_psi + dpsi_s)[:, None]  # the heading's shift and the target's change
-    inc_x += W[None, :, 3] * (2 * e_psi * dev_psi + dev_psi**2)
-    in_horizon = idx[:, :N] < N
-    Ve = np.abs(us[idx[:, :N]] - V_s)  # (D, N, 3)
-    dV = np.stack([du_s, dw_s, np.zeros(D)], axis=1)[:, None, :]
-    inc_u = np.sum(s.R * (2 * Ve * dV + dV**2), axis=2) * in_horizon
+    # the deviation of the candidate's stages (D, N + 1, 4): chi, y, z and the heading's
+    # shift with the target's change
+    dev_c = np.empty((D, N + 1, 4))
+    dev_c[..., :3] = shift[:, None, :] + m[None, :, None] * jump[:, None, :]
+    dev_c[..., :2] += (shift_psi[:, None] * (u_abs[idx] - u_abs[d][:, None]))[..., None]
+    dev_c[..., :2] += (tail * (du_s[:, None] * dt))[..., None]
+    dev_c[..., 2] += tail * (dw_s[:, None] * dt)
+    dev_c[..., 3] = (shift_psi + dpsi_s)[:, None]
+    ex = xs - x_s  # nominal errors of the continued plan's stages
+    e = ex[idx]  # those of the candidate's stages
+    W = np.empty((N + 1, 4))
+    W[:N], W[N] = s.Q, 0.0  # the terminal stage: the full matrix P_f below
+    inc_x = np.sum(W * (2 * np.abs(e) * dev_c + dev_c * dev_c), axis=2)
+    # the inputs in the horizon (stages d .. N-1) against the target's change (du_s, dw_s,
+    # none in r): sum over the stages as suffix sums of |V_i - V_s|
+    Ve = np.abs(us[:N, :2] - V_s[:2])  # (N, 2)
+    suffix = np.cumsum(Ve[::-1], axis=0)[::-1][d]  # (D, 2): sum_{i >= d} |V_i - V_s|
+    count = N - d
+    inc_u = s.R[0] * (2 * du_s * suffix[:, 0] + count * du_s * du_s)
+    inc_u += s.R[1] * (2 * dw_s * suffix[:, 1] + count * dw_s * dw_s)
     # terminal: (e + dev)' P_f (e + dev) - e' P_f e <= 2 sum |P_f e| dev + dev' |P_f| dev
     e_N = e[:, N, :]  # (D, 4), signed
-    dev_N = np.concatenate([dev_pos[:, N, :], dev_psi], axis=1)  # (D, 4)
+    dev_N = dev_c[:, N, :]  # (D, 4)
     inc_term = 2 * np.sum(np.abs(e_N @ s.P_f) * dev_N, axis=1)
     inc_term += np.einsum("ja,ab,jb->j", dev_N, np.abs(s.P_f), dev_N)
-    increase_dev = np.sum(inc_x, axis=1) + np.sum(inc_u, axis=1) + inc_term
+    increase_dev = np.sum(inc_x, axis=1) + inc_u + inc_term
 
     # the nominal continuation: the tail's stage costs and terminal cost, minus E(e_N)
-    ex = xs - x_s
     Fq = np.sum(s.Q * ex * ex, axis=1)
     Ex = np.einsum("ja,ab,jb->j", ex, s.P_f, ex)
 

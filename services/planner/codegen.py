@@ -56,8 +56,9 @@ log = logging.getLogger("seaservo.planner.codegen")
 FloatArray = npt.NDArray[np.float64]
 
 #: Flags of the generated solver's build. The generated code keeps one memory slot per
-#: solver instance (CASADI_MAX_NUM_THREADS): 16 OcpSolvers of one OCP can share a library.
-CODEGEN_FLAGS = ("-O2", "-fPIC", "-shared", "-DCASADI_MAX_NUM_THREADS=16")
+#: solver instance (CASADI_MAX_NUM_THREADS): 64 OcpSolvers of one OCP can share a library
+#: (a 65th falls back to CasADi's solver).
+CODEGEN_FLAGS = ("-O2", "-fPIC", "-shared", "-DCASADI_MAX_NUM_THREADS=64")
 
 #: CasADi's UnifiedReturnStatus, by value (the generated FATROP code reports the number).
 _UNIFIED = {
@@ -223,7 +224,7 @@ class GeneratedSolver:
             self._p[:] = p
             rc = self._fn(self._arg, self._res, self._iw, self._w, self._mem)
             self._stats_fn(self._mem, self._stats)
-            success, flag, iters, unified = (int(v) for v in self._stats)
+            success, flag, iters, unified = self._stats
             x, g, f = self._x.copy(), self._g.copy(), float(self._f[0])
         if rc != 0:
             raise RuntimeError(f"the generated solver returned {rc}")

@@ -22,6 +22,7 @@ certificate accounts for the tail cost explicitly).
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -57,11 +58,17 @@ def rollout_with(
     """Return the predictions x_hat(k+j|k), j = 0..n, of the model x+ = f(x, V) + c under
     ``controls`` (n, 3), ``c`` (3,) the current's displacement per step (m); (n + 1, 4)."""
     V = np.asarray(controls, dtype=float).reshape(-1, 3)
-    cc = np.concatenate([np.asarray(c, dtype=float).reshape(3), [0.0]])
+    c0, c1, c2 = np.asarray(c, dtype=float).reshape(3).tolist()
     out = np.empty((V.shape[0] + 1, 4))
     out[0] = np.asarray(x0, dtype=float)
-    for j in range(V.shape[0]):
-        out[j + 1] = np.asarray(nominal_step(out[j], V[j], dt), dtype=float) + cc
+    x = out[0].tolist()
+    rows = []
+    for Vj in V.tolist():  # on Python floats (lean): the same arithmetic
+        nxt = nominal_step(x, Vj, dt, math)
+        x = [nxt[0] + c0, nxt[1] + c1, nxt[2] + c2, nxt[3]]
+        rows.append(x)
+    if rows:
+        out[1:] = rows
     return out
 
 
@@ -183,25 +190,28 @@ class Planner:
         seq = self.applied(k)
         return None if seq is None else seq[0][-1]
 
-    def _history(self, k: int) -> tuple[FloatArray, FloatArray, FloatArray | None, int]:
-        """Return (V_prev, lag0, other, n) at step ``k``: the control applied in step k-1,
-        the lag's velocity error before step k (signed), the sway / heading / lag part (4,)
-        of the last plan's deviation bound at k (None without a last plan, or one too old
-        to predict from), the steps since it."""
+    def _history(
+        self, k: int
+    ) -> tuple[FloatArray, FloatArray, FloatArray | None, int, FloatArray | None]:
+        """Return (V_prev, lag0, other, n, pred) at step ``k``: the control applied in step
+        k-1, the lag's velocity error before step k (signed), the sway / heading / lag part
+        (4,) of the last plan's deviation bound at k (None without a last plan, or one too
+        old to predict from), the steps since it, and the last plan's prediction of the
+        state at k (:meth:`predicted_at`; None without a last plan)."""
         seq = self.applied(k)
         last = self.last
         if seq is None or last is None:
             lag0 = self.bounds.box.copy() if self._planned else np.zeros(3)
-            return np.zeros(3), lag0, None, 0
+            return np.zeros(3), lag0, None, 0, None
         states, controls = seq
         n = controls.shape[0]
-        lag = lag_after(controls, last.previous_control, last.lag, self.bounds.tau, self.dt)
         if n >= last.base.shape[0]:
-            return controls[-1].copy(), lag[-1], None, n
+            lag = lag_after(controls, last.previous_control, last.lag, self.bounds.tau, self.dt)
+            return controls[-1].copy(), lag[-1], None, n, states[-1]
         dev = deviation(
             states, controls, last.base[: n + 1], last.previous_control, last.lag, self.bounds
         )
-        return controls[-1].copy(), lag[-1], dev.other[-1], n
+        return controls[-1].copy(), dev.lag[-1], dev.other[-1], n, states[-1]
 
     # -- plans ---------------------------------------------------------------------------
 
@@ -221,13 +231,16 @@ class Planner:
         if m < 0 or m >= self.N:
             return None
         pr = params or self.ocp.default_params
-        controls = np.tile(pr.V_s, (self.N, 1))
-        controls[: self.N - m] = self.last.controls[m:]
+        controls = np.empty((self.N, 3))
+        controls[: self.N - m], controls[self.N - m :] = self.last.controls[m:], pr.V_s
         return rollout_with(x0, controls, pr.c, self.dt), controls
 
     def _terminal_cost(self, state: FloatArray, psi_s: float) -> float:
-        e = state - np.array([*self.x_d[:3], psi_s])
-        return float(np.sum(self._P * e * e))
+        """Return e' diag(P) e of ``state`` against the target (x_d's position, ``psi_s``)
+        (on Python floats, lean: the same sum in the same order as numpy's)."""
+        x, P, xd = state.tolist(), self._P.tolist(), self.x_d.tolist()
+        e = (x[0] - xd[0], x[1] - xd[1], x[2] - xd[2], x[3] - psi_s)
+        return P[0] * e[0] * e[0] + P[1] * e[1] * e[1] + P[2] * e[2] * e[2] + P[3] * e[3] * e[3]
 
     def plan(
         self, x0: npt.ArrayLike, k: int, error_bound: npt.ArrayLike | None = None
@@ -242,9 +255,8 @@ class Planner:
         """
         y = np.asarray(x0, dtype=float)
         eta = np.zeros(4) if error_bound is None else np.asarray(error_bound, dtype=float)
-        V_prev, lag0, other, n = self._history(k)
+        V_prev, lag0, other, n, pred = self._history(k)
         update: EstimateUpdate | None = None
-        pred = self.predicted_at(k) if other is not None else None
         if pred is not None and other is not None:
             promise = (
                 self.last.certificate.promise() if self.last and self.last.certificate else None
@@ -288,7 +300,7 @@ class Planner:
 
         def certificate_of(states: FloatArray, controls: FloatArray, cost: float) -> Certificate:
             return certify(states, controls, cost, c, psi_s, V_s, eta, self.estimator,
-                           V_prev, lag0, self.d_max, self.bounds)  # fmt: skip
+                           V_prev, lag0, self.d_max, self.bounds, base)  # fmt: skip
 
         if sol.ok:
             self.failures = 0
@@ -296,10 +308,11 @@ class Planner:
             solver_status = sol.status
             if cand is not None:
                 cand_cost = self.ocp.cost_of(cand[0], cand[1], params)
-                applicable = (
+                # whether the candidate can be applied, checked only when it costs less
+                # (lean: the solver's plan mostly costs less than the candidate)
+                if cand_cost < cost and (
                     safe_steps(cand[0][:2], cand[1][:1], base[:2], V_prev, lag0, self.bounds) == 1
-                )
-                if applicable and cand_cost < cost:
+                ):
                     # the certificate's Lyapunov function is the applied plan's cost, which
                     # must not exceed the candidate's: keep the candidate (docs/math.md 8.3)
                     states, controls, cost, status = cand[0], cand[1], cand_cost, "suboptimal"

@@ -127,7 +127,10 @@ class CurrentEstimator:
         self._B = np.concatenate([self._B, np.asarray(bound, dtype=float).reshape(1, 4)])
 
     def _trim(self) -> None:
-        keep = np.max(np.abs(self._V), axis=(1, 2)) * np.max(self._B, axis=1) > _TINY
+        T = self._V.shape[0]
+        keep = np.abs(self._V).reshape(T, 8).max(axis=1) * self._B.max(axis=1) > _TINY
+        if T <= _MAX_TERMS and keep.all():  # nothing to drop (lean: no copies)
+            return
         self._V, self._B = self._V[keep][-_MAX_TERMS:], self._B[keep][-_MAX_TERMS:]
 
     # -- state ---------------------------------------------------------------------------
@@ -253,12 +256,14 @@ class CurrentEstimator:
         # a change the bound may still cover but the filter's own model hardly does: beyond
         # its spread the filter is made fast again; beyond twice its spread the current is
         # taken to have stepped, as when the bound fails (the observer is re-anchored)
-        spread = self.spread(n, eta, w)[:3]
+        Ppp, Ppc = self._predicted(n, w)  # the filter's prediction (lean: once, as spread)
+        spread = np.sqrt(Ppp + eta**2)[:3]
         changed = finite and bool(np.any(np.abs(nu[:3]) > spread))
         stepped = finite and bool(np.any(np.abs(nu[:3]) > 2.0 * spread))
         if changed and not (violated or stepped):  # keep the bound, make the filter fast
             self.changes += 1
             self.P[:, 1, 1] = np.maximum(self.P[:, 1, 1], self._has_c * self.prior**2)
+            Ppp, Ppc = self._predicted(n, w)
         if violated or stepped:
             self.violations += int(violated)
             self.changes += int(not violated)
@@ -275,7 +280,8 @@ class CurrentEstimator:
             self.anchor(ya, eta)
             zeros = np.zeros(4)
             return self.x.copy(), EstimateUpdate(nu, bound, n, zeros, zeros, violated, changed)
-        Kp, Kc = (g.reshape(4) for g in self.gains(n, eta, w))
+        S = Ppp + (eta**2 + 1e-18)  # the gains (:meth:`gains`) of this prediction
+        Kp, Kc = (Ppp / S).reshape(4), (self._has_c * Ppc / S).reshape(4)
         # the current's jump and the state's shift are capped (the same as smaller gains,
         # for which the bound holds too): by max_jump and by the last certificate's promise
         cap_c = (
@@ -286,34 +292,48 @@ class CurrentEstimator:
         Kc = np.minimum(Kc, cap_c / mag)
         Kp = np.minimum(Kp, cap_p / mag)
         # the errors e = estimate - truth: e+ = M e - [1 - K_p, -K_c] s - [0, 1] t + K eta
-        M = np.zeros((4, 2, 2))
-        M[:, 0, 0] = 1 - Kp
-        M[:, 0, 1] = (1 - Kp) * n
-        M[:, 1, 0] = -Kc
-        M[:, 1, 1] = 1 - Kc * n
-        self._V = np.einsum("aij,taj->tai", M, self._V)
-        s_vec = np.stack([-(1 - Kp), Kc], axis=1)  # s = drift over the interval + w
-        t_vec = np.stack([np.zeros(4), -self._has_c], axis=1)  # t = the current's change
-        e_vec = np.stack([Kp, Kc], axis=1)  # the measurement's error
-        drift_sum = self._has_c * n * (n - 1) / 2.0 * self.drift
-        self._add(s_vec, drift_sum + w)
-        self._add(t_vec, self._has_c * n * self.drift)
-        self._add(e_vec, eta)
+        # (M = [[1 - K_p, (1 - K_p) n], [-K_c, 1 - K_c n]] per axis, applied to every term)
+        V0, V1 = self._V[:, :, 0], self._V[:, :, 1]
+        V_new = np.empty_like(self._V)
+        V_new[:, :, 0] = (1 - Kp) * V0 + (1 - Kp) * n * V1
+        V_new[:, :, 1] = -Kc * V0 + (1 - Kc * n) * V1
+        self._V = V_new
+        # three terms at once (:meth:`_add`): s = the drift over the interval + w (its
+        # vector [-(1 - K_p), K_c]), t = the current's change ([0, -1]), the measurement's
+        # error ([K_p, K_c])
+        terms = np.empty((3, 4, 2))
+        terms[0, :, 0], terms[0, :, 1] = -(1 - Kp), Kc
+        terms[1, :, 0], terms[1, :, 1] = 0.0, -self._has_c
+        terms[2, :, 0], terms[2, :, 1] = Kp, Kc
+        bounds = np.empty((3, 4))
+        bounds[0] = self._has_c * n * (n - 1) / 2.0 * self.drift + w
+        bounds[1] = self._has_c * n * self.drift
+        bounds[2] = eta
+        self._V = np.concatenate([self._V, terms])
+        self._B = np.concatenate([self._B, bounds])
         # the estimate and its covariance (Joseph form: valid for the gains actually used)
         self.x = pa + Kp * nu
         self.c4 = self.c4 + Kc * nu
-        F = np.array([[1.0, n], [0.0, 1.0]])
+        # per axis, written out on the (4,) arrays (lean): P- = F P F' + Q_n with
+        # F = [[1, n], [0, 1]]; P = (I - K H) P- (I - K H)' + K R K' with H = [1, 0]
         qp = (w / n) ** 2
         qc = self.q * self._has_c
         R = eta**2 + 1e-18
-        for a in range(4):
-            Qn = np.array(
-                [[n * qp[a] + n**3 * qc[a] / 3, n * n * qc[a] / 2], [n * n * qc[a] / 2, n * qc[a]]]
-            )
-            Pp = F @ self.P[a] @ F.T + Qn
-            K = np.array([Kp[a], Kc[a]])
-            IKH = np.eye(2) - np.outer(K, [1.0, 0.0])
-            self.P[a] = IKH @ Pp @ IKH.T + np.outer(K, K) * R[a]
+        P00, P01, P10, P11 = self.P[:, 0, 0], self.P[:, 0, 1], self.P[:, 1, 0], self.P[:, 1, 1]
+        q01 = n * n * qc / 2
+        A00 = (P00 + n * P10) + (P01 + n * P11) * n + (n * qp + n**3 * qc / 3)
+        A01 = (P01 + n * P11) + q01
+        A10 = (P10 + n * P11) + q01
+        A11 = P11 + n * qc
+        a = 1.0 - Kp  # I - K H = [[a, 0], [-Kc, 1]]
+        M00, M01 = a * A00, a * A01
+        M10, M11 = -Kc * A00 + A10, -Kc * A01 + A11
+        P_new = np.empty((4, 2, 2))
+        P_new[:, 0, 0] = M00 * a + Kp * Kp * R
+        P_new[:, 0, 1] = M00 * -Kc + M01 + Kp * Kc * R
+        P_new[:, 1, 0] = M10 * a + Kc * Kp * R
+        P_new[:, 1, 1] = M10 * -Kc + M11 + Kc * Kc * R
+        self.P = P_new
         self.gain = Kc[:3].copy()
         self.updates += 1
         self._trim()

@@ -331,11 +331,11 @@ class OcpSolver:
         """Return the stage-wise decision vector for ``states`` (N+1, 4), ``controls`` (N, 3)."""
         X = np.asarray(states, dtype=float).reshape(self.N + 1, 4)
         U = np.asarray(controls, dtype=float).reshape(self.N, 3)
-        parts = []
-        for j in range(self.N):
-            parts += [X[j], U[j]]
-        parts.append(X[self.N])
-        return np.concatenate(parts)
+        w = np.empty(7 * self.N + 4)
+        stages = w[: 7 * self.N].reshape(self.N, 7)
+        stages[:, :4], stages[:, 4:] = X[: self.N], U
+        w[7 * self.N :] = X[self.N]
+        return w
 
     def unpack(self, wvec: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Return (states (N+1, 4), controls (N, 3)) from a stage-wise decision vector."""
@@ -360,7 +360,21 @@ class OcpSolver:
         self, states: npt.ArrayLike, controls: npt.ArrayLike, params: OcpParams | None = None
     ) -> float:
         """Return J_N (10a) of a trajectory (states (N+1, 4), controls (N, 3)) with the
-        input target of ``params`` (default: no current)."""
+        target of ``params`` (default: no current), in numpy (the plan call's checks; the
+        NLP's own objective, :meth:`cost_of_nlp`, agrees to rounding)."""
+        pr = params or self.default_params
+        X = np.asarray(states, dtype=float).reshape(self.N + 1, 4)
+        U = np.asarray(controls, dtype=float).reshape(self.N, 3)
+        e = X - np.array([self.x_d[0], self.x_d[1], self.x_d[2], pr.psi_s])
+        dU = U - pr.V_s
+        e_N = e[self.N]
+        stage = float(np.sum(e[: self.N] ** 2 @ self._Q) + np.sum(dU**2 @ self._R))
+        return stage + float(e_N @ self.P_terminal @ e_N)
+
+    def cost_of_nlp(
+        self, states: npt.ArrayLike, controls: npt.ArrayLike, params: OcpParams | None = None
+    ) -> float:
+        """Return J_N (10a) of a trajectory as the NLP's objective evaluates it (CasADi)."""
         wv = self.pack(states, controls)
         return float(self._cost_fn(wv, self._p(np.zeros(4), 0.0, params)))
 
@@ -449,14 +463,14 @@ class OcpSolver:
         solve_ms = (time.perf_counter() - t0) * 1000.0
         n = self.N
         stages = wv[: 7 * n].reshape(n, 7)
-        states = np.vstack([stages[:, :4], wv[7 * n :][None, :]])
-        controls = np.clip(stages[:, 4:], -self.bounds, self.bounds)
-        finite = bool(np.all(np.isfinite(wv)))
+        states = np.empty((n + 1, 4))
+        states[:n], states[n] = stages[:, :4], wv[7 * n :]
+        controls = np.minimum(np.maximum(stages[:, 4:], -self.bounds), self.bounds)  # np.clip
+        finite = bool(np.isfinite(wv).all())
         budget = self.cfg.mpc.time_budget_ms
         ok = success and finite and solve_ms <= budget
         if ok and gv is not None:
-            viol = float(np.max(np.maximum(self._lbg - gv, gv - self._ubg)))
-            if viol > 1e-5:
+            if (self._lbg - gv).max() > 1e-5 or (gv - self._ubg).max() > 1e-5:
                 ok, status = False, f"{status} (constraint violation)"
         elif success and solve_ms > budget:
             status = f"{status} (over time budget)"
