@@ -34,7 +34,9 @@ demo: $(STAMP)
 compare: $(STAMP)
 	$(VENV)/bin/seaservo compare --out runs/compare
 
+# the anchors need the optional 'bench' extra (do-mpc); without it their row is skipped
 bench: $(STAMP)
+	$(PY) -m pip install --quiet -e '.[dev,bench]' || echo "bench: the 'bench' extra (do-mpc) could not be installed: its anchor is skipped"
 	$(PY) -m bench
 
 # One hour of the distributed mission with the fault table scheduled through it (not in

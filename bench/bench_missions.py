@@ -59,6 +59,10 @@ from seaservo.report import build_summary
 from services.planner.core import Planner, PlanResult
 
 POLICIES = ("periodic", "selftriggered")
+#: the processes that run on the vehicle's companion computer (docs/deploy.md)
+VEHICLE_PROCESSES = ("vision", "planner", "actuator")
+#: the figure of the vehicle side's CPU (:func:`draw_vehicle_cpu`)
+VEHICLE_PLOT = Path(__file__).resolve().parents[1] / "docs" / "vehicle_cpu.png"
 #: (current_mean, current_bar) in m/s
 CURRENTS = ((0.03, 0.035), (0.015, 0.0175))
 #: the run of record (issue 15): ten seeds
@@ -357,13 +361,43 @@ def distributed(seed: int, duration_s: float, current: tuple[float, float]) -> d
             "time_to_5cm_s": s["time_to_5cm_s"],
             "cpu_s": cpu,
             "cpu_vision_planner_s": round(cpu.get("vision", 0.0) + cpu.get("planner", 0.0), 3),
+            # the vehicle side: what runs on the companion computer (docs/deploy.md)
+            "cpu_vehicle_s": round(sum(cpu.get(n, 0.0) for n in VEHICLE_PROCESSES), 3),
         }
     p, st = out["periodic"], out["selftriggered"]
     out["ratio"] = {
         key: round(st[key] / p[key], 4) if p[key] else float("nan")
-        for key in ("solves", "frames", "cpu_vision_planner_s")
+        for key in ("solves", "frames", "cpu_vision_planner_s", "cpu_vehicle_s")
     }
     return out
+
+
+def draw_vehicle_cpu(d: dict[str, Any], path: Path) -> None:
+    """Draw the vehicle side's process CPU (vision, planner, actuator and their sum) of the
+    distributed missions ``d`` (:func:`distributed`), periodic against self-triggered, as a
+    PNG at ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [*VEHICLE_PROCESSES, "vehicle side"]
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    width = 0.38
+    for i, policy in enumerate(POLICIES):
+        cpu = d[policy]["cpu_s"]
+        values = [cpu.get(n, 0.0) for n in VEHICLE_PROCESSES] + [d[policy]["cpu_vehicle_s"]]
+        xs = [j + (i - 0.5) * width for j in range(len(names))]
+        bars = ax.bar(xs, values, width, label=f"{policy} ({d[policy]['solves']} solves)")
+        ax.bar_label(bars, fmt="%.1f", fontsize=8)
+    ax.set_xticks(range(len(names)), names)
+    ax.set_ylabel(f"process CPU s over {d['periodic']['duration_s']:.0f} s")
+    ratio = d["ratio"]["cpu_vehicle_s"]
+    ax.set_title(f"Vehicle-side CPU, demo mission: self-triggered / periodic = {ratio:.3f}")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def run(
@@ -414,6 +448,9 @@ def run(
         out["current_step"] = current_step(seeds[:STEP_SEEDS], duration_s)
     if with_distributed:
         out["distributed"] = distributed(seeds[0], distributed_s, currents[0])
+        with contextlib.suppress(ImportError):  # matplotlib: the topside's (dev installs it)
+            draw_vehicle_cpu(out["distributed"], VEHICLE_PLOT)
+            out["distributed"]["plot"] = f"docs/{VEHICLE_PLOT.name}"
     out["machine"]["loadavg_after"] = [round(v, 2) for v in os.getloadavg()]
     return out
 
@@ -440,6 +477,27 @@ def report(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _only_distributed(args: argparse.Namespace, argv: list[str] | None) -> int:
+    """Run only the distributed missions, draw :data:`VEHICLE_PLOT` and put them in the
+    saved ``bench_missions`` result (its other parts stay)."""
+    from bench.util import RESULTS, merge_results
+
+    d = distributed(1, args.duration, CURRENTS[0])
+    d["command"] = " ".join(["python -m bench.bench_missions", *(argv or sys.argv[1:])])
+    d["machine"] = machine_info()
+    draw_vehicle_cpu(d, VEHICLE_PLOT)
+    d["plot"] = f"docs/{VEHICLE_PLOT.name}"
+    for policy in POLICIES:
+        print(f"distributed {policy}: {d[policy]}")
+    print(f"distributed ratio {d['ratio']}; figure {d['plot']}")
+    if not args.no_save:
+        saved = (
+            json.loads(RESULTS.read_text()).get("bench_missions", {}) if RESULTS.exists() else {}
+        )
+        merge_results(RESULTS, {"bench_missions": {**saved, "distributed": d}})
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command line: run, print and merge into bench/results.json."""
     ap = argparse.ArgumentParser(prog="python -m bench.bench_missions", description=__doc__)
@@ -450,7 +508,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-save", action="store_true", help="do not write bench/results.json")
     ap.add_argument("--set", action="append", default=[], help="section__key=value override")
     ap.add_argument("--key", default="", help="save as bench_missions_<KEY>")
+    ap.add_argument(
+        "--only-distributed",
+        action="store_true",
+        help="only the distributed runs (and the vehicle-CPU figure): replaces the saved "
+        "result's 'distributed' part",
+    )
     args = ap.parse_args(argv)
+    if args.only_distributed:
+        return _only_distributed(args, argv)
     result = run(
         tuple(range(1, args.seeds + 1)),
         duration_s=args.duration,

@@ -103,9 +103,11 @@ def config_variant(name: str, cfg: Config, **mpc: Any) -> Variant:
     return name, lambda: Planner(vcfg, policy="periodic")
 
 
-def interleaved(variants: Sequence[Variant], repeats: int = 2) -> dict[str, Any]:
+def interleaved(
+    variants: Sequence[Variant], repeats: int = 2, steps: int | None = None
+) -> dict[str, Any]:
     """Return the figures of the plan call of every variant over ``repeats`` closed loops
-    of the reference mission (see the module docstring), each loop with fresh planners.
+    of the reference mission (its first ``steps``; default all), each with fresh planners.
 
     Per variant: ``plan_ms`` and ``plan_cpu_ms`` (the whole call), ``solve_ms``,
     ``rest_ms`` (plan minus solve, per call), ``ratio`` (median plan_ms over the first
@@ -113,7 +115,7 @@ def interleaved(variants: Sequence[Variant], repeats: int = 2) -> dict[str, Any]
     the first variant's, m/s or rad/s), ``status_differs`` (plans whose status or d differ).
     """
     cfg = default_config()
-    steps = round(cfg.scenario.duration_s / cfg.scenario.dt)
+    steps = steps or round(cfg.scenario.duration_s / cfg.scenario.dt)
     names = [name for name, _ in variants]
     rec: dict[str, dict[str, list[float]]] = {
         n: {"wall": [], "cpu": [], "solve": []} for n in names
@@ -153,14 +155,14 @@ def interleaved(variants: Sequence[Variant], repeats: int = 2) -> dict[str, Any]
     out: dict[str, Any] = {}
     for name in names:
         r = rec[name]
-        wall, solve = np.asarray(r["wall"]), np.asarray(r["solve"])
+        walls, solves = np.asarray(r["wall"]), np.asarray(r["solve"])
         out[name] = {
             "codegen": codegen.get(name, False),
             "plan_ms": stats(r["wall"]),
             "plan_cpu_ms": stats(r["cpu"]),
             "solve_ms": stats(r["solve"]),
-            "rest_ms": stats(list(wall - solve)),
-            "ratio": round(float(np.median(wall) / np.median(first["wall"])), 3),
+            "rest_ms": stats(list(walls - solves)),
+            "ratio": round(float(np.median(walls) / np.median(first["wall"])), 3),
             "ratio_cpu": round(float(np.median(r["cpu"]) / np.median(first["cpu"])), 3),
             "max_du0": du[name],
             "status_differs": differs[name],
@@ -175,7 +177,7 @@ def interleaved(variants: Sequence[Variant], repeats: int = 2) -> dict[str, Any]
     }
 
 
-def run(baseline: str | None = None, repeats: int = 2) -> dict[str, Any]:
+def run(baseline: str | None = None, repeats: int = 2, steps: int | None = None) -> dict[str, Any]:
     """Return :func:`interleaved` of the variants (with ``baseline`` first when given)."""
     info = machine_info()
     cfg = default_config()
@@ -187,7 +189,7 @@ def run(baseline: str | None = None, repeats: int = 2) -> dict[str, Any]:
             config_variant("casadi", cfg, codegen=False),
             config_variant("generated", cfg, codegen=True),
         ]
-        result = interleaved(variants, repeats)
+        result = interleaved(variants, repeats, steps)
     result["machine"] = info
     result["baseline_rev"] = baseline
     return result

@@ -160,6 +160,11 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
             ("distributed, 1 seed: CPU vision + planner processes self / periodic",
              dist["cpu_vision_planner_s"], 0.35, "ratio")
         )  # fmt: skip
+        if "cpu_vehicle_s" in dist:
+            rows.append(
+                ("distributed, 1 seed: vehicle-side CPU (vision + planner + actuator) "
+                 "self / periodic (issue 17)", dist["cpu_vehicle_s"], 0.15, "ratio")
+            )  # fmt: skip
     rows += issue15_targets(results.get("bench_missions", {}))
     out = []
     for name, value, limit, unit in rows:
@@ -537,9 +542,10 @@ def missions_section(res: dict[str, Any]) -> str:
             "the message handling.",
             "",
             "| policy | load at start | solves | frames | CPU vision s | CPU planner s "
-            "| CPU simplant s | CPU actuator s | vision + planner s | final error cm "
+            "| CPU simplant s | CPU actuator s | vision + planner s "
+            "| vehicle side (vision + planner + actuator) s | final error cm "
             "| time to 5 cm s |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for policy in ("periodic", "selftriggered"):
             a = d[policy]
@@ -548,13 +554,18 @@ def missions_section(res: dict[str, Any]) -> str:
                 f"| {policy} | {_f(a['load1_before'])} | {a['solves']} | {a['frames']} "
                 f"| {_f(c.get('vision'))} | {_f(c.get('planner'))} | {_f(c.get('simplant'))} "
                 f"| {_f(c.get('actuator'))} | {_f(a['cpu_vision_planner_s'])} "
+                f"| {_f(a.get('cpu_vehicle_s'))} "
                 f"| {_f(100 * a['final_error_m'])} | {_f(a['time_to_5cm_s'], 1)} |"
             )
         r = d["ratio"]
         rows.append(
             f"| **self / periodic** | | {_f(r['solves'], 3)} | {_f(r['frames'], 3)} | | | | "
-            f"| **{_f(r['cpu_vision_planner_s'], 3)}** | | |"
+            f"| **{_f(r['cpu_vision_planner_s'], 3)}** | **{_f(r.get('cpu_vehicle_s'), 3)}** "
+            "| | |"
         )
+        if d.get("plot"):
+            name = Path(d["plot"]).name
+            rows += ["", f"![vehicle-side CPU, periodic against self-triggered]({name})"]
     return "\n".join(rows)
 
 
@@ -643,8 +654,69 @@ def sweep_section(res: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
+def _load_span(res: dict[str, Any]) -> str:
+    load = res.get("load1") or []
+    return f"{_f(load[0])} -> {_f(load[-1])}" if load else "-"
+
+
+def plan_section(res: dict[str, Any]) -> str:
+    """Return the plan call's table (``bench_plan``: variants interleaved on the same
+    states, ms and ratios to the first variant)."""
+    m = res.get("machine", {})
+    first = res["order"][0]
+    rows = [
+        f"`{res.get('command', 'python -m bench.bench_plan')}` at {m.get('date', '-')}, "
+        f"load {_load_span(res)}: the whole `Planner.plan` call (periodic policy, "
+        f"{res['steps']} states x {res['repeats']} closed loops), the variants interleaved "
+        f"call by call on the same states; ratio = median over `{first}`'s median.",
+        "",
+        "| variant | plan median ms | p95 | CPU median | solve median | rest median "
+        "| ratio | CPU ratio | max diff of the first control | plans that differ |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name in res["order"]:
+        v = res["variants"][name]
+        rows.append(
+            f"| {name} | {_f(v['plan_ms']['median'], 3)} | {_f(v['plan_ms']['p95'])} "
+            f"| {_f(v['plan_cpu_ms']['median'], 3)} | {_f(v['solve_ms']['median'], 3)} "
+            f"| {_f(v['rest_ms']['median'], 3)} | {_f(v['ratio'], 3)} "
+            f"| {_f(v['ratio_cpu'], 3)} | {v['max_du0']:.1e} | {v['status_differs']} |"
+        )
+    return "\n".join(rows)
+
+
+def anchors_section(res: dict[str, Any]) -> str:
+    """Return the anchors' table (``bench_anchors``: other tools on seaservo's OCP, the
+    same instances interleaved, ms and ratios to seaservo's generated FATROP)."""
+    m = res.get("machine", {})
+    rows = [
+        f"`{res.get('command', 'python -m bench.bench_anchors')}` at {m.get('date', '-')}, "
+        f"load {_load_span(res)}: the {res['instances']} OCPs (N = {res['N']}) the planner "
+        "solved along the reference mission, every solver on every one in turn, each warm "
+        "started from its own previous solution; ratio = median over seaservo's median.",
+        "",
+        "| solver | version | median ms | p95 | ratio | converged | max diff of the first "
+        "control | max violation of the OCP's constraints |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name in res["order"]:
+        v = res["solvers"][name]
+        rows.append(
+            f"| {name} | {v['version']} | {_f(v['solve_ms']['median'])} "
+            f"| {_f(v['solve_ms']['p95'])} | {_f(v['ratio'])} "
+            f"| {v['converged']} / {res['instances']} | {v['max_du0']:.1e} "
+            f"| {v['max_violation']:.1e} |"
+        )
+    for name, why in res.get("skipped", {}).items():
+        rows.append(f"| {name} | - | - | - | - | skipped: {why} | - | - |")
+    return "\n".join(rows)
+
+
 SECTIONS: tuple[tuple[str, str, Callable[[dict[str, Any]], str]], ...] = (
     ("bench_nmpc", "NMPC solve time, chosen solver", nmpc_section),
+    ("bench_plan_baseline", "The plan call against today's (issue 17)", plan_section),
+    ("bench_plan", "The plan call: CasADi's FATROP against the generated one", plan_section),
+    ("bench_anchors", "Anchors: other MPC tools on the same OCPs", anchors_section),
     ("bench_vision", "Vision: render, detection + pose", vision_section),
     ("bench_bus", "Zenoh message latency, one host", bus_section),
     ("bench_stream", "Camera stream: vision asleep and awake", stream_section),

@@ -6,7 +6,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from bench import bench_missions, bench_nmpc, bench_stream, bench_sweep, report
+from bench import (
+    bench_anchors,
+    bench_missions,
+    bench_nmpc,
+    bench_plan,
+    bench_stream,
+    bench_sweep,
+    report,
+)
 from bench.__main__ import discover
 from bench.util import merge_results
 
@@ -15,7 +23,7 @@ def test_every_bench_module_is_discovered() -> None:
     names = discover()
     for name in (
         "bench_nmpc", "bench_vision", "bench_missions", "bench_sweep", "bench_trigger",
-        "bench_stream",
+        "bench_stream", "bench_plan", "bench_anchors",
     ):  # fmt: skip
         assert name in names
 
@@ -62,3 +70,17 @@ def test_stream_bench_tiny_and_its_table() -> None:
     assert "asleep / awake" in table and "wake -> ok estimate" in table
     names = [t["target"] for t in report.targets({"bench_stream": res})]
     assert any("asleep / awake" in n for n in names)
+
+
+def test_plan_bench_against_a_revision_and_the_anchors_tiny() -> None:
+    plan = bench_plan.run(baseline="HEAD", repeats=1, steps=6)
+    assert plan["order"] == ["baseline", "casadi", "generated"]
+    assert all(v["plan_ms"]["n"] == 6 for v in plan["variants"].values())
+    assert plan["variants"]["baseline"]["ratio"] == 1.0
+    assert "| baseline |" in report.plan_section(plan)
+    anchors = bench_anchors.run(steps=4)
+    assert anchors["instances"] == 4 and "seaservo" in anchors["order"]
+    assert anchors["solvers"]["seaservo-casadi"]["max_du0"] < 1e-6  # the same OCP, solved
+    for name in ("do-mpc", "acados"):  # either measured or skipped, with the reason said
+        assert (name in anchors["solvers"]) != (name in anchors["skipped"])
+    assert "| seaservo |" in report.anchors_section(anchors)
