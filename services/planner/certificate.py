@@ -23,6 +23,7 @@ Units: m, rad, m/s, rad/s, cost units; arrays per step j of the interval.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
@@ -120,6 +121,11 @@ class BoundSettings:
     max_jump: float = math.inf
     max_turn_rate: float = math.inf
     psi_range: tuple[float, float] = (-math.pi / 2, math.pi / 2)
+
+    @functools.cached_property
+    def abs_P_f(self) -> FloatArray:
+        """|P_f| elementwise (the certificate's terminal increase), computed once."""
+        return np.abs(self.P_f)
 
     @classmethod
     def from_config(cls, cfg: Config, J_ub: float) -> BoundSettings:
@@ -313,18 +319,15 @@ def deviation(
 
     e = l0  # the lag before the step (lag_after)
     prev = vp
-    lag_rows = [l0]
-    psi_l = [B[0][3] + 0.0]
-    rad_l = [norm3(B[0])]
-    pos_rows = [B[0][:3]]
-    other_rows = [[0.0, 0.0, 0.0, 0.0]]
+    # one row per step: pos (3), other (4), psi, radius, lag (3); one array at the end
+    psi_j, rad_j = B[0][3] + 0.0, norm3(B[0])
+    rows = [[B[0][0], B[0][1], B[0][2], 0.0, 0.0, 0.0, 0.0, psi_j, rad_j, *l0]]
     psi0, turn_max, cum, lag_abs = X[0][3], 0.0, 0.0, abs(l0[0])
     sway = yaw = 0.0
     for j in range(M):
         V = U[j]
         e = [(e[0] + V[0] - prev[0]) * decay, (e[1] + V[1] - prev[1]) * decay,
              (e[2] + V[2] - prev[2]) * decay]  # fmt: skip
-        lag_rows.append(e)
         # the deficit tau |S - e| with S = lag0 + V_j - V_prev
         d0 = tau * abs(l0[0] + V[0] - vp[0] - e[0])
         d1 = tau * abs(l0[1] + V[1] - vp[1] - e[1])
@@ -335,24 +338,18 @@ def deviation(
         turn_max = max(turn_max, abs(X[j + 1][3] - psi0))
         lag_xy = d0 + tau * (lag_abs + cum) * (turn_max + psi_n)
         # the sway's scale depends on the radius before
-        scale = 1.0 if fade <= 0 else min(1.0, (err_of(X[j]) + rad_l[j] + psi_l[j]) / fade)
+        scale = 1.0 if fade <= 0 else min(1.0, (err_of(X[j]) + rad_j + psi_j) / fade)
         sway += sway_bar * scale
-        yaw += abs(U[j][0]) * dt * psi_l[j]
+        yaw += abs(V[0]) * dt * psi_j
         xy = sway + yaw + lag_xy
         n = j + 1
         drift = n * (n - 1) / 2.0 * drift_bar
         b = B[j + 1]
-        pos_rows.append([b[0] + drift + xy, b[1] + drift + xy, b[2] + drift + d1])
-        other_rows.append([xy, xy, d1, d2])
-        psi_l.append(psi_n)
-        rad_l.append(norm3(b) + drift + xy + d1)
-    return Deviation(
-        np.array(pos_rows),
-        np.array(psi_l),
-        np.array(other_rows),
-        np.array(rad_l),
-        np.array(lag_rows).reshape(-1, 3),
-    )
+        psi_j, rad_j = psi_n, norm3(b) + drift + xy + d1
+        rows.append([b[0] + drift + xy, b[1] + drift + xy, b[2] + drift + d1,
+                     xy, xy, d1, d2, psi_j, rad_j, *e])  # fmt: skip
+    out = np.array(rows)
+    return Deviation(out[:, 0:3], out[:, 7], out[:, 3:7], out[:, 8], out[:, 9:12])
 
 
 def safe_steps(
@@ -512,6 +509,26 @@ def _extended(
     return xs, us
 
 
+@functools.lru_cache(maxsize=16)
+def _grid(
+    N: int, D: int, Q: bytes
+) -> tuple[npt.NDArray[np.int_], npt.NDArray[np.int_], npt.NDArray[np.int_],
+           npt.NDArray[np.int_], FloatArray]:  # fmt: skip
+    """Return the index arrays of :func:`certify` for the horizon ``N`` and D candidates
+    (computed once, read only): d = 1..D, the candidate's stages m = 0..N, their absolute
+    indices d + m (D, N + 1), the tail steps (h = V_s) before each, and the stage weights
+    W (N + 1, 4): diag Q (``Q`` as bytes) at stages 0..N-1, 0 at N (the terminal's P_f)."""
+    d = np.arange(1, D + 1)
+    m = np.arange(N + 1)
+    idx = d[:, None] + m[None, :]
+    tail = np.maximum(0, idx - N)
+    W = np.zeros((N + 1, 4))
+    W[:N] = np.frombuffer(Q, dtype=np.float64)
+    for a in (d, m, idx, tail, W):
+        a.flags.writeable = False
+    return d, m, idx, tail, W
+
+
 def certify(
     states: FloatArray,
     controls: FloatArray,
@@ -555,7 +572,7 @@ def certify(
     g = np.array(state_constraints(states[1 : D + 2].T, geo, rad, np, dev.psi[1:]))
     safe_all = np.logical_and.accumulate(np.min(g, axis=0) >= 0.0)  # (D + 1,)
     safe = safe_all[:D]
-    d = np.arange(1, D + 1)
+    d, m, idx, tail, W = _grid(N, D, s.Q.tobytes())
     # the next trigger: its innovation, the observer's update (the next measurement as good
     # as this one), the shift of the candidate's start and the current's jump
     nu = eta[:3][None, :] + dev.pos[1 : D + 1]  # (D, 3)
@@ -566,11 +583,8 @@ def certify(
     shift_psi = Kp[:, 3] * nu_psi
     dpsi_s, du_s, dw_s = target_change(c, jump, float(s.x_d[3]), s.c0, dt, s.max_turn_rate * d)
     # the candidate at k_i + d, stage m = 0..N at absolute index d + m
-    m = np.arange(N + 1)
-    idx = d[:, None] + m[None, :]  # (D, N + 1)
     u_abs = np.zeros(N + D + 1)  # sum_{l<i} |u_l| dt
     np.cumsum(np.abs(us[:, 0]) * dt, out=u_abs[1:])
-    tail = np.maximum(0, idx - N)  # tail steps (h = V_s) before the stage
     # the deviation of the candidate's stages (D, N + 1, 4): chi, y, z and the heading's
     # shift with the target's change
     dev_c = np.empty((D, N + 1, 4))
@@ -581,8 +595,6 @@ def certify(
     dev_c[..., 3] = (shift_psi + dpsi_s)[:, None]
     ex = xs - x_s  # nominal errors of the continued plan's stages
     e = ex[idx]  # those of the candidate's stages
-    W = np.empty((N + 1, 4))
-    W[:N], W[N] = s.Q, 0.0  # the terminal stage: the full matrix P_f below
     inc_x = np.sum(W * (2 * np.abs(e) * dev_c + dev_c * dev_c), axis=2)
     # the inputs in the horizon (stages d .. N-1) against the target's change (du_s, dw_s,
     # none in r): sum over the stages as suffix sums of |V_i - V_s|
@@ -595,7 +607,7 @@ def certify(
     e_N = e[:, N, :]  # (D, 4), signed
     dev_N = dev_c[:, N, :]  # (D, 4)
     inc_term = 2 * np.sum(np.abs(e_N @ s.P_f) * dev_N, axis=1)
-    inc_term += np.einsum("ja,ab,jb->j", dev_N, np.abs(s.P_f), dev_N)
+    inc_term += np.einsum("ja,ab,jb->j", dev_N, s.abs_P_f, dev_N)
     increase_dev = np.sum(inc_x, axis=1) + inc_u + inc_term
 
     # the nominal continuation: the tail's stage costs and terminal cost, minus E(e_N)

@@ -157,6 +157,8 @@ class Planner:
         #: after this many consecutive failed solves the planner raises an alarm and plans
         #: neutral (zero input) instead of the (15) fallback
         self.max_failures = cfg.planner.neutral_after_failures
+        #: j = 0..2N, the steps of the prediction bound every plan keeps (``base``)
+        self._j_base = np.arange(2 * self.N + 1)
 
     def reset(self) -> None:
         """Forget the previous plan (after a restart or a lost target); the current
@@ -277,7 +279,7 @@ class Planner:
             x0a = self.estimator.anchor(y, eta)
         est = self.estimator.estimate()
         c, eps = est.c, est.bound
-        base = self.estimator.prediction_bound(np.arange(2 * self.N + 1))
+        base = self.estimator.prediction_bound(self._j_base)
         rho, dpsi = tightening(base[: self.N + 1], lag0, self.bounds)
         if self.offset_free:
             psi_s, V_s = self.bounds.target(c, self._psi_s, k - self._psi_k)
