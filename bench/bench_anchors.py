@@ -30,6 +30,7 @@ import contextlib
 import importlib.util
 import io
 import logging
+import os
 import sys
 import time
 import warnings
@@ -297,6 +298,7 @@ def run(steps: int | None = None) -> dict[str, Any]:
             v = ocp.max_violation(states, controls, inst.x0, inst.alpha_f, inst.params)
             viol[name] = max(viol[name], v)
     load.append(load1())
+    info["loadavg_after"] = [round(v, 2) for v in os.getloadavg()]
     med = float(np.median(times["seaservo"]))
     out = {
         name: {

@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import os
 import subprocess
 import sys
 import tarfile
@@ -190,6 +191,7 @@ def run(baseline: str | None = None, repeats: int = 2, steps: int | None = None)
             config_variant("generated", cfg, codegen=True),
         ]
         result = interleaved(variants, repeats, steps)
+    info["loadavg_after"] = [round(v, 2) for v in os.getloadavg()]
     result["machine"] = info
     result["baseline_rev"] = baseline
     return result

@@ -39,8 +39,8 @@ def _machine_line(name: str, res: dict[str, Any]) -> str:
     m = res.get("machine")
     if not isinstance(m, dict):
         return f"| `{name}` | - | - | - | {_f(res.get('bench_wall_s'), 0)} |"
-    load = m.get("loadavg", ["-"])
-    after = m.get("loadavg_after", ["-"])
+    load = m.get("loadavg") or [None]
+    after = m.get("loadavg_after") or [None]
     return (
         f"| `{name}` | {m.get('date', '-')} | {_f(load[0])} -> {_f(after[0])} "
         f"| {res.get('command', '-')} | {_f(res.get('bench_wall_s'), 0)} |"
@@ -81,7 +81,7 @@ def _margin(value: float, limit: float, kind: str) -> tuple[str, str]:
 
 
 def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
-    """Return the targets of issues 9, 13 and 15 with the measured figure, verdict and
+    """Return the targets of issues 9, 13, 15 and 17 with the measured figure, verdict and
     margin."""
     rows: list[tuple[str, float, float, str]] = []
     nmpc = results.get("bench_nmpc", {})
@@ -166,6 +166,7 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
                  "self / periodic (issue 17)", dist["cpu_vehicle_s"], 0.15, "ratio")
             )  # fmt: skip
     rows += issue15_targets(results.get("bench_missions", {}))
+    rows += issue17_targets(results)
     out = []
     for name, value, limit, unit in rows:
         verdict, margin = _margin(float(value), limit, "<=")
@@ -215,6 +216,20 @@ def issue15_targets(res: dict[str, Any]) -> list[tuple[str, float, float, str]]:
              100 * st["settled_position_error_m"], 1.5, "cm"),
             ("distributed: solves self / periodic", dist["ratio"]["solves"], 0.15, "ratio"),
         ]  # fmt: skip
+    return rows
+
+
+def issue17_targets(results: dict[str, Any]) -> list[tuple[str, float, float, str]]:
+    """Return issue 17's targets: the plan call against today's, the idle services."""
+    rows: list[tuple[str, float, float, str]] = []
+    plan = results.get("bench_plan_baseline", {}).get("variants", {}).get("generated")
+    if plan:
+        rows.append(("whole plan call, generated solver / today's (median, interleaved)",
+                     plan["ratio"], 0.5, "ratio"))  # fmt: skip
+    idle = results.get("bench_idle", {}).get("cpu_s_per_min", {})
+    for name in ("vision", "planner", "actuator"):
+        if name in idle:
+            rows.append((f"idle {name}: CPU s per minute", idle[name], 0.15, "s/min"))
     return rows
 
 
@@ -654,6 +669,23 @@ def sweep_section(res: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
+def idle_section(res: dict[str, Any]) -> str:
+    """Return the idle services' CPU table (``bench_idle``: s per minute alive)."""
+    m = res.get("machine", {})
+    rows = [
+        f"`{res.get('command', 'python -m bench.bench_idle')}` at {m.get('date', '-')}, "
+        f"load {_f(res.get('load1_before'))} -> {_f(m.get('loadavg_after', ['-'])[0])}: "
+        f"every service alive and idle for {_f(res['duration_s'], 0)} s (the vehicle never "
+        "armed), process CPU (user + sys) per minute, beside a bare Zenoh session.",
+        "",
+        "| process | CPU s per minute | x the bare session |",
+        "|---|---:|---:|",
+    ]
+    for name, v in res["cpu_s_per_min"].items():
+        rows.append(f"| {name} | {_f(v, 3)} | {_f(res['ratio_to_bare_session'].get(name))} |")
+    return "\n".join(rows)
+
+
 def _load_span(res: dict[str, Any]) -> str:
     load = res.get("load1") or []
     return f"{_f(load[0])} -> {_f(load[-1])}" if load else "-"
@@ -719,6 +751,7 @@ SECTIONS: tuple[tuple[str, str, Callable[[dict[str, Any]], str]], ...] = (
     ("bench_anchors", "Anchors: other MPC tools on the same OCPs", anchors_section),
     ("bench_vision", "Vision: render, detection + pose", vision_section),
     ("bench_bus", "Zenoh message latency, one host", bus_section),
+    ("bench_idle", "Idle services: CPU per minute alive", idle_section),
     ("bench_stream", "Camera stream: vision asleep and awake", stream_section),
     ("bench_trigger", "Trigger latency, distributed system", trigger_section),
     (
