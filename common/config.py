@@ -15,13 +15,22 @@ import copy
 import math
 import re
 import tomllib
+from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Annotated, Any, Literal, get_args
 
 import msgspec
+import numpy as np
+from msgspec import Meta
 
-from common.constraints import state_constraint_values
+from common.constraints import (
+    CONSTRAINT_NAMES,
+    FovGeometry,
+    state_constraint_values,
+    state_constraints,
+    tightening,
+)
 
 __all__ = [
     "COMPANION_COMPID",
@@ -52,7 +61,9 @@ __all__ = [
     "Vision",
     "Water",
     "default_config",
+    "default_table",
     "load_config",
+    "merge_tables",
     "read_table",
 ]
 
@@ -65,35 +76,60 @@ class _Section(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """Base of every section: unknown keys are refused."""
 
 
+# -- The ranges of single keys, as msgspec constraints (checked when a table is converted;
+# a value out of range is refused naming its key, see ``_explain``). Every float must also
+# be finite (``_require_finite``). Checks that involve more than one key, or a format, are
+# in ``validate``.
+Positive = Annotated[float, Meta(gt=0.0)]
+NonNegative = Annotated[float, Meta(ge=0.0)]
+NonNegativeInt = Annotated[int, Meta(ge=0)]
+Unit = Annotated[float, Meta(ge=0.0, le=1.0)]  # a fraction in [0, 1]
+OpenUnit = Annotated[float, Meta(gt=0.0, lt=1.0)]  # a fraction in (0, 1)
+Seconds60 = Annotated[float, Meta(ge=0.0, le=60.0)]
+Seconds3600 = Annotated[float, Meta(ge=0.0, le=3600.0)]
+StreamSeconds = Annotated[float, Meta(ge=0.05, le=600.0)]
+AngleOfView = Annotated[float, Meta(gt=0.0, lt=170.0)]  # deg
+ImageSide = Annotated[int, Meta(ge=16)]  # px
+SystemId = Annotated[int, Meta(ge=1, le=255)]  # a MAVLink system or component id
+Byte = Annotated[int, Meta(ge=0, le=255)]
+Port = Annotated[int, Meta(ge=1024, le=65535)]  # a port of the bus (not a privileged one)
+State4 = Annotated[list[float], Meta(min_length=4, max_length=4)]  # [chi, y, z, psi]
+Vector3 = Annotated[list[float], Meta(min_length=3, max_length=3)]
+Diagonal4 = Annotated[list[Positive], Meta(min_length=4, max_length=4)]
+Diagonal3 = Annotated[list[Positive], Meta(min_length=3, max_length=3)]
+Pair = Annotated[list[float], Meta(min_length=2, max_length=2)]
+NonNegativePair = Annotated[list[NonNegative], Meta(min_length=2, max_length=2)]
+
+
 class Scenario(_Section):
     """The mission: initial and desired state in G (m, m, m, rad), sampling period (s),
     and ``t0``, the monotonic time (s) at which step 0 starts, the one mission clock of
     every process on a host (docs/messages.md "Mission clock"; < 0: not agreed, each
     service takes its own, see there)."""
 
-    x_in: list[float]
-    x_d: list[float]
-    dt: float
-    duration_s: float
+    x_in: State4
+    x_d: State4
+    dt: Positive
+    duration_s: Positive
     seed: int
-    tolerance_m: float
+    tolerance_m: Positive
     t0: float
 
 
 class Limits(_Section):
     """Input box (9): |u| <= u_bar (m/s), |w| <= w_bar (m/s), |r| <= r_bar (rad/s)."""
 
-    u_bar: float
-    w_bar: float
-    r_bar: float
+    u_bar: Positive
+    w_bar: Positive
+    r_bar: Positive
 
 
 class Cost(_Section):
     """Diagonals of Q (4), R (3) and P (4) of the costs F and E (eq. 10a)."""
 
-    Q: list[float]
-    R: list[float]
-    P: list[float]
+    Q: Diagonal4
+    R: Diagonal3
+    P: Diagonal4
 
 
 class Camera(_Section):
@@ -102,11 +138,11 @@ class Camera(_Section):
     calibration (``camera_matrix``, ``distortion_coefficients``, as ``seaservo calibrate``
     and OpenCV's calibration tools write it); "" = the ideal pinhole of a and b."""
 
-    a_deg: float
-    b_deg: float
-    width: int
-    height: int
-    mount_xyz_m: list[float]
+    a_deg: AngleOfView
+    b_deg: AngleOfView
+    width: ImageSide
+    height: ImageSide
+    mount_xyz_m: Vector3
     calibration_file: str
 
 
@@ -116,15 +152,15 @@ class Target(_Section):
     border spans [-y_T, y_T] x [-z_T, z_T] in the plane chi = 0, on a white plate that
     extends ``margin_modules`` marker modules beyond it; printed at ``print_dpi``."""
 
-    y_T: float
-    z_T: float
-    R_max: float
+    y_T: Positive
+    z_T: Positive
+    R_max: Positive
     dictionary: Literal[
         "DICT_4X4_50", "DICT_4X4_100", "DICT_5X5_50", "DICT_6X6_50", "DICT_APRILTAG_36h11"
     ]
-    marker_id: int
-    margin_modules: float
-    print_dpi: int
+    marker_id: NonNegativeInt
+    margin_modules: Annotated[float, Meta(ge=1.0, le=20.0)]
+    print_dpi: Annotated[int, Meta(ge=72, le=2400)]
 
 
 class Water(_Section):
@@ -136,18 +172,18 @@ class Water(_Section):
     (px), with marine snow and Gaussian sensor noise (8-bit levels) added.
     """
 
-    attenuation_rgb_per_m: list[float]
-    backscatter_rgb: list[float]
-    white: float
-    black: float
-    blur_sigma_px: float
-    blur_sigma_per_m: float
-    noise_sigma: float
-    light_falloff: float
-    light_centre: list[float]
-    snow_per_frame: int
-    snow_radius_px: float
-    snow_brightness: float
+    attenuation_rgb_per_m: Annotated[list[NonNegative], Meta(min_length=3, max_length=3)]
+    backscatter_rgb: Annotated[list[Unit], Meta(min_length=3, max_length=3)]
+    white: Unit
+    black: Unit
+    blur_sigma_px: NonNegative
+    blur_sigma_per_m: NonNegative
+    noise_sigma: Annotated[float, Meta(ge=0.0, le=40.0)]
+    light_falloff: Annotated[float, Meta(ge=0.0, lt=1.0)]
+    light_centre: Annotated[list[Unit], Meta(min_length=2, max_length=2)]
+    snow_per_frame: Annotated[int, Meta(ge=0, le=2000)]
+    snow_radius_px: NonNegative
+    snow_brightness: Unit
 
 
 class Vision(_Section):
@@ -159,35 +195,16 @@ class Vision(_Section):
 
     source: str
     wake_frames: bool
-    wake_frame_quality: int
+    wake_frame_quality: Annotated[int, Meta(ge=1, le=100)]
     refine: Literal["edges", "subpix", "contour", "none"]
     pose: Literal["4dof", "6dof"]
-    max_reproj_px: float
-    max_range_m: float
-    ambiguity_ratio: float
-    edge_margin_px: float
-    corner_sigma_px: float
-    roi_margin: float
-    roi_min_px: int
-
-    def __post_init__(self) -> None:
-        rtp = re.fullmatch(r"rtp://[^:/\s]+:(\d{1,5})/?", self.source)
-        if not (
-            self.source == "sim"
-            or (self.source.startswith("device:") and len(self.source) > 7)
-            or (self.source.startswith("file:") and len(self.source) > 5)
-            or (self.source.startswith("sdp:") and len(self.source) > 4)
-            or re.fullmatch(r"rtsps?://[^/\s]+(/\S*)?", self.source) is not None
-            or (rtp is not None and 0 < int(rtp.group(1)) < 65536)
-        ):
-            raise ValueError(
-                f"vision.source = {self.source!r}: use 'sim', 'device:N', 'file:PATH', "
-                "'rtsp://HOST[:PORT]/PATH', 'rtp://HOST:PORT' or 'sdp:PATH'"
-            )
-        if not 1 <= self.wake_frame_quality <= 100:
-            raise ValueError(
-                f"vision.wake_frame_quality = {self.wake_frame_quality} outside 1..100"
-            )
+    max_reproj_px: Positive
+    max_range_m: Positive
+    ambiguity_ratio: OpenUnit
+    edge_margin_px: NonNegative
+    corner_sigma_px: Positive
+    roi_margin: NonNegative
+    roi_min_px: Annotated[int, Meta(ge=16)]
 
 
 class Simplant(_Section):
@@ -208,58 +225,19 @@ class Simplant(_Section):
     ``disturbance.current_bar``) instead of ``disturbance.current_mean`` (the soak's
     current that changes)."""
 
-    substeps: int
-    camera_fps: float
+    substeps: Annotated[int, Meta(ge=1, le=100)]
+    camera_fps: Annotated[float, Meta(ge=0.5, le=120.0)]
     frame_encoding: Literal["gray8", "bgr8"]
     camera_output: Literal["stream", "zenoh"]
     stream_rtp: list[str]
     stream_rtsp: str
-    stream_gop: int
-    stream_crf: int
+    stream_gop: Annotated[int, Meta(ge=1, le=600)]
+    stream_crf: Annotated[int, Meta(ge=0, le=51)]
     stream_preset: Literal["ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow"]
-    pitch_per_surge: float
-    roll_per_yaw_rate: float
-    occlusions: list[list[float]] = msgspec.field(default_factory=list)
-    current_changes: list[list[float]] = msgspec.field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        for entry in self.stream_rtp:
-            host, sep, port = entry.rpartition(":")
-            if not (sep and host and port.isdigit() and 0 < int(port) < 65536):
-                raise ValueError(f"simplant.stream_rtp entry {entry!r} must be HOST:PORT")
-        if self.stream_rtsp:
-            hostport = self.stream_rtsp.partition("/")[0]
-            host, sep, port = hostport.rpartition(":")
-            if not (sep and host and port.isdigit() and 0 < int(port) < 65536):
-                raise ValueError(
-                    f"simplant.stream_rtsp = {self.stream_rtsp!r} must be HOST:PORT/PATH"
-                )
-        if self.camera_output == "stream" and not (self.stream_rtp or self.stream_rtsp):
-            raise ValueError(
-                "simplant.camera_output = 'stream' needs simplant.stream_rtp or stream_rtsp"
-            )
-        if not 1 <= self.stream_gop <= 600:
-            raise ValueError(f"simplant.stream_gop = {self.stream_gop} outside 1..600 frames")
-        if not 0 <= self.stream_crf <= 51:
-            raise ValueError(f"simplant.stream_crf = {self.stream_crf} outside 0..51")
-        for name in ("pitch_per_surge", "roll_per_yaw_rate"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and abs(value) <= 5.0):
-                raise ValueError(f"simplant.{name} = {value} outside [-5, 5]")
-        if not 1 <= self.substeps <= 100:
-            raise ValueError(f"simplant.substeps = {self.substeps} outside [1, 100]")
-        if not (math.isfinite(self.camera_fps) and 0.5 <= self.camera_fps <= 120.0):
-            raise ValueError(f"simplant.camera_fps = {self.camera_fps} outside [0.5, 120]")
-        for w in self.occlusions:
-            if len(w) != 2 or not all(math.isfinite(v) for v in w) or not w[0] < w[1]:
-                raise ValueError(
-                    f"simplant.occlusions: window {w} must be [t_start, t_end] with t_start < t_end"
-                )
-        for c in self.current_changes:
-            if len(c) != 2 or not all(math.isfinite(v) and v >= 0 for v in c):
-                raise ValueError(
-                    f"simplant.current_changes: entry {c} must be [t_mission_s, mean_mps] >= 0"
-                )
+    pitch_per_surge: Annotated[float, Meta(ge=-5.0, le=5.0)]
+    roll_per_yaw_rate: Annotated[float, Meta(ge=-5.0, le=5.0)]
+    occlusions: list[Pair] = msgspec.field(default_factory=list)
+    current_changes: list[NonNegativePair] = msgspec.field(default_factory=list)
 
     def current_mean_at(self, t_mission: float) -> float | None:
         """Return the current's mean speed (m/s) set by ``current_changes`` for mission
@@ -275,16 +253,16 @@ class Simplant(_Section):
 class Disturbance(_Section):
     """Sway (eq. 2, 4) and current (eq. 5) parameters; speeds in m/s, angles in degrees."""
 
-    sway_bar: float
-    sway_coupling_s: float
-    sway_noise: float
-    sway_scale_m: float
-    current_bar: float
-    current_mean: float
-    current_variation: float
-    current_tau_s: float
-    current_rate_bar: float
-    current_steps: list[list[float]]
+    sway_bar: NonNegative
+    sway_coupling_s: NonNegative
+    sway_noise: NonNegative
+    sway_scale_m: Positive
+    current_bar: NonNegative
+    current_mean: NonNegative
+    current_variation: NonNegative
+    current_tau_s: Positive
+    current_rate_bar: Positive
+    current_steps: list[Pair]
     current_beta_deg: float
     current_alpha_deg: float
 
@@ -300,17 +278,17 @@ class Mpc(_Section):
     (10d) is diag(cost.P)'s either way.
     """
 
-    N: int
+    N: Annotated[int, Meta(ge=2, le=200)]
     disturbance_model: Literal["estimate", "none"]
     terminal_cost: Literal["lqr", "P"]
-    terminal_surge_mps: float
+    terminal_surge_mps: Positive
     constants: Literal["tight", "paper"]
-    eps_0: float
-    terminal_radius_m: float
+    eps_0: Positive
+    terminal_radius_m: Positive
     solver: Literal["ipopt", "fatrop", "sqp"]
     jit: bool
-    max_iter: int
-    time_budget_ms: float
+    max_iter: Annotated[int, Meta(ge=1)]
+    time_budget_ms: Positive
 
 
 #: The trigger policies (``services.planner.trigger``): the certified default, periodic,
@@ -329,12 +307,12 @@ class Trigger(_Section):
     """
 
     policy: TriggerPolicyName
-    n_sigma: float
-    sigma: float
-    max_open_loop_steps: int
-    ultimate_level: float
+    n_sigma: Positive
+    sigma: OpenUnit
+    max_open_loop_steps: Annotated[int, Meta(ge=1)]
+    ultimate_level: NonNegative
     ultimate_scaling: Literal["fixed", "disturbance"]
-    ultimate_reference_mps: float
+    ultimate_reference_mps: Positive
 
 
 class Estimator(_Section):
@@ -348,19 +326,19 @@ class Estimator(_Section):
     moves by at most this rate, deg/s (docs/math.md section 7).
     """
 
-    random_walk: float
-    max_jump: float
-    heading_min_current: float
-    max_turn_rate_deg_s: float
+    random_walk: Positive
+    max_jump: Positive
+    heading_min_current: Positive
+    max_turn_rate_deg_s: Positive
 
 
 class BusPorts(_Section):
     """Loopback TCP ports of the embedded peer mesh, one per service (``[bus.ports]``)."""
 
-    simplant: int
-    vision: int
-    planner: int
-    actuator: int
+    simplant: Port
+    vision: Port
+    planner: Port
+    actuator: Port
 
 
 class BusRouter(_Section):
@@ -385,8 +363,8 @@ class BusSection(_Section):
     multicast_scouting: bool
     shared_memory: bool
     zenoh_config: str
-    lease_ms: int
-    keep_alive: int
+    lease_ms: Annotated[int, Meta(ge=100, le=600_000)]
+    keep_alive: Annotated[int, Meta(ge=1, le=100)]
     ports: BusPorts
     router: BusRouter
 
@@ -411,31 +389,31 @@ class Mavlink(_Section):
     url: str
     command_mode: Literal["guided_velocity", "manual_control"]
     identity: Literal["companion", "gcs"]
-    gcs_sysid: int
+    gcs_sysid: SystemId
     engage: Literal["pilot", "auto"]
-    vehicle_sysid: int
-    heartbeat_hz: float
-    setpoint_refresh_s: float
-    command_timeout_s: float
-    pilot_keepalive_hz: float
-    vehicle_timeout_s: float
-    heartbeat_wait_s: float
-    ack_timeout_s: float
-    command_retries: int
-    arm_wait_s: float
-    telemetry_wait_s: float
-    attitude_hz: float
-    depth_hz: float
-    sys_status_hz: float
-    statustext_interval_s: float
-    named_value_hz: float
-    fluid_density: float
-    surface_pressure_pa: float
-    manual_gain_u: float
-    manual_gain_w: float
-    manual_gain_r: float
+    vehicle_sysid: Byte
+    heartbeat_hz: Annotated[float, Meta(ge=1.0)]
+    setpoint_refresh_s: Positive
+    command_timeout_s: Positive
+    pilot_keepalive_hz: NonNegative
+    vehicle_timeout_s: Positive
+    heartbeat_wait_s: Positive
+    ack_timeout_s: Positive
+    command_retries: NonNegativeInt
+    arm_wait_s: Positive
+    telemetry_wait_s: Annotated[float, Meta(ge=0.0, le=10.0)]
+    attitude_hz: NonNegative
+    depth_hz: NonNegative
+    sys_status_hz: NonNegative
+    statustext_interval_s: NonNegative
+    named_value_hz: NonNegative
+    fluid_density: Positive
+    surface_pressure_pa: Positive
+    manual_gain_u: Positive
+    manual_gain_w: Positive
+    manual_gain_r: Positive
     signing_key_file: str
-    signing_link_id: int
+    signing_link_id: Byte
     disarm_on_close: bool
 
     def identity_ids(self) -> tuple[int, int]:
@@ -463,16 +441,8 @@ class Actuator(_Section):
     hosts")."""
 
     link: Literal["mavlink", "log"]
-    box_tolerance: float
-    clock_tolerance_s: float
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.box_tolerance) and 0.0 <= self.box_tolerance <= 1e-3):
-            raise ValueError(f"actuator.box_tolerance = {self.box_tolerance} outside [0, 1e-3]")
-        if not (math.isfinite(self.clock_tolerance_s) and 0.001 <= self.clock_tolerance_s <= 1.0):
-            raise ValueError(
-                f"actuator.clock_tolerance_s = {self.clock_tolerance_s} outside [0.001, 1] s"
-            )
+    box_tolerance: Annotated[float, Meta(ge=0.0, le=1e-3)]
+    clock_tolerance_s: Annotated[float, Meta(ge=0.001, le=1.0)]
 
 
 class PlannerSection(_Section):
@@ -487,37 +457,19 @@ class PlannerSection(_Section):
     instead of its own.
     """
 
-    wake_lead_s: float
-    estimate_timeout_s: float
-    retry_period_s: float
-    join_wait_s: float
+    wake_lead_s: Seconds60
+    estimate_timeout_s: Annotated[float, Meta(gt=0.0, le=60.0)]
+    retry_period_s: Seconds60
+    join_wait_s: Seconds60
     #: consistency check of an estimate against the last plan's prediction: the position
     #: may deviate by Lemma 2's rho_j plus this (m), the heading by this (rad)
-    jump_gate_m: float = 0.25
-    jump_gate_rad: float = 0.35
+    jump_gate_m: Annotated[float, Meta(gt=0.0, le=10.0)] = 0.25
+    jump_gate_rad: Annotated[float, Meta(gt=0.0, le=10.0)] = 0.35
     #: consecutive rejected estimates after which the next one is trusted (the prediction
     #: itself is then the suspect) and the planner starts afresh
-    max_jump_rejects: int = 3
+    max_jump_rejects: Annotated[int, Meta(ge=0, le=100)] = 3
     #: consecutive failed solves after which the planner publishes neutral (zero) plans
-    neutral_after_failures: int = 5
-
-    def __post_init__(self) -> None:
-        for name in ("wake_lead_s", "estimate_timeout_s", "retry_period_s", "join_wait_s"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and 0.0 <= value <= 60.0):
-                raise ValueError(f"planner.{name} = {value} outside [0, 60] s")
-        for name in ("jump_gate_m", "jump_gate_rad"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and 0.0 < value <= 10.0):
-                raise ValueError(f"planner.{name} = {value} outside (0, 10]")
-        if not 0 <= self.max_jump_rejects <= 100:
-            raise ValueError(f"planner.max_jump_rejects = {self.max_jump_rejects} outside [0, 100]")
-        if not 1 <= self.neutral_after_failures <= 1000:
-            raise ValueError(
-                f"planner.neutral_after_failures = {self.neutral_after_failures} outside [1, 1000]"
-            )
-        if self.estimate_timeout_s <= 0.0:
-            raise ValueError("planner.estimate_timeout_s must be > 0")
+    neutral_after_failures: Annotated[int, Meta(ge=1, le=1000)] = 5
 
 
 class Vehicle(_Section):
@@ -535,31 +487,31 @@ class Vehicle(_Section):
     """
 
     url: str
-    sysid: int
-    compid: int
-    sysid_my_gcs: int
+    sysid: SystemId
+    compid: SystemId
+    sysid_my_gcs: SystemId
     sysid_enforce: bool
-    fs_gcs_enable: int
-    fs_gcs_timeout_s: float
-    fs_pilot_input: int
-    fs_pilot_timeout_s: float
-    guided_timeout_s: float
+    fs_gcs_enable: Annotated[int, Meta(ge=0, le=4)]
+    fs_gcs_timeout_s: Positive
+    fs_pilot_input: Annotated[int, Meta(ge=0, le=2)]
+    fs_pilot_timeout_s: Positive
+    guided_timeout_s: Positive
     has_position_estimate: bool
     prearm_ok: bool
-    thrust_tau_s: float
-    max_u: float
-    max_w: float
-    max_r: float
-    manual_full_u: float
-    manual_full_w: float
-    manual_full_r: float
-    surface_speed: float
+    thrust_tau_s: NonNegative
+    max_u: Positive
+    max_w: Positive
+    max_r: Positive
+    manual_full_u: Positive
+    manual_full_w: Positive
+    manual_full_r: Positive
+    surface_speed: Positive
     heading_of_chi_deg: float
-    target_depth_m: float
-    fluid_density: float
-    surface_pressure_pa: float
+    target_depth_m: NonNegative
+    fluid_density: Positive
+    surface_pressure_pa: Positive
     water_temperature_c: float
-    battery_v: float
+    battery_v: NonNegative
     signing_key_file: str
     extra_urls: list[str] = msgspec.field(default_factory=list)
 
@@ -576,15 +528,6 @@ class DeployRoles(_Section):
     vehicle: list[str]
     topside: list[str]
     sim: list[str]
-
-    def __post_init__(self) -> None:
-        for role in ("vehicle", "topside", "sim"):
-            names = getattr(self, role)
-            for name in names:
-                if re.fullmatch(r"[A-Za-z0-9_-]{1,64}", name) is None:
-                    raise ValueError(f"deploy.roles.{role}: {name!r} is not a service name")
-            if len(set(names)) != len(names):
-                raise ValueError(f"deploy.roles.{role} lists a service twice: {names}")
 
 
 class DeployRestart(_Section):
@@ -612,44 +555,22 @@ class Deploy(_Section):
     identity: str
     certs_dir: str
     router_zenoh_config: str
-    start_timeout_s: float
-    max_restarts: int
-    restart_window_s: float
-    restart_delay_s: float
+    start_timeout_s: Annotated[float, Meta(gt=0.0, le=3600.0)]
+    max_restarts: Annotated[int, Meta(ge=0, le=1000)]
+    restart_window_s: Seconds3600
+    restart_delay_s: Seconds3600
     optional: list[str]
-    status_period_s: float
+    status_period_s: Seconds3600
     zenoh_log: str
     roles: DeployRoles
     restart: DeployRestart
-
-    def __post_init__(self) -> None:
-        if self.identity and re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", self.identity) is None:
-            raise ValueError(f"deploy.identity {self.identity!r} must be 1-64 of [A-Za-z0-9_.-]")
-        if bool(self.identity) != bool(self.certs_dir):
-            raise ValueError("deploy.identity and deploy.certs_dir must be set together")
-        for name in ("start_timeout_s", "restart_window_s", "restart_delay_s"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and 0.0 <= value <= 3600.0):
-                raise ValueError(f"deploy.{name} = {value} outside [0, 3600] s")
-        if not (math.isfinite(self.status_period_s) and 0.0 <= self.status_period_s <= 3600.0):
-            raise ValueError(f"deploy.status_period_s = {self.status_period_s} outside [0, 3600] s")
-        if not self.zenoh_log.strip():
-            raise ValueError("deploy.zenoh_log is empty (a Rust log filter such as 'warn')")
-        if self.start_timeout_s <= 0.0:
-            raise ValueError("deploy.start_timeout_s must be > 0")
-        if not 0 <= self.max_restarts <= 1000:
-            raise ValueError(f"deploy.max_restarts = {self.max_restarts} outside [0, 1000]")
 
 
 class Services(_Section):
     """What every service process shares: ``health_period_s``, the period of its Health
     message (s)."""
 
-    health_period_s: float
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.health_period_s) and 0.0 < self.health_period_s <= 60.0):
-            raise ValueError(f"services.health_period_s = {self.health_period_s} outside (0, 60] s")
+    health_period_s: Annotated[float, Meta(gt=0.0, le=60.0)]
 
 
 class Stream(_Section):
@@ -658,21 +579,11 @@ class Stream(_Section):
     ``reconnect_min_s`` doubling to ``reconnect_max_s`` (s); ``latency_s``: the camera's
     exposure-to-arrival delay (s); ``rtsp_transport``: "tcp" (interleaved) or "udp"."""
 
-    timeout_s: float
-    reconnect_min_s: float
-    reconnect_max_s: float
-    latency_s: float
+    timeout_s: StreamSeconds
+    reconnect_min_s: StreamSeconds
+    reconnect_max_s: StreamSeconds
+    latency_s: Annotated[float, Meta(ge=0.0, le=5.0)]
     rtsp_transport: Literal["tcp", "udp"]
-
-    def __post_init__(self) -> None:
-        for name in ("timeout_s", "reconnect_min_s", "reconnect_max_s"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and 0.05 <= value <= 600.0):
-                raise ValueError(f"stream.{name} = {value} outside [0.05, 600] s")
-        if self.reconnect_min_s > self.reconnect_max_s:
-            raise ValueError("stream.reconnect_min_s exceeds stream.reconnect_max_s")
-        if not (math.isfinite(self.latency_s) and 0.0 <= self.latency_s <= 5.0):
-            raise ValueError(f"stream.latency_s = {self.latency_s} outside [0, 5] s")
 
 
 class Recorder(_Section):
@@ -681,18 +592,7 @@ class Recorder(_Section):
     "" = none), of which only keyframes are decoded, at most ``camera_hz`` per second."""
 
     camera_stream: str
-    camera_hz: float
-
-    def __post_init__(self) -> None:
-        if self.camera_stream and not self.camera_stream.startswith(
-            ("rtsp://", "rtsps://", "rtp://", "sdp:")
-        ):
-            raise ValueError(
-                f"recorder.camera_stream = {self.camera_stream!r}: use rtsp://..., "
-                "rtp://HOST:PORT or sdp:PATH"
-            )
-        if not (math.isfinite(self.camera_hz) and 0.01 <= self.camera_hz <= 30.0):
-            raise ValueError(f"recorder.camera_hz = {self.camera_hz} outside [0.01, 30]")
+    camera_hz: Annotated[float, Meta(ge=0.01, le=30.0)]
 
 
 class Config(_Section):
@@ -731,25 +631,34 @@ class Config(_Section):
         return math.radians(self.camera.b_deg)
 
 
-def _default_table() -> dict[str, Any]:
-    """Return the packaged defaults as a plain TOML table."""
+def default_table() -> dict[str, Any]:
+    """Return the packaged defaults (common/default.toml) as a plain TOML table."""
     text = resources.files("common").joinpath("default.toml").read_text(encoding="utf-8")
     return tomllib.loads(text)
 
 
-def _merge(base: dict[str, Any], override: dict[str, Any], path: str = "") -> dict[str, Any]:
-    """Return ``base`` with ``override`` merged in; unknown keys raise ConfigError."""
+def merge_tables(
+    base: Mapping[str, Any], over: Mapping[str, Any], *, known_only: bool = False, path: str = ""
+) -> dict[str, Any]:
+    """Return ``base`` with ``over`` merged in, table by table (``over`` wins; neither is
+    changed). The one merge of TOML tables in seaservo: the defaults with a user's file
+    (``known_only``: a key or table that ``base`` lacks raises ConfigError naming it, a
+    value where ``base`` has a table too), the layers of common.config_layers, the
+    launcher's and the demo's own settings over a user's table."""
     out = dict(base)
-    for key, value in override.items():
+    for key, value in over.items():
         where = f"{path}.{key}" if path else key
-        if key not in base:
+        if known_only and key not in base:
             raise ConfigError(f"unknown config key '{where}'")
-        if isinstance(base[key], dict):
-            if not isinstance(value, dict):
-                raise ConfigError(f"config key '{where}' must be a table")
-            out[key] = _merge(base[key], value, where)
+        if isinstance(out.get(key), dict):
+            if not isinstance(value, Mapping):
+                if known_only:
+                    raise ConfigError(f"config key '{where}' must be a table")
+                out[key] = value
+            else:
+                out[key] = merge_tables(out[key], value, known_only=known_only, path=where)
         else:
-            out[key] = value
+            out[key] = dict(value) if isinstance(value, Mapping) else value
     return out
 
 
@@ -773,11 +682,12 @@ def build_config(
     user: dict[str, Any] = copy.deepcopy(table or {})  # the caller's table stays as it was
     for dotted, value in (overrides or {}).items():
         _set_path(user, dotted, value)
-    merged = _merge(_default_table(), user)
+    merged = merge_tables(default_table(), user, known_only=True)
     try:
         cfg = msgspec.convert(merged, Config)
     except msgspec.ValidationError as exc:
-        raise ConfigError(f"invalid config: {exc}") from exc
+        raise ConfigError(_explain(exc, merged)) from exc
+    _require_finite(merged)
     validate(cfg)
     return cfg
 
@@ -822,69 +732,123 @@ def _require(cond: bool, message: str) -> None:
         raise ConfigError(message)
 
 
+def _key_of(path: str) -> str:
+    """Return the dotted key of a msgspec error path (``$.mpc.N`` -> ``mpc.N``,
+    ``$.cost.Q[2]`` -> ``cost.Q[2]``)."""
+    return path[2:] if path.startswith("$.") else path.lstrip("$")
+
+
+def _value_at(table: dict[str, Any], key: str) -> Any:
+    """Return the value at the dotted ``key`` (with ``[i]`` indices) of ``table``, or None."""
+    node: Any = table
+    for part in re.findall(r"[^.\[\]]+|\[\d+\]", key):
+        try:
+            node = node[int(part[1:-1])] if part.startswith("[") else node[part]
+        except (KeyError, IndexError, TypeError, ValueError):
+            return None
+    return node
+
+
+def _range_of(key: str) -> str | None:
+    """Return the range that the msgspec constraints of ``key`` (dotted, with ``[i]``
+    indices) state, as ``in (0, 1)``, ``>= 2`` or ``4 entries``; None if it has none."""
+    info: Any = msgspec.inspect.type_info(Config)
+    for part in re.findall(r"[^.\[\]]+|\[\d+\]", key):
+        if part.startswith("["):
+            info = getattr(info, "item_type", None)
+        else:
+            fields = {f.name: f.type for f in getattr(info, "fields", ())}
+            info = fields.get(part)
+        if info is None:
+            return None
+    if isinstance(info, msgspec.inspect.ListType):
+        lo, hi = info.min_length, info.max_length
+        if lo is not None and lo == hi:
+            return f"{lo} entries"
+        return f"at least {lo} entries" if lo is not None else f"at most {hi} entries"
+    lower: tuple[str, str] | None = None  # (interval's end, one-sided text)
+    upper: tuple[str, str] | None = None
+    if (v := getattr(info, "gt", None)) is not None:
+        lower = (f"({v:g}", f"> {v:g}")
+    if (v := getattr(info, "ge", None)) is not None:
+        lower = (f"[{v:g}", f">= {v:g}")
+    if (v := getattr(info, "lt", None)) is not None:
+        upper = (f"{v:g})", f"< {v:g}")
+    if (v := getattr(info, "le", None)) is not None:
+        upper = (f"{v:g}]", f"<= {v:g}")
+    if lower and upper:
+        return f"in {lower[0]}, {upper[0]}"
+    one = lower or upper
+    return one[1] if one else None
+
+
+def _explain(exc: msgspec.ValidationError, table: dict[str, Any]) -> str:
+    """Return the message of a refused table: a value outside its key's range as
+    ``'trigger.sigma' must be in (0, 1), got 2.0``, a list of the wrong length as
+    ``'cost.Q' must have 4 entries, got 3``; anything else (a wrong type) as msgspec says
+    it, with the key's path (``invalid config: Expected `int`, got `str` - at `$.mpc.N```)."""
+    text = str(exc)
+    m = re.fullmatch(r"Expected `\w+` (of length )?[<>]=? ?\S+ - at `(\$\S*)`", text)
+    if m is None:
+        return f"invalid config: {text}"
+    key = _key_of(m.group(2))
+    got = _value_at(table, key)
+    if m.group(1):
+        n = len(got) if isinstance(got, list) else got
+        return f"'{key}' must have {_range_of(key)}, got {n!r}"
+    return f"'{key}' must be {_range_of(key)}, got {got!r}"
+
+
+def _require_finite(node: Any, key: str = "") -> None:
+    """Refuse a NaN or infinite float anywhere in the table ``node`` (TOML can write both;
+    no key of seaservo takes them), naming its key."""
+    if isinstance(node, dict):
+        for k, v in node.items():
+            _require_finite(v, f"{key}.{k}" if key else k)
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            _require_finite(v, f"{key}[{i}]")
+    elif isinstance(node, float):
+        _require(math.isfinite(node), f"'{key}' must be finite, got {node}")
+
+
+def validate(cfg: Config) -> None:
+    """Check what no single key's range states (those are msgspec constraints on the
+    fields, checked when the table is converted): the keys that depend on each other, the
+    formats of URLs, names and endpoints, and the feasibility of the initial and desired
+    states and of the horizon.
+
+    Raises ConfigError naming the key, or the constraint of (8a)-(8c) / (9) that fails.
+    """
+    _validate_mavlink(cfg)
+    _validate_disturbance(cfg)
+    _validate_bus(cfg.bus)
+    _validate_vision(cfg)
+    _validate_services(cfg)
+    _validate_horizon(cfg)
+    sc = cfg.scenario
+    names = ("chi", "y", "z", "psi")
+    for key, vec in (("scenario.x_in", sc.x_in), ("scenario.x_d", sc.x_d)):
+        values = state_constraint_values(vec, cfg)
+        for cname, value in values.items():
+            if value < 0:
+                state = ", ".join(f"{n}={v:g}" for n, v in zip(names, vec, strict=True))
+                raise ConfigError(
+                    f"'{key}' = [{state}] is infeasible: it violates constraint {cname} "
+                    f"by {-value:.4g}"
+                )
+
+
 def _validate_mavlink(cfg: Config) -> None:
-    """Check the [mavlink] and [vehicle] sections; raise ConfigError naming the key."""
+    """Check the [mavlink] and [vehicle] keys that depend on each other or on the input
+    box (9); raise ConfigError naming the key."""
     mv, vh = cfg.mavlink, cfg.vehicle
-    for key, value in (
-        ("mavlink.heartbeat_hz", mv.heartbeat_hz),
-        ("mavlink.setpoint_refresh_s", mv.setpoint_refresh_s),
-        ("mavlink.command_timeout_s", mv.command_timeout_s),
-        ("mavlink.vehicle_timeout_s", mv.vehicle_timeout_s),
-        ("mavlink.heartbeat_wait_s", mv.heartbeat_wait_s),
-        ("mavlink.ack_timeout_s", mv.ack_timeout_s),
-        ("mavlink.arm_wait_s", mv.arm_wait_s),
-        ("mavlink.fluid_density", mv.fluid_density),
-        ("mavlink.surface_pressure_pa", mv.surface_pressure_pa),
-        ("mavlink.manual_gain_u", mv.manual_gain_u),
-        ("mavlink.manual_gain_w", mv.manual_gain_w),
-        ("mavlink.manual_gain_r", mv.manual_gain_r),
-        ("vehicle.fs_gcs_timeout_s", vh.fs_gcs_timeout_s),
-        ("vehicle.fs_pilot_timeout_s", vh.fs_pilot_timeout_s),
-        ("vehicle.guided_timeout_s", vh.guided_timeout_s),
-        ("vehicle.max_u", vh.max_u),
-        ("vehicle.max_w", vh.max_w),
-        ("vehicle.max_r", vh.max_r),
-        ("vehicle.manual_full_u", vh.manual_full_u),
-        ("vehicle.manual_full_w", vh.manual_full_w),
-        ("vehicle.manual_full_r", vh.manual_full_r),
-        ("vehicle.surface_speed", vh.surface_speed),
-        ("vehicle.fluid_density", vh.fluid_density),
-        ("vehicle.surface_pressure_pa", vh.surface_pressure_pa),
-    ):
-        _require(math.isfinite(value) and value > 0, f"'{key}' must be > 0, got {value}")
-    for key, value in (
-        ("mavlink.pilot_keepalive_hz", mv.pilot_keepalive_hz),
-        ("mavlink.attitude_hz", mv.attitude_hz),
-        ("mavlink.depth_hz", mv.depth_hz),
-        ("mavlink.sys_status_hz", mv.sys_status_hz),
-        ("mavlink.telemetry_wait_s", mv.telemetry_wait_s),
-        ("mavlink.statustext_interval_s", mv.statustext_interval_s),
-        ("mavlink.named_value_hz", mv.named_value_hz),
-        ("vehicle.thrust_tau_s", vh.thrust_tau_s),
-        ("vehicle.target_depth_m", vh.target_depth_m),
-        ("vehicle.battery_v", vh.battery_v),
-    ):
-        _require(math.isfinite(value) and value >= 0, f"'{key}' must be >= 0, got {value}")
-    for key, ident in (
-        ("mavlink.gcs_sysid", mv.gcs_sysid),
-        ("vehicle.sysid", vh.sysid),
-        ("vehicle.sysid_my_gcs", vh.sysid_my_gcs),
-    ):
-        _require(1 <= ident <= 255, f"'{key}' must be a system id in [1, 255], got {ident}")
-    _require(0 <= mv.vehicle_sysid <= 255, "'mavlink.vehicle_sysid' must be in [0, 255]")
     _validate_identity(mv)
     for i, url in enumerate(vh.extra_urls):
         _require(
             re.fullmatch(r"(udpin|udpout|tcp|tcpin):[^:]+:\d{1,5}", url) is not None,
             f"'vehicle.extra_urls[{i}]' = {url!r} must be 'scheme:host:port'",
         )
-    _require(1 <= vh.compid <= 255, "'vehicle.compid' must be in [1, 255]")
-    _require(mv.command_retries >= 0, "'mavlink.command_retries' must be >= 0")
-    _require(0 <= mv.signing_link_id <= 255, "'mavlink.signing_link_id' must be in [0, 255]")
-    _require(0 <= vh.fs_gcs_enable <= 4, "'vehicle.fs_gcs_enable' must be in 0..4 (FS_GCS_ENABLE)")
-    _require(
-        0 <= vh.fs_pilot_input <= 2, "'vehicle.fs_pilot_input' must be in 0..2 (FS_PILOT_INPUT)"
-    )
     _require(
         mv.setpoint_refresh_s < vh.guided_timeout_s,
         "'mavlink.setpoint_refresh_s' must be below 'vehicle.guided_timeout_s' (3 s on ArduSub)",
@@ -893,7 +857,6 @@ def _validate_mavlink(cfg: Config) -> None:
         mv.setpoint_refresh_s <= mv.command_timeout_s,
         "'mavlink.setpoint_refresh_s' must not exceed 'mavlink.command_timeout_s'",
     )
-    _require(mv.heartbeat_hz >= 1.0, f"'mavlink.heartbeat_hz' must be >= 1 (got {mv.heartbeat_hz})")
     lim = cfg.limits
     for key, gain, bar, span in (
         ("mavlink.manual_gain_u", mv.manual_gain_u, lim.u_bar, 1000),
@@ -916,10 +879,6 @@ def _validate_mavlink(cfg: Config) -> None:
 def _validate_identity(mv: Mavlink) -> None:
     """Check who we are on MAVLink against what ArduSub accepts from whom (docs/vehicle.md
     "Identity"); raise ConfigError naming the key and saying what to do."""
-    _require(
-        mv.telemetry_wait_s <= 10.0,
-        f"'mavlink.telemetry_wait_s' = {mv.telemetry_wait_s} must be <= 10 s",
-    )
     if mv.identity == "companion":
         _require(
             mv.vehicle_sysid != 0,
@@ -943,95 +902,28 @@ def _validate_identity(mv: Mavlink) -> None:
         )
 
 
-def validate(cfg: Config) -> None:
-    """Check ranges, shapes and the feasibility of the initial and desired states.
-
-    Raises ConfigError naming the key, or the constraint of (8a)-(8c) / (9) that fails.
-    """
-
-    sc, lim, cost = cfg.scenario, cfg.limits, cfg.cost
-    _validate_mavlink(cfg)
-    for key, vec, n in (("scenario.x_in", sc.x_in, 4), ("scenario.x_d", sc.x_d, 4)):
-        _require(len(vec) == n, f"'{key}' must have {n} entries [chi, y, z, psi], got {len(vec)}")
-        _require(all(math.isfinite(v) for v in vec), f"'{key}' must be finite")
-    for key, vec, n in (("cost.Q", cost.Q, 4), ("cost.R", cost.R, 3), ("cost.P", cost.P, 4)):
-        _require(len(vec) == n, f"'{key}' must have {n} entries, got {len(vec)}")
-        _require(all(v > 0 and math.isfinite(v) for v in vec), f"'{key}' must be positive")
-    positives = {
-        "scenario.dt": sc.dt,
-        "scenario.duration_s": sc.duration_s,
-        "scenario.tolerance_m": sc.tolerance_m,
-        "limits.u_bar": lim.u_bar,
-        "limits.w_bar": lim.w_bar,
-        "limits.r_bar": lim.r_bar,
-        "target.y_T": cfg.target.y_T,
-        "target.z_T": cfg.target.z_T,
-        "target.R_max": cfg.target.R_max,
-        "mpc.eps_0": cfg.mpc.eps_0,
-        "mpc.terminal_radius_m": cfg.mpc.terminal_radius_m,
-        "mpc.time_budget_ms": cfg.mpc.time_budget_ms,
-        "trigger.ultimate_reference_mps": cfg.trigger.ultimate_reference_mps,
-        "trigger.n_sigma": cfg.trigger.n_sigma,
-        "mpc.terminal_surge_mps": cfg.mpc.terminal_surge_mps,
-        "estimator.random_walk": cfg.estimator.random_walk,
-        "estimator.max_jump": cfg.estimator.max_jump,
-        "estimator.heading_min_current": cfg.estimator.heading_min_current,
-        "estimator.max_turn_rate_deg_s": cfg.estimator.max_turn_rate_deg_s,
-        "disturbance.current_tau_s": cfg.disturbance.current_tau_s,
-        "disturbance.current_rate_bar": cfg.disturbance.current_rate_bar,
-        "disturbance.sway_scale_m": cfg.disturbance.sway_scale_m,
-    }
-    for key, value in positives.items():
-        _require(math.isfinite(value) and value > 0, f"'{key}' must be > 0, got {value}")
-    non_negatives = {
-        "disturbance.sway_bar": cfg.disturbance.sway_bar,
-        "disturbance.sway_coupling_s": cfg.disturbance.sway_coupling_s,
-        "disturbance.sway_noise": cfg.disturbance.sway_noise,
-        "disturbance.current_bar": cfg.disturbance.current_bar,
-        "disturbance.current_mean": cfg.disturbance.current_mean,
-        "disturbance.current_variation": cfg.disturbance.current_variation,
-        "trigger.ultimate_level": cfg.trigger.ultimate_level,
-    }
-    for key, value in non_negatives.items():
-        _require(math.isfinite(value) and value >= 0, f"'{key}' must be >= 0, got {value}")
+def _validate_disturbance(cfg: Config) -> None:
+    """Check the current's means against its bound and the scheduled changes."""
+    d = cfg.disturbance
     _require(
-        cfg.disturbance.current_mean <= cfg.disturbance.current_bar,
+        d.current_mean <= d.current_bar,
         "'disturbance.current_mean' exceeds its bound 'disturbance.current_bar'",
     )
     for change in cfg.simplant.current_changes:
         _require(
-            change[1] <= cfg.disturbance.current_bar,
+            change[1] <= d.current_bar,
             f"'simplant.current_changes' entry {change}: the mean exceeds its bound"
             " 'disturbance.current_bar'",
         )
-    for step in cfg.disturbance.current_steps:
+    for step in d.current_steps:
         _require(
-            len(step) == 2 and all(math.isfinite(v) for v in step) and step[0] >= 0,
-            f"'disturbance.current_steps': {step} must be [t_s >= 0, change_mps], finite",
+            step[0] >= 0, f"'disturbance.current_steps': {step} must be [t_s >= 0, change_mps]"
         )
-    _require(
-        0.0 < cfg.trigger.sigma < 1.0, f"'trigger.sigma' must be in (0, 1), got {cfg.trigger.sigma}"
-    )
-    _require(2 <= cfg.mpc.N <= 200, f"'mpc.N' must be in [2, 200], got {cfg.mpc.N}")
-    _require(cfg.mpc.max_iter >= 1, "'mpc.max_iter' must be >= 1")
-    _require(cfg.trigger.max_open_loop_steps >= 1, "'trigger.max_open_loop_steps' must be >= 1")
-    _require(0.0 < cfg.camera.a_deg < 170.0, "'camera.a_deg' must be in (0, 170)")
-    _require(0.0 < cfg.camera.b_deg < 170.0, "'camera.b_deg' must be in (0, 170)")
-    _require(cfg.camera.width >= 16 and cfg.camera.height >= 16, "'camera.width/height' too small")
-    _validate_bus(cfg.bus)
-    _validate_vision(cfg)
-
-    _validate_horizon(cfg)
-    names = ("chi", "y", "z", "psi")
-    for key, vec in (("scenario.x_in", sc.x_in), ("scenario.x_d", sc.x_d)):
-        values = state_constraint_values(vec, cfg)
-        for cname, value in values.items():
-            if value < 0:
-                state = ", ".join(f"{n}={v:g}" for n, v in zip(names, vec, strict=True))
-                raise ConfigError(
-                    f"'{key}' = [{state}] is infeasible: it violates constraint {cname} "
-                    f"by {-value:.4g}"
-                )
+    for w in cfg.simplant.occlusions:
+        _require(
+            w[0] < w[1],
+            f"'simplant.occlusions': window {w} must be [t_start, t_end] with t_start < t_end",
+        )
 
 
 def _validate_horizon(cfg: Config) -> None:
@@ -1040,10 +932,6 @@ def _validate_horizon(cfg: Config) -> None:
     at x_d. The floor of rho_N is the sway, the current's drift, the surge's heading error
     and the lag allowance over N steps; without the estimate (``mpc.disturbance_model =
     "none"``) also the whole current bound at every step."""
-    import numpy as np
-
-    from common.constraints import FovGeometry, state_constraints, tightening
-
     d, N, dt = cfg.disturbance, cfg.mpc.N, cfg.scenario.dt
     base = np.zeros((N + 1, 4))
     if cfg.mpc.disturbance_model == "none":
@@ -1057,8 +945,6 @@ def _validate_horizon(cfg: Config) -> None:
     vals = state_constraints(xd, geo, float(rho[-1]), np, float(dpsi[-1]))
     worst = int(np.argmin(vals))
     if vals[worst] < 0:
-        from common.constraints import CONSTRAINT_NAMES
-
         floor = (
             "with an exact measurement and the whole current bound (no estimate)"
             if cfg.mpc.disturbance_model == "none"
@@ -1078,7 +964,8 @@ _ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/\S+")
 
 
 def _validate_bus(bus: BusSection) -> None:
-    """Check the ``[bus]`` section: names usable in key expressions, ports, endpoints, lease."""
+    """Check the ``[bus]`` section: names usable in key expressions, distinct ports,
+    endpoints, a client's way to a router, the Zenoh file."""
     _require(
         _ZENOH_NAME.fullmatch(bus.vehicle_id) is not None,
         f"'bus.vehicle_id' must be 1-64 of [A-Za-z0-9_-], got {bus.vehicle_id!r}",
@@ -1086,8 +973,6 @@ def _validate_bus(bus: BusSection) -> None:
     ports = {
         name: getattr(bus.ports, name) for name in ("simplant", "vision", "planner", "actuator")
     }
-    for name, port in ports.items():
-        _require(1024 <= port <= 65535, f"'bus.ports.{name}' must be in [1024, 65535], got {port}")
     _require(len(set(ports.values())) == len(ports), "'bus.ports' must be four different ports")
     endpoints = {
         "bus.listen": bus.listen,
@@ -1109,13 +994,6 @@ def _validate_bus(bus: BusSection) -> None:
         not bus.zenoh_config or Path(bus.zenoh_config).is_file(),
         f"'bus.zenoh_config' file not found: {bus.zenoh_config!r}",
     )
-    _require(
-        100 <= bus.lease_ms <= 600_000,
-        f"'bus.lease_ms' must be in [100, 600000], got {bus.lease_ms}",
-    )
-    _require(
-        1 <= bus.keep_alive <= 100, f"'bus.keep_alive' must be in [1, 100], got {bus.keep_alive}"
-    )
 
 
 #: Markers in each supported dictionary (ids are 0 .. n-1) and bits per side.
@@ -1129,72 +1007,89 @@ MARKER_DICTIONARIES: dict[str, tuple[int, int]] = {
 
 
 def _validate_vision(cfg: Config) -> None:
-    """Check ``[camera]`` mounting, ``[target]`` layout, ``[water]`` and ``[vision]``."""
+    """Check the ``[target]`` layout, ``[water]``'s black and white levels, the camera
+    source's format and the calibration file."""
     cam, tgt, wat, vis = cfg.camera, cfg.target, cfg.water, cfg.vision
-    _require(
-        len(cam.mount_xyz_m) == 3 and all(math.isfinite(v) for v in cam.mount_xyz_m),
-        "'camera.mount_xyz_m' must be 3 finite numbers [x, y, z] in the body frame, m",
-    )
     _require(
         math.isclose(tgt.y_T, tgt.z_T, rel_tol=1e-9),
         f"'target.y_T' ({tgt.y_T}) and 'target.z_T' ({tgt.z_T}) must be equal (square marker)",
     )
     n_ids, _ = MARKER_DICTIONARIES[tgt.dictionary]
     _require(
-        0 <= tgt.marker_id < n_ids,
+        tgt.marker_id < n_ids,
         f"'target.marker_id' must be in [0, {n_ids - 1}] for {tgt.dictionary}, got {tgt.marker_id}",
     )
     _require(
-        1.0 <= tgt.margin_modules <= 20.0,
-        f"'target.margin_modules' must be in [1, 20] (the quiet zone), got {tgt.margin_modules}",
-    )
-    _require(72 <= tgt.print_dpi <= 2400, "'target.print_dpi' must be in [72, 2400]")
-    for key, vec in (
-        ("water.attenuation_rgb_per_m", wat.attenuation_rgb_per_m),
-        ("water.backscatter_rgb", wat.backscatter_rgb),
-    ):
-        _require(
-            len(vec) == 3 and all(math.isfinite(v) and v >= 0 for v in vec),
-            f"'{key}' must be 3 numbers >= 0 [r, g, b]",
-        )
-    _require(all(v <= 1.0 for v in wat.backscatter_rgb), "'water.backscatter_rgb' must be <= 1")
-    _require(
-        0.0 <= wat.black < wat.white <= 1.0,
+        wat.black < wat.white,
         f"'water.black' < 'water.white' must hold in [0, 1], got {wat.black}, {wat.white}",
     )
-    non_negatives = {
-        "water.blur_sigma_px": wat.blur_sigma_px,
-        "water.blur_sigma_per_m": wat.blur_sigma_per_m,
-        "water.noise_sigma": wat.noise_sigma,
-        "water.snow_radius_px": wat.snow_radius_px,
-        "water.snow_brightness": wat.snow_brightness,
-    }
-    for key, value in non_negatives.items():
-        _require(math.isfinite(value) and value >= 0, f"'{key}' must be >= 0, got {value}")
-    _require(wat.noise_sigma <= 40.0, "'water.noise_sigma' must be <= 40 (8-bit levels)")
-    _require(0.0 <= wat.light_falloff < 1.0, "'water.light_falloff' must be in [0, 1)")
+    rtp = re.fullmatch(r"rtp://[^:/\s]+:(\d{1,5})/?", vis.source)
     _require(
-        len(wat.light_centre) == 2 and all(0.0 <= v <= 1.0 for v in wat.light_centre),
-        "'water.light_centre' must be 2 fractions [x, y] of the image in [0, 1]",
+        vis.source == "sim"
+        or (vis.source.startswith("device:") and len(vis.source) > 7)
+        or (vis.source.startswith("file:") and len(vis.source) > 5)
+        or (vis.source.startswith("sdp:") and len(vis.source) > 4)
+        or re.fullmatch(r"rtsps?://[^/\s]+(/\S*)?", vis.source) is not None
+        or (rtp is not None and 0 < int(rtp.group(1)) < 65536),
+        f"'vision.source' = {vis.source!r}: use 'sim', 'device:N', 'file:PATH', "
+        "'rtsp://HOST[:PORT]/PATH', 'rtp://HOST:PORT' or 'sdp:PATH'",
     )
-    _require(0 <= wat.snow_per_frame <= 2000, "'water.snow_per_frame' must be in [0, 2000]")
-    _require(wat.snow_brightness <= 1.0, "'water.snow_brightness' must be <= 1")
-    positives = {
-        "vision.max_reproj_px": vis.max_reproj_px,
-        "vision.max_range_m": vis.max_range_m,
-        "vision.corner_sigma_px": vis.corner_sigma_px,
-    }
-    for key, value in positives.items():
-        _require(math.isfinite(value) and value > 0, f"'{key}' must be > 0, got {value}")
-    _require(
-        0.0 < vis.ambiguity_ratio < 1.0,
-        f"'vision.ambiguity_ratio' must be in (0, 1), got {vis.ambiguity_ratio}",
-    )
-    _require(vis.edge_margin_px >= 0.0, "'vision.edge_margin_px' must be >= 0")
-    _require(vis.roi_margin >= 0.0, "'vision.roi_margin' must be >= 0")
-    _require(vis.roi_min_px >= 16, "'vision.roi_min_px' must be >= 16")
     if cam.calibration_file:
         _validate_calibration(cfg)
+
+
+def _host_port_ok(text: str) -> bool:
+    """Return whether ``text`` is HOST:PORT with a port in 1..65535."""
+    host, sep, port = text.rpartition(":")
+    return bool(sep and host and port.isdigit() and 0 < int(port) < 65536)
+
+
+def _validate_services(cfg: Config) -> None:
+    """Check the simulated camera's stream, the camera stream the recorder shows, the
+    stream's backoff, and [deploy]: role lists, the identity and its certificates."""
+    sp, dep = cfg.simplant, cfg.deploy
+    for entry in sp.stream_rtp:
+        _require(_host_port_ok(entry), f"'simplant.stream_rtp' entry {entry!r} must be HOST:PORT")
+    _require(
+        not sp.stream_rtsp or _host_port_ok(sp.stream_rtsp.partition("/")[0]),
+        f"'simplant.stream_rtsp' = {sp.stream_rtsp!r} must be HOST:PORT/PATH",
+    )
+    _require(
+        sp.camera_output != "stream" or bool(sp.stream_rtp or sp.stream_rtsp),
+        "'simplant.camera_output' = 'stream' needs 'simplant.stream_rtp' or 'stream_rtsp'",
+    )
+    rec = cfg.recorder.camera_stream
+    _require(
+        not rec or rec.startswith(("rtsp://", "rtsps://", "rtp://", "sdp:")),
+        f"'recorder.camera_stream' = {rec!r}: use rtsp://..., rtp://HOST:PORT or sdp:PATH",
+    )
+    _require(
+        cfg.stream.reconnect_min_s <= cfg.stream.reconnect_max_s,
+        "'stream.reconnect_min_s' exceeds 'stream.reconnect_max_s'",
+    )
+    for role in ("vehicle", "topside", "sim"):
+        names = getattr(dep.roles, role)
+        for name in names:
+            _require(
+                _ZENOH_NAME.fullmatch(name) is not None,
+                f"'deploy.roles.{role}': {name!r} is not a service name",
+            )
+        _require(
+            len(set(names)) == len(names),
+            f"'deploy.roles.{role}' lists a service twice: {names}",
+        )
+    _require(
+        not dep.identity or re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", dep.identity) is not None,
+        f"'deploy.identity' {dep.identity!r} must be 1-64 of [A-Za-z0-9_.-]",
+    )
+    _require(
+        bool(dep.identity) == bool(dep.certs_dir),
+        "'deploy.identity' and 'deploy.certs_dir' must be set together",
+    )
+    _require(
+        bool(dep.zenoh_log.strip()),
+        "'deploy.zenoh_log' is empty (a Rust log filter such as 'warn')",
+    )
 
 
 def _validate_calibration(cfg: Config) -> None:

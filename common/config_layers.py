@@ -32,7 +32,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from common.config import Config, ConfigError, _default_table, _merge, build_config, read_table
+from common.config import (
+    Config,
+    ConfigError,
+    build_config,
+    default_table,
+    merge_tables,
+    read_table,
+)
 
 __all__ = [
     "DEFAULTS",
@@ -40,7 +47,6 @@ __all__ = [
     "PATH_KEYS",
     "Layer",
     "build_layered",
-    "deep_merge",
     "dotted",
     "env_layers",
     "file_layer",
@@ -75,17 +81,6 @@ class Layer:
     table: dict[str, Any]
 
 
-def deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
-    """Return ``base`` with ``over`` merged in, table by table (``over`` wins)."""
-    out = dict(base)
-    for key, value in over.items():
-        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
-            out[key] = deep_merge(out[key], value)
-        else:
-            out[key] = dict(value) if isinstance(value, Mapping) else value
-    return out
-
-
 def dotted(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     """Return the leaves of the TOML ``table`` as dotted keys (``{"a": {"b": 1}}`` ->
     ``{"a.b": 1}``)."""
@@ -111,7 +106,7 @@ def _check(layer: Layer) -> Layer:
     """Return ``layer`` once its keys and tables exist in the defaults; raise ConfigError
     naming the layer and the key otherwise."""
     try:
-        _merge(_default_table(), layer.table)
+        merge_tables(default_table(), layer.table, known_only=True)
     except ConfigError as exc:
         raise ConfigError(f"{layer.source}: {exc}") from exc
     return layer
@@ -194,7 +189,7 @@ def merge_layers(layers: Sequence[Layer]) -> tuple[dict[str, Any], dict[str, str
     table: dict[str, Any] = {}
     origin: dict[str, str] = {}
     for layer in layers:
-        table = deep_merge(table, layer.table)
+        table = merge_tables(table, layer.table)
         origin |= dict.fromkeys(dotted(layer.table), layer.source)
     return table, origin
 

@@ -36,7 +36,7 @@ import numpy as np
 from common import keys
 from common.bus import PeerChange, open_session
 from common.clock import now
-from common.config import Config, ConfigError, build_config
+from common.config import Config, ConfigError, build_config, merge_tables
 from common.config_layers import dotted
 from common.messages import Command, Estimate, Health, Plan, PowerCommand, Truth
 from common.procs import (
@@ -444,9 +444,7 @@ def run_distributed(
     cfg, overrides = run_config(cfg_table, policy, startup_s)
     duration = duration_s or cfg.scenario.duration_s
     steps = round(duration / cfg.scenario.dt)
-    table = dict(cfg_table)
-    for key, value in nested(overrides).items():
-        table[key] = {**table.get(key, {}), **value} if isinstance(value, dict) else value
+    table = merge_tables(cfg_table, nested(overrides))
     cfg_path = write_toml(out / "config.toml", table)
     stop = stop or threading.Event()
     rec = record if record is not None else DistributedRecord()

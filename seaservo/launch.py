@@ -53,8 +53,8 @@ import zenoh
 from common import keys
 from common.bus import Bus, BusError, Router, open_router, open_session
 from common.clock import now
-from common.config import Config, ConfigError
-from common.config_layers import Layer, build_layered, deep_merge, file_layer
+from common.config import Config, ConfigError, merge_tables
+from common.config_layers import Layer, build_layered, file_layer
 from common.messages import Health
 from common.procs import ProcessGroup, ServiceSpec, write_toml
 from seaservo.observe import MissionMonitor
@@ -130,7 +130,7 @@ def prepare_run_config(
     layers = [c if isinstance(c, Layer) else file_layer(c) for c in given]
     extra: dict[str, Any] = dict(overrides or {})
     if t0 is not None:
-        extra = deep_merge(extra, {"scenario": {"t0": float(t0)}})
+        extra = merge_tables(extra, {"scenario": {"t0": float(t0)}})
     if extra:
         layers.append(Layer("launch", extra))
     cfg, table, _ = build_layered(layers)
