@@ -18,7 +18,7 @@ from common import keys
 from common.bus import open_session
 from common.config import build_config
 from common.messages import Command, Plan
-from common.procs import peer_port_overrides
+from seaservo.procs import peer_port_overrides
 from services.actuator.link import LoggingLink
 from services.actuator.service import ActuatorService
 

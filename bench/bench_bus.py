@@ -37,7 +37,7 @@ from common.messages import (
     decode,
     encode,
 )
-from common.procs import ProcessGroup, ServiceSpec, free_tcp_ports, nested, write_toml
+from seaservo.procs import ProcessGroup, ServiceSpec, free_tcp_ports, nested, write_toml
 
 REPO = Path(__file__).resolve().parents[1]
 N_SMALL = 300  # pings per small message type

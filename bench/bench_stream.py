@@ -34,7 +34,7 @@ import numpy as np
 
 from bench.util import stats
 from common.config import default_config
-from common.procs import free_udp_port
+from seaservo.procs import free_udp_port
 
 FPS = 15.0
 GOP = 15

@@ -51,7 +51,7 @@ __all__ = [
     "Mavlink",
     "Mpc",
     "PlannerSection",
-    "Recorder",
+    "RecorderSection",
     "Scenario",
     "Services",
     "Stream",
@@ -117,11 +117,15 @@ class Scenario(_Section):
 
 
 class Limits(_Section):
-    """Input box (9): |u| <= u_bar (m/s), |w| <= w_bar (m/s), |r| <= r_bar (rad/s)."""
+    """The actuation: the input box (9), |u| <= u_bar (m/s), |w| <= w_bar (m/s), |r| <=
+    r_bar (rad/s), and the thrusters' response, a first-order lag ``thrust_tau_s`` (s) of
+    the achieved velocity towards the command (the simulated vehicle's, and the one the
+    planner's certificate bounds)."""
 
     u_bar: Positive
     w_bar: Positive
     r_bar: Positive
+    thrust_tau_s: NonNegative
 
 
 class Cost(_Section):
@@ -476,7 +480,7 @@ class Vehicle(_Section):
     """simplant's ArduSub-like vehicle (services/simplant/vehicle.py): its MAVLink identity,
     the ArduSub parameters it models (SYSID_MYGCS, SYSID_ENFORCE, FS_GCS_ENABLE,
     FS_GCS_TIMEOUT, FS_PILOT_INPUT, FS_PILOT_TIMEOUT), the guided set-point timeout, and
-    its thrust response: a first-order lag ``thrust_tau_s`` (s) towards the command
+    its thrust response: a first-order lag (``limits.thrust_tau_s``) towards the command
     saturated at ``max_u`` / ``max_w`` (m/s) and ``max_r`` (rad/s). MANUAL_CONTROL at full
     stick asks for ``manual_full_u`` / ``manual_full_w`` (m/s) / ``manual_full_r`` (rad/s).
     ``heading_of_chi_deg`` is the NED yaw of G's chi axis, ``target_depth_m`` the depth of
@@ -498,7 +502,6 @@ class Vehicle(_Section):
     guided_timeout_s: Positive
     has_position_estimate: bool
     prearm_ok: bool
-    thrust_tau_s: NonNegative
     max_u: Positive
     max_w: Positive
     max_r: Positive
@@ -586,7 +589,7 @@ class Stream(_Section):
     rtsp_transport: Literal["tcp", "udp"]
 
 
-class Recorder(_Section):
+class RecorderSection(_Section):
     """The topside recorder (services/recorder): ``camera_stream``, a camera stream to
     show the pilot besides the frames of each wake (an RTSP URL or ``rtp://HOST:PORT``;
     "" = none), of which only keyframes are decoded, at most ``camera_hz`` per second."""
@@ -615,7 +618,7 @@ class Config(_Section):
     actuator: Actuator
     planner: PlannerSection
     simplant: Simplant
-    recorder: Recorder
+    recorder: RecorderSection
     services: Services
     stream: Stream
     deploy: Deploy
@@ -939,7 +942,7 @@ def _validate_horizon(cfg: Config) -> None:
     box = (cfg.limits.u_bar, cfg.limits.w_bar, cfg.limits.r_bar)
     rho, dpsi = tightening(base, np.zeros(3), dt=dt, sway=d.sway_bar * dt,
                            drift=d.current_rate_bar * dt * dt,
-                           tau=max(0.0, cfg.vehicle.thrust_tau_s), box=box)  # fmt: skip
+                           tau=cfg.limits.thrust_tau_s, box=box)  # fmt: skip
     geo = FovGeometry.from_config(cfg)
     xd = [float(v) for v in cfg.scenario.x_d]
     vals = state_constraints(xd, geo, float(rho[-1]), np, float(dpsi[-1]))

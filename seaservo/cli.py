@@ -25,7 +25,7 @@ COMMANDS: dict[str, str] = {
     "compare": "compare",
     "demo": "demo",
     "target": "target",
-    "record": "record",
+    "video": "video",
     "launch": "launch",
     "certs": "certs",
     "status": "status",
@@ -40,7 +40,7 @@ _HELP: dict[str, str] = {
     "compare": "run periodic, paper and selftriggered on the same scenario and seed",
     "demo": "run the paper's experiment as the distributed system (four processes)",
     "target": "write the printable fiducial target (PNG at true scale with DPI, SVG)",
-    "record": "record a rendered mission to a video file (FFV1 lossless) with its true states",
+    "video": "render a mission to a video file (FFV1 lossless) with its true states",
     "launch": "run this host's router and its role's services (vehicle, topside, sim)",
     "certs": "make the CA and the vehicle / topside certificates, or add one (openssl)",
     "status": "the mission as this host sees it: step, error, triggers, vehicle state",
@@ -58,6 +58,9 @@ EXIT_CODES: dict[int, str] = {
     2: "bad usage or a refused configuration (the key and the layer that set it are named)",
     130: "interrupted (Ctrl-C)",
 }
+
+#: old command name -> its name now: still run, with a notice on stderr
+RENAMED: dict[str, str] = {"record": "video"}
 
 #: what only the topside extra installs (pyproject.toml): a command that needs it says so
 TOPSIDE_MODULES = ("rerun", "matplotlib")
@@ -133,6 +136,13 @@ def command_parser(name: str) -> tuple[argparse.ArgumentParser, Any]:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; return the process exit code (:data:`EXIT_CODES`)."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in RENAMED:
+        print(
+            f"seaservo: '{argv[0]}' is now 'seaservo {RENAMED[argv[0]]}' (the old name goes away"
+            " in a later release)",
+            file=sys.stderr,
+        )
+        argv[0] = RENAMED[argv[0]]
     if not argv or argv[0] not in COMMANDS:
         try:
             build_parser().parse_args(argv)  # prints usage / help / version and exits

@@ -4,7 +4,7 @@ Owns: writing the run's config (one mission clock ``scenario.t0`` for every proc
 free loopback ports for the Zenoh mesh and the MAVLink link where the user's config does
 not set them, a user's key the demo must own refused by name; no pilot, so
 :data:`PILOTLESS`), starting simplant, vision,
-planner and actuator under one :class:`common.procs.ProcessGroup`, recording what they
+planner and actuator under one :class:`seaservo.procs.ProcessGroup`, recording what they
 publish (truth, plans, commands, estimates, power commands, health) from an observer
 session, stopping them all cleanly (also on Ctrl-C or when one of them dies), and turning
 the record into the same summary as the one-process ``seaservo sim`` plus the figures that
@@ -39,7 +39,8 @@ from common.clock import now
 from common.config import Config, ConfigError, build_config, merge_tables
 from common.config_layers import dotted
 from common.messages import Command, Estimate, Health, Plan, PowerCommand, Truth
-from common.procs import (
+from seaservo.loop.mission import MissionResult
+from seaservo.procs import (
     ProcessGroup,
     ServiceSpec,
     free_udp_port,
@@ -48,13 +49,12 @@ from common.procs import (
     stream_port_overrides,
     write_toml,
 )
-from seaservo.loop.mission import MissionResult
 from seaservo.report import build_summary
 
 __all__ = [
     "PILOTLESS",
     "SERVICES",
-    "DistributedRecord",
+    "DistributedRun",
     "awake_windows",
     "estimates_outside_wake",
     "free_udp_port",
@@ -78,7 +78,7 @@ PILOTLESS: dict[str, Any] = {"mavlink.engage": "auto", "vehicle.fs_pilot_input":
 
 
 @dataclass
-class DistributedRecord:
+class DistributedRun:
     """What the observer saw, by message type (appended from Zenoh's threads).
 
     ``*_sources``: the Zenoh session id each plan / command came from (None: unknown),
@@ -157,7 +157,7 @@ def _split(
     return mine, [m for m, s in zip(items, sources, strict=True) if s not in own]
 
 
-def plan_counts(rec: DistributedRecord) -> dict[str, Any]:
+def plan_counts(rec: DistributedRun) -> dict[str, Any]:
     """Return the summary's ``plans``, each count from its source of truth:
 
     ``planner`` plans from the planner's session(s) (``planner_counters``: the ``solves``
@@ -249,11 +249,11 @@ def run_config(
     return build_config(cfg_table, overrides), overrides
 
 
-def mission_result(cfg: Config, policy: str, rec: DistributedRecord, steps: int) -> MissionResult:
+def mission_result(cfg: Config, policy: str, rec: DistributedRun, steps: int) -> MissionResult:
     """Return the record as a MissionResult on the step grid k = 0..steps (true state
     before each step, the control the actuator sent at each step, 1 where a plan of the
     planner began): only the planner's plans and the actuator's commands count
-    (:meth:`DistributedRecord.own_plans`)."""
+    (:meth:`DistributedRun.own_plans`)."""
     states = np.empty((steps + 1, 4))
     states[0] = cfg.scenario.x_in
     for k in range(1, steps + 1):
@@ -281,7 +281,7 @@ def mission_result(cfg: Config, policy: str, rec: DistributedRecord, steps: int)
     return result
 
 
-def awake_windows(rec: DistributedRecord) -> list[tuple[float, float]]:
+def awake_windows(rec: DistributedRun) -> list[tuple[float, float]]:
     """Return the intervals (monotonic s) during which the planner had vision awake."""
     windows: list[tuple[float, float]] = []
     start: float | None = None
@@ -296,7 +296,7 @@ def awake_windows(rec: DistributedRecord) -> list[tuple[float, float]]:
     return windows
 
 
-def trigger_latency_ms(rec: DistributedRecord) -> dict[str, dict[str, float]]:
+def trigger_latency_ms(rec: DistributedRun) -> dict[str, dict[str, float]]:
     """Return the latency figures of the triggers, ms (median, p95, max, n):
 
     - ``plan``: from the planner's wake to its plan leaving it (frame, estimate, solve);
@@ -339,7 +339,7 @@ def trigger_latency_ms(rec: DistributedRecord) -> dict[str, dict[str, float]]:
     }
 
 
-def camera_summary(cfg: Config, rec: DistributedRecord) -> dict[str, Any]:
+def camera_summary(cfg: Config, rec: DistributedRun) -> dict[str, Any]:
     """Return the summary's ``camera`` section: how frames reached vision (``transport``:
     "rtp-h264", "rtsp" or "zenoh"), the frames it decoded, the latency from the planner's
     wake to vision's ok estimate (ms, median / p95 / n), and the CPU vision spent asleep and
@@ -395,7 +395,7 @@ def camera_summary(cfg: Config, rec: DistributedRecord) -> dict[str, Any]:
     }
 
 
-def estimates_outside_wake(rec: DistributedRecord) -> int:
+def estimates_outside_wake(rec: DistributedRun) -> int:
     """Return how many estimates were made from a frame taken while vision was asleep."""
     windows = awake_windows(rec)
     return sum(
@@ -422,7 +422,7 @@ def run_distributed(
     stop: threading.Event | None = None,
     recording: bool = True,
     viewer_url: str | None = None,
-    record: DistributedRecord | None = None,
+    record: DistributedRun | None = None,
     during: Callable[[ProcessGroup, float], Collection[str]] | None = None,
     service_env: Mapping[str, Mapping[str, str]] | None = None,
 ) -> dict[str, Any]:
@@ -447,7 +447,7 @@ def run_distributed(
     table = merge_tables(cfg_table, nested(overrides))
     cfg_path = write_toml(out / "config.toml", table)
     stop = stop or threading.Event()
-    rec = record if record is not None else DistributedRecord()
+    rec = record if record is not None else DistributedRun()
     observer = open_session(cfg, "launcher", alive=False)
     vid = cfg.bus.vehicle_id
     try:

@@ -56,8 +56,8 @@ from common.clock import now
 from common.config import Config, ConfigError, merge_tables
 from common.config_layers import Layer, build_layered, file_layer
 from common.messages import Health
-from common.procs import ProcessGroup, ServiceSpec, write_toml
 from seaservo.observe import MissionMonitor
+from seaservo.procs import ProcessGroup, ServiceSpec, write_toml
 from seaservo.report import _jsonable
 from seaservo.router_watch import RouterWatch, ZenohLogCapture
 

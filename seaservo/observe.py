@@ -54,18 +54,18 @@ from common.messages import (
     Truth,
     VehicleStatus,
 )
-from seaservo.demo import DistributedRecord, mission_result
+from seaservo.demo import DistributedRun, mission_result
 from seaservo.report import build_summary
 
-__all__ = ["MissionMonitor", "ObservedRecord", "tether_figures"]
+__all__ = ["MissionMonitor", "ObservedRun", "tether_figures"]
 
 #: Seconds of mission at the end over which the settled error is averaged.
 SETTLE_S = 5.0
 
 
 @dataclass
-class ObservedRecord(DistributedRecord):
-    """A :class:`DistributedRecord` that also keeps when plans and commands arrived here
+class ObservedRun(DistributedRun):
+    """A :class:`DistributedRun` that also keeps when plans and commands arrived here
     (monotonic s) and the latest vehicle status; of Health and Command only the latest
     per service / step are kept (a launcher may run for hours before its mission)."""
 
@@ -138,7 +138,7 @@ def _stats(values: list[float]) -> dict[str, float]:
     }
 
 
-def tether_figures(cfg: Config, rec: ObservedRecord, t0: float | None = None) -> dict[str, Any]:
+def tether_figures(cfg: Config, rec: ObservedRun, t0: float | None = None) -> dict[str, Any]:
     """Return the figures a tether changes (trigger latency, plans lost, late plans,
     neutral commands by reason), times in s. ``t0``: step 0 on this host's clock
     (default ``scenario.t0``); the plan margins are NaN without one."""
@@ -193,7 +193,7 @@ class MissionMonitor:
 
     def __init__(self, cfg: Config) -> None:
         self.cfg = cfg
-        self.rec = ObservedRecord()
+        self.rec = ObservedRun()
         self.steps = round(cfg.scenario.duration_s / cfg.scenario.dt)
         self.started_at = now()
 
@@ -252,7 +252,7 @@ class MissionMonitor:
         k = self.step()
         return k is not None and k > self.steps
 
-    def mission_record(self) -> DistributedRecord:
+    def mission_record(self) -> DistributedRun:
         """Return the record on the mission's steps 0, 1, ...: as recorded with a shared
         clock; else commands and plans shifted by :meth:`k0`, truth and estimates placed by
         their arrival here (the step of the actuator's clock they arrived in)."""
@@ -263,7 +263,7 @@ class MissionMonitor:
                 return rec
             dt = self.cfg.scenario.dt
             start = t0 + k0 * dt
-            out = ObservedRecord()
+            out = ObservedRun()
             out.health = dict(rec.health)
             out.sessions = {name: set(ids) for name, ids in rec.sessions.items()}
             out.power = list(rec.power)

@@ -42,8 +42,8 @@ from common.clock import now
 from common.config import ConfigError, build_config
 from common.mavlink_io import dialect
 from common.messages import Command
-from common.procs import ProcessGroup, free_udp_port
-from seaservo.demo import DistributedRecord, run_distributed
+from seaservo.demo import DistributedRun, run_distributed
+from seaservo.procs import ProcessGroup, free_udp_port
 
 __all__ = [
     "CYCLE_S",
@@ -283,7 +283,7 @@ def _first(commands: list[Command], after: float, reasons: Collection[str]) -> f
 def fault_outcomes(
     faults: list[Fault],
     injected: list[tuple[Fault, float, float]],
-    rec: DistributedRecord,
+    rec: DistributedRun,
     t0: float,
     dt: float,
     x_d: list[float],
@@ -460,7 +460,7 @@ def run_soak(
     table.setdefault("vehicle", {})["url"] = f"udpout:127.0.0.1:{relay.vehicle_port}"
     sampler = Sampler(sample_s, out / "recording.rrd", limit_mb=rss_limit_mb)
     injector = _Injector(schedule, relay, sampler)
-    rec = DistributedRecord()
+    rec = DistributedRun()
     started = time.monotonic()
     with relay:
         summary = run_distributed(

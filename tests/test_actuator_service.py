@@ -20,7 +20,7 @@ from common.bus import Bus, Inbox, open_session
 from common.clock import StepClock
 from common.config import Config, build_config
 from common.messages import Command, Health, Plan
-from common.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
+from seaservo.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
 
 DT = 0.15
 #: Lateness bounds of the streamed commands (s). The target is 10 ms per command; on a

@@ -19,8 +19,8 @@ from common import keys
 from common.bus import Inbox, open_session
 from common.config import Config, build_config
 from common.messages import Command, Health, VehicleStatus
-from common.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
 from seaservo.demo import PILOTLESS, free_udp_port
+from seaservo.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
 from services.simplant.vehicle import ArduSubVehicle, SubMode
 
 

@@ -72,7 +72,8 @@ SECTIONS_READ = {
         "scenario", "bus", "services",
     },
     "planner": {
-        "planner", "mpc", "cost", "trigger", "disturbance", "limits", "camera", "target",
+        "planner", "mpc", "cost", "trigger", "estimator", "disturbance", "limits", "camera",
+        "target",
         "scenario", "bus", "services",
     },
     "actuator": {"actuator", "mavlink", "limits", "scenario", "bus", "services"},

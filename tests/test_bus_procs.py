@@ -17,7 +17,7 @@ import pytest
 from common.bus import Inbox, open_session
 from common.clock import StepClock, sleep_until
 from common.config import build_config, load_config
-from common.procs import (
+from seaservo.procs import (
     ProcessGroup,
     ServiceSpec,
     free_tcp_ports,
@@ -120,7 +120,7 @@ def test_children_die_with_a_killed_launcher(tmp_path: Path) -> None:
     pid_file = tmp_path / "child.pid"
     launcher = (
         "import sys, time\n"
-        "from common.procs import ProcessGroup, ServiceSpec\n"
+        "from seaservo.procs import ProcessGroup, ServiceSpec\n"
         "g = ProcessGroup([ServiceSpec('c', [sys.executable, '-c', 'import time; "
         "time.sleep(60)'])]).start()\n"
         f"open({str(pid_file)!r}, 'w').write(str(g.pid('c')))\n"

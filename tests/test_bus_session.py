@@ -20,7 +20,7 @@ from common import keys
 from common.bus import Bus, BusError, Inbox, PeerChange, open_router, open_session, zenoh_config
 from common.config import Config, build_config
 from common.messages import Estimate, Plan, Truth
-from common.procs import (
+from seaservo.procs import (
     ProcessGroup,
     ServiceSpec,
     free_tcp_ports,

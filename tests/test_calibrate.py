@@ -114,7 +114,7 @@ def test_calibrate_from_a_video_and_from_a_live_stream(
     import threading
     import time
 
-    from common.procs import free_udp_port
+    from seaservo.procs import free_udp_port
     from services.simplant.stream import CameraStreamer
     from services.vision.sources import VideoWriter
 

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 from bench.bench_stream import index_of
-from common.procs import free_tcp_ports, free_udp_port
 from common.video import StreamSettings, StreamSource, rtp_sdp
+from seaservo.procs import free_tcp_ports, free_udp_port
 from services.simplant.stream import (
     CameraStreamer,
     RtpPacketizer,

@@ -19,12 +19,12 @@ ETA = np.array([0.002, 0.006, 0.0005, 0.01])
 
 class LaggedVehicle:
     """The perturbed plant (6) driven through a first-order thrust response of time
-    constant ``vehicle.thrust_tau_s``: each step applies the exact mean of the lagged
+    constant ``limits.thrust_tau_s``: each step applies the exact mean of the lagged
     velocity, as simplant's vehicle does (with its substeps)."""
 
     def __init__(self, cfg: Config, seed: int) -> None:
         self.plant = Plant(cfg, seed=seed)
-        self.tau = cfg.vehicle.thrust_tau_s
+        self.tau = cfg.limits.thrust_tau_s
         self.dt = cfg.scenario.dt
         self.v = np.zeros(3)
 

@@ -62,7 +62,7 @@ def test_an_unknown_command_is_bad_usage_on_stderr() -> None:
 
 
 def test_errors_go_to_stderr_with_their_exit_code(tmp_path: Path) -> None:
-    record = _seaservo("record", "--out", str(tmp_path / "m.mkv"), "--frames", "0")
+    record = _seaservo("video", "--out", str(tmp_path / "m.mkv"), "--frames", "0")
     assert record.returncode == 2 and record.stdout == ""
     assert "--frames must be >= 1" in record.stderr
     certs = _seaservo("certs", "--out", str(tmp_path / "c"), "--renew", "laptop")
@@ -71,6 +71,13 @@ def test_errors_go_to_stderr_with_their_exit_code(tmp_path: Path) -> None:
     refused = _seaservo("sim", "--set", "mpc.N=1", "--out", str(tmp_path / "s"))
     assert refused.returncode == 2 and refused.stdout == ""
     assert "--set: 'mpc.N' must be in [2, 200]" in refused.stderr
+
+
+def test_an_old_command_name_still_runs_its_new_command_and_says_so(tmp_path: Path) -> None:
+    done = _seaservo("record", "--out", str(tmp_path / "m.mkv"), "--frames", "0")
+    assert done.returncode == 2 and done.stdout == ""
+    assert "'record' is now 'seaservo video'" in done.stderr
+    assert "seaservo video: --frames must be >= 1" in done.stderr
 
 
 def test_json_prints_only_the_summary_and_the_progress_goes_to_stderr(tmp_path: Path) -> None:

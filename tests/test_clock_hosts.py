@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 from common.config import default_config
-from seaservo.demo import DistributedRecord, run_distributed
+from seaservo.demo import DistributedRun, run_distributed
 
 CLOCKSHIFT = Path(__file__).resolve().parent / "clockshift"
 VEHICLE = ("simplant", "vision", "actuator")
@@ -32,7 +32,7 @@ def test_a_shared_start_read_on_clocks_04_s_apart_is_refused_and_nothing_moves(
     tmp_path: Path,
 ) -> None:
     env = {"PYTHONPATH": str(CLOCKSHIFT), "SEASERVO_TEST_CLOCK": f"mono={SHIFT_S},wall={SHIFT_S}"}
-    rec = DistributedRecord()
+    rec = DistributedRun()
     summary = run_distributed({}, tmp_path, "selftriggered", duration_s=10.0, recording=False,
                               record=rec, service_env=dict.fromkeys(VEHICLE, env))  # fmt: skip
     cfg = default_config()

@@ -21,7 +21,7 @@ from common.config_layers import (
     set_layer,
     user_layers,
 )
-from common.procs import write_toml
+from seaservo.procs import write_toml
 
 REPO = Path(__file__).resolve().parents[1]
 

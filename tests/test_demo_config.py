@@ -13,8 +13,8 @@ from typing import Any
 import pytest
 
 from common.config import ConfigError
-from common.procs import free_tcp_ports
 from seaservo.demo import PILOTLESS, free_udp_port, run_config
+from seaservo.procs import free_tcp_ports
 
 
 def test_without_a_user_config_the_demo_picks_free_ports_and_flies_without_a_pilot() -> None:

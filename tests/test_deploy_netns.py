@@ -45,8 +45,8 @@ import pytest
 
 from common.clock import now
 from common.config import default_config
-from common.procs import ProcessGroup, ServiceSpec, write_toml
 from seaservo.certs import make_ca, make_certs
+from seaservo.procs import ProcessGroup, ServiceSpec, write_toml
 from tests._deploy_support import doc_steps
 
 REPO = Path(__file__).resolve().parent.parent

@@ -13,10 +13,10 @@ from pathlib import Path
 import pytest
 
 from common.config import default_config
-from common.procs import free_tcp_ports
 from seaservo.demo import run_distributed
 from seaservo.loop.mission import run_mission
 from seaservo.loop.vision import VisionMeasurer
+from seaservo.procs import free_tcp_ports
 from seaservo.report import build_summary
 from services.recorder.telemetry import Telemetry, open_stream, rerun_executable
 

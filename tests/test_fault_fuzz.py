@@ -47,7 +47,8 @@ from common.messages import (
     VehicleStatus,
     decode,
 )
-from common.procs import (
+from seaservo.demo import PILOTLESS, DistributedRun
+from seaservo.procs import (
     ProcessGroup,
     ServiceSpec,
     free_udp_port,
@@ -56,7 +57,6 @@ from common.procs import (
     stream_port_overrides,
     write_toml,
 )
-from seaservo.demo import PILOTLESS, DistributedRecord
 
 PER_KEY = 10_000
 BIG = 3 * 1024 * 1024
@@ -149,7 +149,7 @@ def bad_plans(n: int, u_bar: float) -> list[bytes]:
     return out
 
 
-def _counter(rec: DistributedRecord, service: str, name: str) -> int:
+def _counter(rec: DistributedRun, service: str, name: str) -> int:
     with rec.lock:
         h = rec.health.get(service)
     return 0 if h is None else int(h.counters.get(name, 0))
@@ -192,7 +192,7 @@ def test_every_service_survives_10000_bad_payloads_per_key(tmp_path: Path) -> No
     print(f"generated {sum(map(len, payloads.values()))} payloads on {len(payloads)} keys in "
           f"{time.perf_counter() - t_gen:.1f} s")  # fmt: skip
 
-    rec = DistributedRecord()
+    rec = DistributedRun()
     observer = open_session(cfg, "launcher", alive=False)
     observer.subscribe(keys.health_pattern(vid), Health, rec.on_health)
     observer.subscribe(keys.command_key(vid), Command, rec.on_command)

@@ -19,8 +19,8 @@ from pathlib import Path
 from common.clock import now
 from common.config import default_config
 from common.messages import Health
-from common.procs import ProcessGroup
-from seaservo.demo import DistributedRecord, run_distributed
+from seaservo.demo import DistributedRun, run_distributed
+from seaservo.procs import ProcessGroup
 
 T_KILL = 5.0  # mission time of the kill, s
 DURATION = 22.0
@@ -51,8 +51,8 @@ class KillAndRestart:
         return set()
 
 
-def _run(name: str, out: Path) -> tuple[dict, DistributedRecord, KillAndRestart]:
-    rec = DistributedRecord()
+def _run(name: str, out: Path) -> tuple[dict, DistributedRun, KillAndRestart]:
+    rec = DistributedRun()
     hook = KillAndRestart(name, T_KILL, DOWN_S[name])
     summary = run_distributed(
         {}, out, "selftriggered", duration_s=DURATION, startup_s=8.0, recording=False,
@@ -62,7 +62,7 @@ def _run(name: str, out: Path) -> tuple[dict, DistributedRecord, KillAndRestart]
     return summary, rec, hook
 
 
-def _common_checks(name: str, summary: dict, rec: DistributedRecord, hook: KillAndRestart) -> float:
+def _common_checks(name: str, summary: dict, rec: DistributedRun, hook: KillAndRestart) -> float:
     """Check what every kill must show; return the liveliness-loss latency (s)."""
     assert hook.killed_at is not None and hook.restarted_at is not None
     lost = [t for t, s, alive in rec.liveliness if s == name and not alive and t >= hook.killed_at]

@@ -25,8 +25,8 @@ from common.bus import open_session
 from common.clock import now
 from common.config import build_config
 from common.messages import Command, Health, Plan
-from common.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
-from seaservo.demo import DistributedRecord, free_udp_port
+from seaservo.demo import DistributedRun, free_udp_port
+from seaservo.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
 from services.simplant.vehicle import ArduSubVehicle
 
 OUTAGE_S = 5.0
@@ -61,7 +61,7 @@ def test_link_dropped_for_5_s_then_restored(tmp_path: Path) -> None:
     vehicle = ArduSubVehicle(
         msgspec.structs.replace(cfg.vehicle, url=f"udpout:127.0.0.1:{relay.master_port}")
     )
-    rec = DistributedRecord()
+    rec = DistributedRun()
     planner = open_session(cfg, "planner")  # the fake planner (its liveliness token too)
     planner.subscribe(keys.command_key(vid), Command, rec.on_command)
     planner.subscribe(keys.health_key(vid, "actuator"), Health, rec.on_health)

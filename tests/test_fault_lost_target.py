@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from common.config import default_config
-from seaservo.demo import DistributedRecord, run_distributed
+from seaservo.demo import DistributedRun, run_distributed
 
 #: mission-time windows (s): hidden for 2 s, visible again, then hidden for good
 SHORT = (8.0, 10.0)
@@ -25,9 +25,9 @@ DURATION = 21.0
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, DistributedRecord]:
+def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, DistributedRun]:
     out: Path = tmp_path_factory.mktemp("lost_target")
-    rec = DistributedRecord()
+    rec = DistributedRun()
     table = {"simplant": {"occlusions": [list(SHORT), list(FOREVER)]}}
     summary = run_distributed(
         table, out, "selftriggered", duration_s=DURATION, startup_s=8.0, recording=False,
@@ -40,7 +40,7 @@ def _hidden(t: float) -> bool:
     return any(a <= t < b for a, b in (SHORT, FOREVER))
 
 
-def test_no_plan_from_a_frame_without_the_target(run: tuple[dict, DistributedRecord]) -> None:
+def test_no_plan_from_a_frame_without_the_target(run: tuple[dict, DistributedRun]) -> None:
     summary, rec = run
     t0 = summary["t0"]
     ok = [e for e in rec.estimates if e.ok]
@@ -56,7 +56,7 @@ def test_no_plan_from_a_frame_without_the_target(run: tuple[dict, DistributedRec
 
 
 def test_vehicle_held_neutral_while_the_target_is_hidden(
-    run: tuple[dict, DistributedRecord],
+    run: tuple[dict, DistributedRun],
 ) -> None:
     _summary, rec = run
     dt = default_config().scenario.dt
@@ -73,7 +73,7 @@ def test_vehicle_held_neutral_while_the_target_is_hidden(
         assert {c.reason for c in hold} <= {"underrun"}
 
 
-def test_vision_retried_at_a_bounded_rate(run: tuple[dict, DistributedRecord]) -> None:
+def test_vision_retried_at_a_bounded_rate(run: tuple[dict, DistributedRun]) -> None:
     summary, rec = run
     t0 = summary["t0"]
     p = default_config().planner
@@ -90,7 +90,7 @@ def test_vision_retried_at_a_bounded_rate(run: tuple[dict, DistributedRecord]) -
     )
 
 
-def test_planning_resumes_when_the_target_returns(run: tuple[dict, DistributedRecord]) -> None:
+def test_planning_resumes_when_the_target_returns(run: tuple[dict, DistributedRun]) -> None:
     summary, rec = run
     dt = default_config().scenario.dt
     after = sorted(p.k_start * dt for p in rec.plans if SHORT[1] <= p.k_start * dt < FOREVER[0])
@@ -101,7 +101,7 @@ def test_planning_resumes_when_the_target_returns(run: tuple[dict, DistributedRe
 
 
 def test_health_alarm_when_the_target_is_lost_for_good(
-    run: tuple[dict, DistributedRecord],
+    run: tuple[dict, DistributedRun],
 ) -> None:
     _summary, rec = run
     health = rec.health["planner"]

@@ -33,8 +33,8 @@ from test_mavlink_router import _Sniffer
 from common.clock import now
 from common.config import build_config
 from common.mavlink_io import dialect
-from common.procs import ProcessGroup, free_udp_port, peer_port_overrides
-from seaservo.demo import DistributedRecord, run_distributed
+from seaservo.demo import DistributedRun, run_distributed
+from seaservo.procs import ProcessGroup, free_udp_port, peer_port_overrides
 
 N_FRAMES = 10_000
 T_FUZZ = 6.0  # mission time the fuzz begins, s
@@ -134,7 +134,7 @@ class Fuzzer:
         return set()
 
 
-def _counter(rec: DistributedRecord, service: str, name: str) -> int:
+def _counter(rec: DistributedRun, service: str, name: str) -> int:
     with rec.lock:
         h = rec.health.get(service)
     return 0 if h is None else int(h.counters.get(name, 0))
@@ -153,7 +153,7 @@ def test_10000_malformed_mavlink_frames_at_the_actuator_leave_the_mission_safe(
         "vehicle": {"url": f"udpout:127.0.0.1:{relay.master_port}"},
     }
     fuzzer = Fuzzer(port, frames)
-    rec = DistributedRecord()
+    rec = DistributedRun()
     with relay:
         summary = run_distributed(table, tmp_path, "selftriggered", duration_s=DURATION,
                                   recording=False, record=rec, during=fuzzer)  # fmt: skip

@@ -17,7 +17,7 @@ from common import keys
 from common.bus import Bus, Inbox, open_session
 from common.config import Config, build_config
 from common.messages import Health, Plan, PowerCommand
-from common.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
+from seaservo.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
 from tests.test_planner_service import (
     MSG_TIMEOUT_S,
     START_TIMEOUT_S,

@@ -18,9 +18,9 @@ import pytest
 
 from common.bus import open_router, open_session
 from common.config import ConfigError, build_config
-from common.procs import ServiceSpec, free_tcp_ports, write_toml
 from seaservo.certs import make_certs
 from seaservo.launch import Supervisor, check_endpoints, role_services, router_tls
+from seaservo.procs import ServiceSpec, free_tcp_ports, write_toml
 
 PY = sys.executable
 REPO = Path(__file__).resolve().parent.parent

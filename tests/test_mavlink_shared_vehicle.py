@@ -28,8 +28,8 @@ from common.clock import now
 from common.config import build_config
 from common.mavlink_io import dialect
 from common.messages import Command, Plan, VehicleStatus
-from common.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
 from seaservo.demo import free_udp_port
+from seaservo.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
 from services.simplant.vehicle import ArduSubVehicle, SubMode
 
 M = dialect()

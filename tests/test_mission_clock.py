@@ -27,7 +27,7 @@ from common.bus import Bus, Inbox, PeerChange, open_session
 from common.clock import PeerClock, now, sleep_until
 from common.config import Config, build_config
 from common.messages import Command, Estimate, Plan, PowerCommand
-from common.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
+from seaservo.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
 from services.actuator.link import LoggingLink
 from services.actuator.service import ActuatorService
 

@@ -14,8 +14,8 @@ from common.bus import Bus, open_session
 from common.clock import now
 from common.config import build_config
 from common.messages import Plan
-from common.procs import free_tcp_ports, nested, peer_port_overrides
-from seaservo.demo import DistributedRecord, run_distributed
+from seaservo.demo import DistributedRun, run_distributed
+from seaservo.procs import free_tcp_ports, nested, peer_port_overrides
 
 DURATION = 15.0
 #: foreign plans put on the plan key, at most one per 0.1 s hook call
@@ -54,7 +54,7 @@ def test_a_foreign_publisher_inflates_no_count_and_is_reported_apart(tmp_path: P
     port = next(p for p in free_tcp_ports(8) if p not in taken and f":{p}" not in str(ports))
     own = {"bus.listen": [f"tcp/127.0.0.1:{port}"], "bus.connect": mesh}
     foreign = open_session(build_config(table, own), "launcher", alive=False)
-    rec = DistributedRecord()
+    rec = DistributedRun()
     hook = ForeignPlans(foreign, cfg.bus.vehicle_id)
     try:
         s = run_distributed(table, tmp_path, "selftriggered", duration_s=DURATION,

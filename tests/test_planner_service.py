@@ -20,7 +20,7 @@ from common.bus import Bus, Inbox, open_session
 from common.clock import now
 from common.config import Config, build_config
 from common.messages import Estimate, Health, Message, Plan, PowerCommand, VehicleStatus
-from common.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
+from seaservo.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
 
 M = TypeVar("M", bound=Message)
 

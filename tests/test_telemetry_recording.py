@@ -12,7 +12,7 @@ from common.config import default_config
 from seaservo.demo import run_distributed
 from seaservo.loop.mission import run_mission
 from seaservo.loop.telemetry import SimTelemetry
-from seaservo.recording import entity_rows, mission_from_recording, read_config, write_plots
+from seaservo.rrd import entity_rows, mission_from_recording, read_config, write_plots
 from services.recorder.telemetry import (
     ENTITY,
     Telemetry,
@@ -134,7 +134,7 @@ def test_recorder_shows_the_pilot_the_live_camera_at_a_low_rate(tmp_path: Path) 
     import sys
     import time
 
-    from common.procs import free_udp_port, nested, peer_port_overrides, write_toml
+    from seaservo.procs import free_udp_port, nested, peer_port_overrides, write_toml
     from tests._camera_support import Sender, streamer
 
     port = free_udp_port()

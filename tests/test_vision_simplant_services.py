@@ -21,7 +21,7 @@ from common.bus import Inbox, open_session
 from common.clock import now
 from common.config import build_config
 from common.messages import Estimate, Frame, Health, Message, PowerCommand, Truth
-from common.procs import (
+from seaservo.procs import (
     ZENOH_CAMERA,
     ProcessGroup,
     ServiceSpec,

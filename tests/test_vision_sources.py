@@ -26,7 +26,7 @@ CFG = default_config()
 
 def test_recorded_video_reproduces_the_live_estimates(tmp_path: Path) -> None:
     video = tmp_path / "mission.mkv"
-    assert main(["record", "--out", str(video), "--frames", "12", "--seed", "4"]) == 0
+    assert main(["video", "--out", str(video), "--frames", "12", "--seed", "4"]) == 0
     states = read_states_csv(video.with_name(video.name + ".states.csv"))
     assert states.shape == (12, 4) and np.allclose(states[0], CFG.scenario.x_in)
     est = PoseEstimator(CFG)
@@ -65,7 +65,7 @@ def test_bad_sources_are_refused_clearly(tmp_path: Path) -> None:
     bad.write_text("k,chi,y\n0,1,2\n")
     with pytest.raises(ValueError, match="needs columns"):
         read_states_csv(bad)
-    assert main(["record", "--out", str(tmp_path / "x.mkv"), "--trajectory", str(bad)]) == 2
+    assert main(["video", "--out", str(tmp_path / "x.mkv"), "--trajectory", str(bad)]) == 2
 
 
 def test_vision_measurer_counts_frames_and_errors() -> None:

@@ -14,7 +14,7 @@ from common.bus import Inbox, open_session
 from common.clock import now
 from common.config import build_config
 from common.messages import CAMERA_UNAVAILABLE, Estimate, Frame, Health, PowerCommand
-from common.procs import (
+from seaservo.procs import (
     ProcessGroup,
     ServiceSpec,
     free_udp_port,

@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
     import msgspec
 
     from common.config_layers import DEFAULTS, build_layered, dotted
-    from common.procs import nested, toml_text
+    from seaservo.procs import nested, toml_text
 
     layers = config_layers(args)
     cfg, _, origin = build_layered(layers)

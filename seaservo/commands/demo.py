@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     """Run the mission(s); return 0 only when every run converged without a violation,
     1 when one did not or a service failed, 2 for a refused config."""
     from common.config_layers import Layer, build_layered
-    from seaservo.demo import PILOTLESS, DistributedRecord, run_config, run_distributed
+    from seaservo.demo import PILOTLESS, DistributedRun, run_config, run_distributed
     from seaservo.report import _jsonable, print_table
 
     layers = config_layers(args)
@@ -103,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
     summaries = []
     for policy in policies:
         say(args, f"seaservo demo: {policy} (four processes, startup {args.startup:.0f} s) ...")
-        rec = DistributedRecord()
+        rec = DistributedRun()
         progress = Progress(policy, duration, quiet=args.quiet)
         try:
             summary = run_distributed(
@@ -134,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
     )
     plots: list[Path] = []
     if not args.no_recording:
-        from seaservo.recording import RECORDING, write_plots
+        from seaservo.rrd import RECORDING, write_plots
 
         plots = write_plots([out / p / RECORDING for p in policies], out / "plots")
     if args.json:

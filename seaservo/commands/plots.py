@@ -17,7 +17,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Draw the figures; return 0, or 1 when DIR holds no recording."""
-    from seaservo.recording import find_recordings, write_plots
+    from seaservo.rrd import find_recordings, write_plots
 
     files = find_recordings(Path(args.dir))
     if not files:

@@ -18,7 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Spawn the viewer on the recordings; return 0, or 1 when none or no display."""
-    from seaservo.recording import find_recordings
+    from seaservo.rrd import find_recordings
     from seaservo.viewer import has_display, spawn_viewer
     from services.recorder.telemetry import rerun_executable
 

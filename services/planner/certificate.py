@@ -8,7 +8,7 @@ Owns the pure computations of docs/math.md section 8 (no solver, no I/O):
   agree), from the observer's errors (filtered state and current estimate, propagated
   j steps: :meth:`~services.planner.disturbance.CurrentEstimator.prediction_bound`), the
   current's drift under its rate bound, the sway (bounded, vanishing at x_d), what a heading
-  error does to the surge's direction, and the thrust lag (first order, ``vehicle.thrust_tau_s``);
+  error does to the surge's direction, and the thrust lag (first order, ``limits.thrust_tau_s``);
 - :func:`tightening`: the tightened sets X_j the OCP is solved with (a ball of the same
   bound with the worst-case sway and allowances for the lag and the surge's heading error);
 - :func:`certify`: for every d, whether the true states of the open-loop interval and one
@@ -137,7 +137,7 @@ class BoundSettings:
             sway=d.sway_bar * dt,
             sway_scale=d.sway_scale_m,
             drift=d.current_rate_bar * dt * dt,
-            tau=max(0.0, cfg.vehicle.thrust_tau_s),
+            tau=cfg.limits.thrust_tau_s,
             x_d=np.asarray(cfg.scenario.x_d, dtype=float),
             box=np.array([cfg.limits.u_bar, cfg.limits.w_bar, cfg.limits.r_bar]),
             Q=np.asarray(cfg.cost.Q, dtype=float),

@@ -68,7 +68,7 @@ class SimplantService:
                 rtp_to=sp.stream_rtp,
                 rtsp=sp.stream_rtsp,
             )
-        self.vehicle = ArduSubVehicle(cfg.vehicle)
+        self.vehicle = ArduSubVehicle(cfg.vehicle, thrust_tau_s=cfg.limits.thrust_tau_s)
         self.requests: Inbox[PowerCommand] = Inbox(
             maxsize=keys.inbox_depth("vision", "camera", "simplant")
         )

@@ -118,7 +118,8 @@ class ArduSubVehicle:
     docstring).
 
     ``cfg`` is the ``[vehicle]`` config section; ``clock`` returns the simulation time in
-    s (monotonic); ``endpoint`` replaces channel 0's, opened from ``cfg.url`` (tests).
+    s (monotonic); ``endpoint`` replaces channel 0's, opened from ``cfg.url`` (tests);
+    ``thrust_tau_s`` the thrusters' first-order lag (s, ``limits.thrust_tau_s``; 0: none).
     Channels 1.. are opened from ``cfg.extra_urls``.
     """
 
@@ -127,8 +128,10 @@ class ArduSubVehicle:
         cfg: VehicleConfig,
         clock: Callable[[], float] = time.monotonic,
         endpoint: MavlinkEndpoint | None = None,
+        thrust_tau_s: float = 0.0,
     ) -> None:
         self.cfg = cfg
+        self.thrust_tau_s = thrust_tau_s
         self.clock = clock
         key = load_signing_key(cfg.signing_key_file) if cfg.signing_key_file else None
         # channel 0 accepts unsigned packets even with a key (GCS_Signing.cpp)
@@ -305,7 +308,7 @@ class ArduSubVehicle:
         dt = t - self._t
         if dt <= 0:
             return
-        tau = self.cfg.thrust_tau_s
+        tau = self.thrust_tau_s
         a = 1.0 if tau <= 0 else 1.0 - math.exp(-dt / tau)
         for i in range(3):
             self._v[i] += (self._target[i] - self._v[i]) * a

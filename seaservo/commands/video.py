@@ -1,4 +1,4 @@
-"""``seaservo record``: render a mission with the simulated camera into a video file.
+"""``seaservo video``: render a mission with the simulated camera into a video file.
 
 The states come from a CSV with columns chi, y, z, psi (a ``trajectory.csv`` of
 ``seaservo sim``) or a straight path from ``--from`` to ``--to`` (default x_in -> x_d).
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-HELP = "Record a rendered mission (trajectory CSV or straight path) to a video file."
+HELP = "Render a mission (trajectory CSV or straight path) to a video file."
 
 
 def _state(text: str) -> list[float]:
@@ -24,7 +24,7 @@ def _state(text: str) -> list[float]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Register the options of ``seaservo record``."""
+    """Register the options of ``seaservo video``."""
     from seaservo.commands._common import add_config_arguments
 
     parser.add_argument("--out", required=True, help="video file (.mkv for ffv1, .avi for mjpg)")
@@ -58,11 +58,11 @@ def run(args: argparse.Namespace) -> int:
         try:
             states = read_states_csv(args.trajectory)
         except (OSError, ValueError) as exc:
-            print(f"seaservo record: {exc}", file=sys.stderr)
+            print(f"seaservo video: {exc}", file=sys.stderr)
             return 2
     else:
         if args.frames < 1:
-            print("seaservo record: --frames must be >= 1", file=sys.stderr)
+            print("seaservo video: --frames must be >= 1", file=sys.stderr)
             return 2
         a = np.asarray(args.x_from or cfg.scenario.x_in, dtype=float)
         b = np.asarray(args.x_to or cfg.scenario.x_d, dtype=float)
@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
             for k, x in enumerate(states):
                 rec.write(camera.render(x, k))
     except OSError as exc:
-        print(f"seaservo record: {exc}", file=sys.stderr)
+        print(f"seaservo video: {exc}", file=sys.stderr)
         return 2
     sidecar = out.with_name(out.name + ".states.csv")
     write_states_csv(sidecar, states.tolist(), cfg.scenario.dt)
