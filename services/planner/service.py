@@ -328,7 +328,7 @@ class PlannerService:
                 self.cfg.planner.max_jump_rejects + 1,
                 verdict.reason,
             )
-        bound = dec.error_bound(est.covariance, est.frame_stamp, self.clock.time_of(k_plan))
+        bound = dec.error_bound(est.covariance, t_frame, t_step)  # the advance just made
         result = dec.plan(x_meas, k_plan, bound)
         self.count("solves")
         names = {"optimal": "optimal", "suboptimal": "candidates_kept", "fallback": "fallbacks"}
