@@ -34,8 +34,8 @@ MEASURED = ("vision", "planner", "actuator", "simplant", "bare_session")
 def run(duration_s: float = 60.0, warmup_s: float = 8.0) -> dict[str, Any]:
     """Return the CPU seconds per minute of each idle process (see the module docstring)."""
     from common.bus import open_session
-    from common.procs import ProcessGroup, ServiceSpec, nested, write_toml
     from seaservo.demo import SERVICES, run_config
+    from seaservo.procs import ProcessGroup, ServiceSpec, nested, write_toml
 
     info = machine_info()
     cfg, overrides = run_config({}, "selftriggered", 1.0)

@@ -7,13 +7,11 @@ import msgspec
 import pytest
 
 from common.messages import Estimate, Plan, PowerCommand
-from seaservo.demo import TRIGGER_PARTS, DistributedRecord, trigger_latency_ms
+from seaservo.demo import TRIGGER_PARTS, DistributedRun, trigger_latency_ms
 
 
-def _record(
-    t_wake: float, est_stamp: float, arrival: float, plan_stamp: float
-) -> DistributedRecord:
-    rec = DistributedRecord()
+def _record(t_wake: float, est_stamp: float, arrival: float, plan_stamp: float) -> DistributedRun:
+    rec = DistributedRun()
     rec.on_power(PowerCommand(stamp=t_wake, k=5, target="vision", state="awake", wake_id=7))
     est = Estimate(
         stamp=est_stamp,
