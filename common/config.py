@@ -64,6 +64,7 @@ __all__ = [
     "default_table",
     "load_config",
     "merge_tables",
+    "parse_hostport",
     "read_table",
 ]
 
@@ -1052,10 +1053,22 @@ def _validate_vision(cfg: Config) -> None:
         _validate_calibration(cfg)
 
 
-def _host_port_ok(text: str) -> bool:
-    """Return whether ``text`` is HOST:PORT with a port in 1..65535."""
+def parse_hostport(text: str, what: str) -> tuple[str, int]:
+    """Return (host, port) of ``"HOST:PORT"`` (port in 1..65535); raise ValueError naming
+    ``what``."""
     host, sep, port = text.rpartition(":")
-    return bool(sep and host and port.isdigit() and 0 < int(port) < 65536)
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"{what} {text!r} must be HOST:PORT")
+    return host, int(port)
+
+
+def _host_port_ok(text: str) -> bool:
+    """Return whether ``text`` is HOST:PORT with a port in 1..65535 (:func:`parse_hostport`)."""
+    try:
+        parse_hostport(text, "")
+    except ValueError:
+        return False
+    return True
 
 
 def _validate_services(cfg: Config) -> None:

@@ -18,14 +18,10 @@ import numpy as np
 import pytest
 
 from bench.bench_stream import index_of
+from common.config import parse_hostport
 from common.video import StreamSettings, StreamSource, rtp_sdp
 from seaservo.procs import free_tcp_ports, free_udp_port
-from services.simplant.stream import (
-    CameraStreamer,
-    RtpPacketizer,
-    nal_units,
-    parse_hostport,
-)
+from services.simplant.stream import CameraStreamer, RtpPacketizer, nal_units
 from services.vision.estimator import NoEstimate, PoseEstimate, PoseEstimator, Reason
 from tests._camera_support import CFG, FPS, GOP, Sender, X, streamer, wait_for
 

@@ -39,6 +39,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from common.config import parse_hostport
+
 __all__ = [
     "RTP_CLOCK_HZ",
     "CameraStreamer",
@@ -47,7 +49,6 @@ __all__ = [
     "RtpPacketizer",
     "RtspServer",
     "nal_units",
-    "parse_hostport",
     "sdp_text",
 ]
 
@@ -66,14 +67,6 @@ NAL_IDR, NAL_SPS, NAL_PPS, NAL_AUD = 5, 7, 8, 9
 _FU_A, _STAP_A = 28, 24
 
 U8Array = npt.NDArray[np.uint8]
-
-
-def parse_hostport(text: str, what: str) -> tuple[str, int]:
-    """Return (host, port) of ``"HOST:PORT"``; raise ValueError naming ``what``."""
-    host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ValueError(f"{what} {text!r} must be HOST:PORT")
-    return host, int(port)
 
 
 def nal_units(access_unit: bytes) -> list[bytes]:
