@@ -10,9 +10,9 @@ import cv2
 import numpy as np
 
 from common import keys
-from common.bus import Inbox, open_session
+from common.bus import Bus, Inbox, open_session
 from common.clock import now
-from common.config import build_config
+from common.config import Config, build_config
 from common.messages import CAMERA_UNAVAILABLE, Estimate, Frame, Health, PowerCommand
 from seaservo.procs import (
     ProcessGroup,
@@ -30,6 +30,20 @@ def wake(wake_id: int) -> PowerCommand:
     return PowerCommand(stamp=now(), k=0, target="vision", state="awake", wake_id=wake_id)
 
 
+def planner_side(cfg: Config) -> tuple[Bus, Inbox[Estimate], Inbox[Health], Inbox[Frame]]:
+    """Open the planner's session and return it with inboxes of vision's estimates, Health
+    and wake frames (the caller closes the session)."""
+    vid = cfg.bus.vehicle_id
+    planner = open_session(cfg, "planner")
+    estimates: Inbox[Estimate] = Inbox(maxsize=100)
+    health: Inbox[Health] = Inbox(maxsize=100)
+    frames: Inbox[Frame] = Inbox(maxsize=10)
+    planner.subscribe(keys.estimate_key(vid), Estimate, estimates.put)
+    planner.subscribe(keys.health_key(vid, "vision"), Health, health.put)
+    planner.subscribe(keys.wake_frame_key(vid), Frame, frames.put)
+    return planner, estimates, health, frames
+
+
 def test_vision_on_a_stream_answers_at_once_while_the_camera_is_down_then_estimates(
     tmp_path: Path,
 ) -> None:
@@ -43,13 +57,7 @@ def test_vision_on_a_stream_answers_at_once_while_the_camera_is_down_then_estima
     cfg = build_config(None, overrides)
     cfg_file = write_toml(tmp_path / "v.toml", nested(overrides))
     vid = cfg.bus.vehicle_id
-    planner = open_session(cfg, "planner")
-    estimates: Inbox[Estimate] = Inbox(maxsize=100)
-    health: Inbox[Health] = Inbox(maxsize=100)
-    frames: Inbox[Frame] = Inbox(maxsize=10)
-    planner.subscribe(keys.estimate_key(vid), Estimate, estimates.put)
-    planner.subscribe(keys.health_key(vid, "vision"), Health, health.put)
-    planner.subscribe(keys.wake_frame_key(vid), Frame, frames.put)
+    planner, estimates, health, frames = planner_side(cfg)
     sender: Sender | None = None
     try:
         with ProcessGroup([ServiceSpec("vision")], config=cfg_file, log_dir=tmp_path) as group:
@@ -118,13 +126,7 @@ def test_vision_decodes_the_kept_packets_before_the_next_wake_so_the_wake_decode
     cfg = build_config(None, overrides)
     cfg_file = write_toml(tmp_path / "v.toml", nested(overrides))
     vid = cfg.bus.vehicle_id
-    planner = open_session(cfg, "planner")
-    estimates: Inbox[Estimate] = Inbox(maxsize=100)
-    health: Inbox[Health] = Inbox(maxsize=100)
-    frames: Inbox[Frame] = Inbox(maxsize=10)
-    planner.subscribe(keys.estimate_key(vid), Estimate, estimates.put)
-    planner.subscribe(keys.health_key(vid, "vision"), Health, health.put)
-    planner.subscribe(keys.wake_frame_key(vid), Frame, frames.put)
+    planner, estimates, health, frames = planner_side(cfg)
     sender = Sender(streamer(rtp_to=[f"127.0.0.1:{port}"])).start()
     try:
         with ProcessGroup([ServiceSpec("vision")], config=cfg_file, log_dir=tmp_path) as group:
