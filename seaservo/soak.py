@@ -376,7 +376,13 @@ def judge(
         r, med = rise(ts, ys), float(np.median(ys))
         half_min = (ts[-1] - ts[len(ts) // 2]) / 60.0 if ts else 0.0
         bound = RSS_RISE_MB + RSS_RISE_MB_PER_MIN * half_min
-        rss[name] = {"rise_mb": r, "median_mb": med, "bound_mb": bound, "ok": r < bound}
+        rss[name] = {
+            "rise_mb": r,
+            "median_mb": med,
+            "half_min": half_min,
+            "bound_mb": bound,
+            "ok": r < bound,
+        }
     cpu = {}
     for name, pairs in sampler.cpu_per_min.items():
         ts, ys = [p[0] for p in pairs], [p[1] for p in pairs]

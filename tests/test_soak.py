@@ -60,9 +60,7 @@ RECORDER_RISE_MB_PER_MIN = 10.0
 
 def test_rss_of_the_recorder_grows_no_faster_than_measured(soak: dict[str, Any]) -> None:
     rec = soak["criteria"]["rss_flat"]["services"]["recorder"]
-    t = [p[0] for p in soak["series"]["rss_mb"]["recorder"]]
-    half_min = (t[-1] - t[len(t) // 2]) / 60.0
-    assert rec["rise_mb"] <= RECORDER_RISE_MB_PER_MIN * half_min, (rec, half_min)
+    assert rec["rise_mb"] <= RECORDER_RISE_MB_PER_MIN * rec["half_min"], rec
 
 
 def test_cpu_per_minute_of_every_service_stays_flat(soak: dict[str, Any]) -> None:
