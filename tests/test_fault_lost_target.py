@@ -1,5 +1,5 @@
 """Fault tolerance, the target lost from view (docs/failure-modes.md), on the distributed
-system: simplant hides the target (``simplant.occlusions``) for 2 s and then for good.
+system: simplant hides the target (``simplant.occlusions``) for 4 s and then for good.
 
 The planner must never plan from a stale estimate: no plan comes from a frame taken while
 the target was hidden; once the open-loop controls in flight run out the actuator sends
@@ -18,8 +18,10 @@ import pytest
 from common.config import default_config
 from seaservo.demo import DistributedRun, run_distributed
 
-#: mission-time windows (s): hidden for 2 s, visible again, then hidden for good
-SHORT = (8.0, 10.0)
+#: mission-time windows (s): hidden for 4 s, longer than the longest open-loop run
+#: ((mpc.N - 1) dt = 2.85 s: a plan made just before could otherwise fly through it, and
+#: there would be no hold to see), visible again, then hidden for good
+SHORT = (8.0, 12.0)
 FOREVER = (15.0, 1e6)
 DURATION = 21.0
 
