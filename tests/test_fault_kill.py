@@ -25,9 +25,11 @@ from seaservo.procs import ProcessGroup
 T_KILL = 5.0  # mission time of the kill, s
 DURATION = 22.0
 #: how long each service stays down before its restart, s: the supervisor's 1 s, longer
-#: for the actuator (longer than FS_GCS_TIMEOUT, to show which failsafes do and do not
-#: fire) and for simplant (so that the actuator's vehicle timeout fires)
-DOWN_S = {"planner": 1.0, "vision": 1.0, "actuator": 6.5, "simplant": 4.0}
+#: for vision (longer than a whole plan, N * dt = 3 s: the certified rule may fly up to 19
+#: steps open loop, so a plan made just before the kill can outlast a 1 s gap and leave no
+#: underrun to see), for the actuator (longer than FS_GCS_TIMEOUT, to show which failsafes
+#: do and do not fire) and for simplant (so that the actuator's vehicle timeout fires)
+DOWN_S = {"planner": 1.0, "vision": 4.0, "actuator": 6.5, "simplant": 4.0}
 
 
 class KillAndRestart:
@@ -103,6 +105,8 @@ def test_planner_killed(tmp_path: Path) -> None:
 
 
 def test_vision_killed(tmp_path: Path) -> None:
+    cfg = default_config()
+    assert DOWN_S["vision"] > cfg.mpc.N * cfg.scenario.dt, "a plan could outlast the gap"
     summary, rec, hook = _run("vision", tmp_path)
     _common_checks("vision", summary, rec, hook)
     assert hook.killed_at is not None and hook.restarted_at is not None
