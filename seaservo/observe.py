@@ -71,7 +71,7 @@ class ObservedRun(DistributedRun):
 
     plan_arrivals: list[float] = field(default_factory=list)
     command_arrivals: dict[int, float] = field(default_factory=dict)
-    truth_arrivals: list[tuple[float, list[float]]] = field(default_factory=list)
+    truth_arrivals: list[tuple[float, int, list[float]]] = field(default_factory=list)
     estimate_arrivals: list[float] = field(default_factory=list)
     first_plan_step: int | None = None  # the first step the actuator commanded from a plan
     status: VehicleStatus | None = None
@@ -81,7 +81,7 @@ class ObservedRun(DistributedRun):
         t = now()
         with self.lock:
             self.truth[m.k] = list(m.state)
-            self.truth_arrivals.append((t, list(m.state)))
+            self.truth_arrivals.append((t, m.k, list(m.state)))
 
     def on_estimate(self, m: Estimate) -> None:
         """Record the estimate and when it arrived here."""
@@ -184,6 +184,30 @@ def _router_refusals(health: dict[str, Health]) -> dict[str, int]:
     return out
 
 
+def _truth_on_mission_steps(
+    arrivals: list[tuple[float, int, list[float]]], start: float, dt: float
+) -> dict[int, list[float]]:
+    """Return the truth on the mission's steps (k = 0 at ``start``, monotonic s here).
+
+    ``arrivals``: (arrival time here, simplant's own step k, state). Simplant's steps are
+    taken to the mission's by one offset per run of its clock (a new run where its k goes
+    back: a restart), the median of (its k - the step of the arrival): binning each arrival
+    alone would put two truths in one step and none in the next whenever the tether or the
+    load delays one more than the other.
+    """
+    runs: list[list[tuple[float, int, list[float]]]] = []
+    for a in arrivals:
+        if not runs or a[1] <= runs[-1][-1][1]:
+            runs.append([])
+        runs[-1].append(a)
+    out: dict[int, list[float]] = {}
+    for run in runs:
+        off = int(np.median([k - math.floor((t - start) / dt) for t, k, _ in run]))
+        for _, k, state in run:
+            out[k - off] = state
+    return out
+
+
 class MissionMonitor:
     """What this host sees of the mission (see the module docstring).
 
@@ -254,8 +278,9 @@ class MissionMonitor:
 
     def mission_record(self) -> DistributedRun:
         """Return the record on the mission's steps 0, 1, ...: as recorded with a shared
-        clock; else commands and plans shifted by :meth:`k0`, truth and estimates placed by
-        their arrival here (the step of the actuator's clock they arrived in)."""
+        clock; else commands and plans shifted by :meth:`k0`, estimates placed by their
+        arrival here (the step of the actuator's clock they arrived in), truth on its own
+        steps shifted to the step it typically arrived in (:func:`_truth_on_mission_steps`)."""
         rec = self.rec
         k0, t0 = self.k0(), self.t0()
         with rec.lock:
@@ -273,10 +298,9 @@ class MissionMonitor:
             ]
             out.plans = [msgspec.structs.replace(p, k_start=p.k_start - k0) for p, _ in kept]
             out.plan_sources = [s for _, s in kept]
-            for t, state in rec.truth_arrivals:
-                k = math.floor((t - start) / dt)
+            for k, state in _truth_on_mission_steps(rec.truth_arrivals, start, dt).items():
                 if k >= 0:
-                    out.truth.setdefault(k, state)
+                    out.truth[k] = state
             for e, t in zip(rec.estimates, rec.estimate_arrivals, strict=True):
                 k = math.floor((t - start) / dt)
                 if k >= 0:

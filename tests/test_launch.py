@@ -4,6 +4,7 @@ tests/test_deploy_netns.py): supervision, restart policies, refusals, certificat
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import signal
 import stat
@@ -14,6 +15,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from common.bus import open_router, open_session
@@ -580,6 +582,32 @@ def test_monitor_reports_the_mission_from_the_actuators_steps_and_ends_at_its_du
     assert abs(summary["estimate"]["final_error"] - 0.06) < 1e-9
     assert summary["estimate"]["converged"] is True  # 0.06 m <= tolerance 0.10 m
     assert summary["vehicle"]["mode"] == "GUIDED"
+
+
+def test_truth_goes_on_the_mission_steps_of_its_own_clock_whatever_the_arrival_jitter() -> None:
+    from seaservo.observe import _truth_on_mission_steps
+
+    dt, start = 0.15, 100.0
+    rng = np.random.default_rng(4)
+    # simplant's step 500 closes at mission step 0; each truth arrives 5-350 ms late (the
+    # shared machine's load, the tether): binned by arrival, some steps got two, some none
+    arrivals = [
+        (start + (k + 1) * dt + rng.uniform(0.005, 0.35), 500 + k, [float(k), 0.0, 0.0, 0.0])
+        for k in range(200)
+    ]
+    # then simplant restarts: its steps begin at 0 again, at mission step 210
+    arrivals += [
+        (start + (210 + j + 1) * dt + rng.uniform(0.005, 0.35), j, [float(210 + j), 0, 0, 0])
+        for j in range(30)
+    ]
+    binned = {math.floor((t - start) / dt) for t, _, _ in arrivals}
+    assert len(binned) < 230  # the old way lost steps to jitter (the control)
+    truth = _truth_on_mission_steps(arrivals, start, dt)
+    assert len(truth) == 230  # every truth on a step of its own
+    # placed by its typical arrival (the step after it closed, or the one after that), by
+    # one shift per run of simplant's clock: consecutive steps stay consecutive
+    shifts = {k - int(state[0]) for k, state in truth.items()}
+    assert len(shifts) == 1 and shifts <= {1, 2}, shifts
 
 
 # -- systemd units ---------------------------------------------------------------------------
