@@ -211,7 +211,7 @@ def test_telemetry_the_gcs_asked_for_keeps_its_rates() -> None:
         )
         intervals = sv.vehicle.intervals()
         assert intervals[att] == 0.25 and intervals[sys_status] == 0.5
-        assert intervals[M.MAVLINK_MSG_ID_VFR_HUD] == pytest.approx(0.2)
+        assert intervals[M.MAVLINK_MSG_ID_VFR_HUD] == pytest.approx(1.0 / sv.link.cfg.depth_hz)
 
 
 def test_a_reboot_while_engaged_leaves_the_vehicle_disarmed() -> None:

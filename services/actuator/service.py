@@ -67,6 +67,11 @@ log = logging.getLogger("seaservo.actuator")
 POLL_PERIOD_S: Final = 0.25
 #: Period of the VehicleStatus message, s.
 STATUS_PERIOD_S: Final = 0.5
+#: While the vehicle is not ours (a pilot's, or taken over) nothing goes to it; the neutral
+#: Command saying so is published at each change of reason and then once per this period
+#: (s), not every step, and the loop wakes only every POLL_PERIOD_S: an idle actuator is
+#: the planner's and the recorder's idle too (docs/performance.md, "Idle cost").
+IDLE_COMMAND_PERIOD_S: Final = 1.0
 #: Exit code when the vehicle link failed to start (2 and 1 are a refused config and an
 #: unusable bus, common.service_main).
 EXIT_LINK_FAILED: Final = 3
@@ -138,6 +143,8 @@ class ActuatorService:
         self._next_health = 0.0
         self._vehicle_lost = False
         self._taken_over = ""  # why the vehicle left our control ("" while it is ours)
+        #: the idle reason last published and when the next Command with it is due (s)
+        self._idle_published: tuple[str, float] = ("", 0.0)
         self._engaged = False  # commands reach the vehicle
         self._pilot = cfg.actuator.link == "mavlink" and cfg.mavlink.engage == "pilot"
         self._next_reconnect = 0.0
@@ -378,7 +385,7 @@ class ActuatorService:
     def _wait_s(self) -> float:
         """Return how long (s) the loop may sleep: until the next step, at most the poll
         period."""
-        if self.clock is None:
+        if self.clock is None or self._taken_over:
             return POLL_PERIOD_S
         return max(0.0, min(self.clock.until(self._k_next), POLL_PERIOD_S))
 
@@ -393,7 +400,7 @@ class ActuatorService:
         k = self.clock.step_now()
         if k < self._k_next:
             return
-        if k > self._k_next:
+        if k > self._k_next and not self._taken_over:  # not ours: no step is awaited
             self.counters["steps_missed"] += k - self._k_next
         self._send_step(k)
         self._k_next = k + 1
@@ -426,10 +433,18 @@ class ActuatorService:
         self._publish(k, sent, neutral=False, plan_id=plan_id, reason="plan")
 
     def _send_neutral(self, k: int, reason: str) -> None:
-        """Send neutral now for step ``k`` and publish it with ``reason``."""
+        """Send neutral now for step ``k`` and publish it with ``reason`` (while the vehicle
+        is not ours, at a change of reason and then every IDLE_COMMAND_PERIOD_S)."""
         self.link.send_neutral()
         self._sent_k = max(self._sent_k, k)
         self.counters["neutral"] += 1
+        t = now()
+        if reason == self._idle_reason():
+            if reason == self._idle_published[0] and t < self._idle_published[1]:
+                return
+            self._idle_published = (reason, t + IDLE_COMMAND_PERIOD_S)
+        else:
+            self._idle_published = ("", 0.0)
         self._publish(k, (0.0, 0.0, 0.0), neutral=True, plan_id=-1, reason=reason)
 
     def _publish(
