@@ -8,6 +8,7 @@ from pathlib import Path
 
 from bench import (
     bench_anchors,
+    bench_certificate,
     bench_missions,
     bench_nmpc,
     bench_plan,
@@ -23,7 +24,7 @@ def test_every_bench_module_is_discovered() -> None:
     names = discover()
     for name in (
         "bench_nmpc", "bench_vision", "bench_missions", "bench_sweep", "bench_trigger",
-        "bench_stream", "bench_plan", "bench_anchors",
+        "bench_stream", "bench_plan", "bench_anchors", "bench_certificate",
     ):  # fmt: skip
         assert name in names
 
@@ -84,3 +85,16 @@ def test_plan_bench_against_a_revision_and_the_anchors_tiny() -> None:
     for name in ("do-mpc", "acados"):  # either measured or skipped, with the reason said
         assert (name in anchors["solvers"]) != (name in anchors["skipped"])
     assert "| seaservo |" in report.anchors_section(anchors)
+
+
+def test_certificate_bench_takes_apart_each_uncertified_trigger_of_the_approach() -> None:
+    res = bench_certificate.run(seeds=1, duration_s=4.0)
+    assert res["uncertified"] > 0  # the approach of seed 1 starts uncertified
+    assert res["triggers"]["none"] == res["uncertified"]
+    ab = res["ablations"]
+    assert ab["as flown"]["conditions"] == {"none": res["uncertified"]}
+    for name in bench_certificate.ABLATIONS:
+        assert sum(ab[name]["conditions"].values()) == res["uncertified"], name
+    # with every bound at 0 the plan's own decrease is what is left: certified
+    assert ab["every bound at 0"]["median_ratio"] < 1.0
+    assert "I(1) / L_Q(1)" in bench_certificate.report(res)
