@@ -19,13 +19,13 @@ service's health. From it:
   against ``x_d``, solves, open-loop stretches, commands by reason, the vehicle's state,
   alarms) and, only when a simulated vehicle published its truth, the same ground-truth
   fields as ``seaservo demo`` (converged, final error, violations), plus what a tether
-  changes: trigger latency (a plan's arrival here minus the planner's wake command that
-  started it), transport time (arrival minus the plan's stamp), plan margin (start of the
-  plan's first step minus its arrival; < 0: late), plans lost and commands by reason.
-  Latencies compare stamps of two hosts: their monotonic clocks must be one (network
-  namespaces of one machine), else only the margin is meaningful. Without ``scenario.t0``
-  the truth and the estimates carry the steps of simplant's own clock; they are put on
-  the mission's steps by their arrival here.
+  changes: trigger latency (a plan's stamp minus the planner's wake command that started
+  it: one clock), transport time (each plan's arrival minus its stamp taken to this
+  host's clock by a PeerClock: the trip above the fastest plan's), plan margin (start of
+  the plan's first step minus its arrival; < 0: late; only with a shared ``scenario.t0``),
+  plans lost and commands by reason. Without ``scenario.t0`` the truth carries the steps
+  of simplant's own clock, put on the mission's by one shift (its typical arrival here),
+  and the estimates are placed by their arrival here.
 
 Nothing here does I/O at import time.
 """
@@ -43,7 +43,7 @@ import numpy as np
 
 from common import keys
 from common.bus import Bus
-from common.clock import now
+from common.clock import PeerClock, now
 from common.config import Config
 from common.messages import (
     Command,
@@ -139,19 +139,30 @@ def _stats(values: list[float]) -> dict[str, float]:
 
 
 def tether_figures(cfg: Config, rec: ObservedRun, t0: float | None = None) -> dict[str, Any]:
-    """Return the figures a tether changes (trigger latency, plans lost, late plans,
-    neutral commands by reason), times in s. ``t0``: step 0 on this host's clock
+    """Return the figures a tether changes (trigger latency: the planner's wake command to
+    its plan, on the planner's clock; plan transport above the fastest plan's; plans
+    lost, late plans, neutral commands by reason), times in s. ``t0``: step 0 on this host's clock
     (default ``scenario.t0``); the plan margins are NaN without one."""
     t0 = cfg.scenario.t0 if t0 is None else t0
     dt = cfg.scenario.dt
     pairs = list(zip(rec.plans, rec.plan_arrivals, strict=True))
     wakes = sorted(p.stamp for p in rec.power if p.state == "awake")
-    trig = []
-    for plan, t in pairs:
+    trig = []  # both stamps the planner's: one clock, whichever host this is
+    for plan, _ in pairs:
         i = bisect.bisect_right(wakes, plan.stamp)
         if i:
-            trig.append(t - wakes[i - 1])
-    transport = [t - p.stamp for p, t in pairs]
+            trig.append(plan.stamp - wakes[i - 1])
+    # The planner's stamps taken to this host's clock by their arrivals (a PeerClock over
+    # the whole mission): each plan's transport above the fastest one's, right across
+    # hosts whose clocks differ by days.
+    clock = PeerClock(window_s=math.inf, max_samples=max(1, len(pairs)))
+    for plan, t in pairs:
+        clock.observe(plan.stamp, t)
+    transport = []
+    for plan, t in pairs:
+        made = clock.to_local(plan.stamp)
+        if made is not None:
+            transport.append(t - made)
     margin = [t0 + p.k_start * dt - t for p, t in pairs] if t0 >= 0 else []
     ids = sorted({p.plan_id for p in rec.plans})
     planner = rec.health.get("planner")

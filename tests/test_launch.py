@@ -610,6 +610,29 @@ def test_truth_goes_on_the_mission_steps_of_its_own_clock_whatever_the_arrival_j
     assert len(shifts) == 1 and shifts <= {1, 2}, shifts
 
 
+def test_tether_figures_hold_across_hosts_whose_clocks_differ_by_two_days() -> None:
+    from common.messages import Plan, PowerCommand
+    from seaservo.observe import ObservedRun, tether_figures
+
+    cfg = build_config({})
+    ahead = 172_800.0  # the planner's clock, two days ahead of this host's
+    rec = ObservedRun()
+    for i in range(5):
+        wake = 100.0 + 2.0 * i
+        rec.power.append(PowerCommand(stamp=ahead + wake, k=i, target="vision",
+                                      state="awake", wake_id=i + 1))  # fmt: skip
+        made = wake + 0.020 + 0.001 * i  # wake -> plan on the planner: 20-24 ms
+        rec.plans.append(Plan(stamp=ahead + made, k=i, plan_id=i, k_start=i + 1, dt=0.15,
+                              controls=[[0.0, 0.0, 0.0]] * 3, d_i=3, solve_ms=1.0,
+                              status="optimal", J=1.0))  # fmt: skip
+        rec.plan_arrivals.append(made + 0.005 + 0.002 * (i % 2))  # 5 or 7 ms on the tether
+    fig = tether_figures(cfg, rec, t0=-1.0)
+    trig, transport = fig["trigger_latency_s"], fig["plan_transport_s"]
+    assert abs(trig["median"] - 0.022) < 1e-6 and abs(trig["max"] - 0.024) < 1e-6
+    # above the fastest plan's 5 ms: 0 or 2 ms, not two days
+    assert transport["median"] >= 0.0 and transport["max"] < 0.0021
+
+
 # -- systemd units ---------------------------------------------------------------------------
 
 
