@@ -5,8 +5,12 @@ build of the NLP functions) and N = 10, 20, 30:
 
 - warm: the reference mission run with the ``periodic`` policy (every step solves), the
   Planner warm starting each solve at the shifted previous plan, as in operation;
-- cold: the same measured states and terminal levels re-solved from the zero-input guess
-  (states held at x0), as the Planner does when it has no previous plan.
+- cold: the same OCPs (the observer's start state, the terminal level and the parameters:
+  current estimate, tightening, targets, of every warm solve) re-solved from the
+  zero-input guess rolled out with the current, as a solve without a previous plan.
+  (Until 2026-12-15 the cold solves dropped the instance's parameters, solving another
+  OCP with the warm one's terminal level: at N = 30 391 of 400 of those failed; with the
+  parameters 399 of 400 converge.)
 
 Per case: median / p95 / max of the solver call (wall ms: the figure the targets are
 about); the CPU time of the thread over the whole ``Planner.plan`` call (warm) or the
@@ -41,9 +45,8 @@ import msgspec
 import numpy as np
 
 from common.config import Config, default_config
-from common.model import rollout
-from services.planner.core import Planner
-from services.planner.ocp import OcpSolver
+from services.planner.core import Planner, rollout_with
+from services.planner.ocp import OcpParams, OcpSolver
 from services.simplant.plant import Plant
 
 #: variant name -> (mpc.solver, mpc.jit, nlpsol options over the built-in ones); every
@@ -175,7 +178,7 @@ def bench_case(
     for _rep in range(repeats):
         planner.reset()
         plant = Plant(vcfg)
-        points: list[tuple[np.ndarray, float]] = []
+        points: list[tuple[np.ndarray, float, OcpParams]] = []
         rep_ms.append([])
         rep_x.append([])
         for k in range(steps):
@@ -192,14 +195,15 @@ def bench_case(
             counts[plan.status] = counts.get(plan.status, 0) + 1
             if plan.status != "optimal":
                 bad_status[plan.solver_status] = bad_status.get(plan.solver_status, 0) + 1
-            points.append((x, plan.alpha_f))
+            if plan.ocp_params is not None:  # a solve (not a hold): its OCP, cold
+                points.append((plan.states[0], plan.alpha_f, plan.ocp_params))
             plant.step(plan.controls[0])
         final_errors.append(float(np.linalg.norm(plant.state - x_d)))
         zeros = np.zeros((N, 3))
-        for x, alpha_f in points:
-            guess = rollout(x, zeros, dt)
+        for x0, alpha_f, params in points:
+            guess = rollout_with(x0, zeros, params.c, dt)
             tc = time.thread_time()
-            sol = ocp.solve(x, alpha_f, guess, zeros)
+            sol = ocp.solve(x0, alpha_f, guess, zeros, params)
             cold_cpu_ms.append((time.thread_time() - tc) * 1000.0)
             cold_ms.append(sol.solve_ms)
             cold_iter.append(sol.iterations)

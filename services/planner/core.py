@@ -88,7 +88,8 @@ class PlanResult:
     ``measured`` (4,) the measurement (``states[0]`` is the observer's filtered state);
     ``base`` (2N+1, 4) the bound of what the observer's errors do j steps ahead;
     ``target`` (3,) the input target V_s and ``target_heading`` the heading target psi_s
-    (rad); ``update`` what the estimate's update saw.
+    (rad); ``update`` what the estimate's update saw; ``ocp_params`` the OCP's parameters
+    of the solve (the current, the tightening, the targets), None for a hold.
     """
 
     k_start: int
@@ -114,6 +115,7 @@ class PlanResult:
     previous_control: FloatArray = field(default_factory=lambda: np.zeros(3))
     lag: FloatArray = field(default_factory=lambda: np.zeros(3))
     update: EstimateUpdate | None = None
+    ocp_params: OcpParams | None = None
 
     @property
     def open_loop_controls(self) -> FloatArray:
@@ -394,6 +396,7 @@ class Planner:
             previous_control=V_prev,
             lag=np.asarray(lag0, dtype=float),
             update=update,
+            ocp_params=params,
         )
         self.last = result
         return result
