@@ -14,7 +14,10 @@ the first stage cost; >= 1: no decrease) is recorded for each:
 - ``exact observer``: the observer's prediction bound ``B(j)`` and ``eta`` at 0 (the state
   and the current known exactly);
 - ``no terminal cost``: ``P_f = 0`` (the share of the terminal stage in I);
-- ``every bound at 0``: exact observer, no jump, sway, lag or drift.
+- ``every bound at 0``: exact observer, no jump, sway, lag or drift;
+- ``feedback in ...``: the bound of a candidate with feedback that is not built: the
+  shift of its start decaying along the horizon with a 1 s time constant in those axes
+  (``certify``'s ``shift_decay_s``) instead of persisting as the open-loop candidate's.
 
 The missions are the one-process loop through vision (``VisionMeasurer``), the default
 config, seeds 1-3, 20 s. The planner's own ``certify`` is wrapped for the run (the
@@ -27,6 +30,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 from collections import Counter
 from typing import Any
@@ -44,6 +48,9 @@ ABLATIONS = (
     "exact observer",
     "no terminal cost",
     "every bound at 0",
+    "feedback in chi, z (tau 1 s)",
+    "feedback in y (tau 1 s)",
+    "feedback in chi, y, z (tau 1 s)",
 )
 
 
@@ -63,6 +70,13 @@ def _ablated(name: str, args: dict[str, Any]) -> dict[str, Any]:
         return {**args, "eta": np.zeros(4), "base": zero_base}
     if name == "no terminal cost":
         return {**args, "s": dataclasses.replace(s, P_f=np.zeros((4, 4)))}
+    inf = math.inf
+    if name == "feedback in chi, z (tau 1 s)":
+        return {**args, "shift_decay_s": (1.0, inf, 1.0)}
+    if name == "feedback in y (tau 1 s)":
+        return {**args, "shift_decay_s": (inf, 1.0, inf)}
+    if name == "feedback in chi, y, z (tau 1 s)":
+        return {**args, "shift_decay_s": (1.0, 1.0, 1.0)}
     every = dataclasses.replace(s, sway=0.0, tau=0.0, drift=0.0, max_jump=0.0)
     return {**args, "eta": np.zeros(4), "base": zero_base, "s": every}
 

@@ -543,6 +543,7 @@ def certify(
     d_max: int,
     s: BoundSettings,
     base: FloatArray | None = None,
+    shift_decay_s: tuple[float, float, float] | None = None,
 ) -> Certificate:
     """Return the certificate of the plan (``states`` (N+1, 4), ``controls`` (N, 3), cost
     ``J`` with the current ``c`` (3,) m/step and the target heading ``psi_s`` and input
@@ -556,6 +557,10 @@ def certify(
     the largest certified decrease L_Q(d) - I(d) > 0 ("partial"); else d = 1, "none".
     ``base``: the observer's :meth:`~Observer.prediction_bound` at j = 0, 1, ... when the
     caller has it already (at least D + 2 rows; computed here otherwise).
+    ``shift_decay_s``: for analysis only (``bench/bench_certificate.py``), the bound a
+    candidate with feedback would have: its start's shift decaying along the horizon with
+    these time constants (s) in chi, y, z instead of persisting (inf: persisting); no
+    such candidate is built, and the planner never passes it.
     """
     N = controls.shape[0]
     D = max(1, min(d_max, N - 1))
@@ -589,6 +594,10 @@ def certify(
     # shift with the target's change
     dev_c = np.empty((D, N + 1, 4))
     dev_c[..., :3] = shift[:, None, :] + m[None, :, None] * jump[:, None, :]
+    if shift_decay_s is not None:
+        tau_a = np.asarray(shift_decay_s, dtype=float)
+        decay = np.exp(-(m[:, None] * dt) / tau_a[None, :])  # (N + 1, 3)
+        dev_c[..., :3] = shift[:, None, :] * decay[None] + m[None, :, None] * jump[:, None, :]
     dev_c[..., :2] += (shift_psi[:, None] * (u_abs[idx] - u_abs[d][:, None]))[..., None]
     dev_c[..., :2] += (tail * (du_s[:, None] * dt))[..., None]
     dev_c[..., 2] += tail * (dw_s[:, None] * dt)
