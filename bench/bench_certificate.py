@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import sys
 from collections import Counter
@@ -37,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.util import load1, machine_info
+from bench.util import finish, load1, machine_info
 
 #: The ablations: name -> what is replaced in the call to ``certify``.
 ABLATIONS = (
@@ -162,15 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-save", action="store_true", help="do not write bench/results.json")
     args = ap.parse_args(argv)
     result = run(args.seeds)
-    result["command"] = " ".join(["python -m bench.bench_certificate", *(argv or sys.argv[1:])])
-    print(report(result))
-    if not args.no_save:
-        from bench.util import RESULTS, merge_results
-
-        merge_results(RESULTS, {"bench_certificate": result})
-    else:
-        print(json.dumps(result["machine"]))
-    return 0
+    command = " ".join(["python -m bench.bench_certificate", *(argv or sys.argv[1:])])
+    return finish(result, "bench_certificate", command, report(result), save=not args.no_save)
 
 
 if __name__ == "__main__":

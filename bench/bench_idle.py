@@ -17,7 +17,6 @@ are the vehicle-side services whose idle cost issue 17 bounds (<= 0.15 s/min).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -25,7 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench.util import load1, machine_info
+from bench.util import finish, load1, machine_info
 
 #: The processes measured: the four services and the bare session.
 MEASURED = ("vision", "planner", "actuator", "simplant", "bare_session")
@@ -115,15 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.bare:
         return bare_session(args.bare)
     result = run(args.duration)
-    result["command"] = " ".join(["python -m bench.bench_idle", *(argv or sys.argv[1:])])
-    print(report(result))
-    if not args.no_save:
-        from bench.util import RESULTS, merge_results
-
-        merge_results(RESULTS, {"bench_idle": result})
-    else:
-        print(json.dumps(result["machine"]))
-    return 0
+    command = " ".join(["python -m bench.bench_idle", *(argv or sys.argv[1:])])
+    return finish(result, "bench_idle", command, report(result), save=not args.no_save)
 
 
 if __name__ == "__main__":

@@ -52,7 +52,7 @@ import numpy as np
 import numpy.typing as npt
 
 import seaservo.loop.mission
-from bench.util import load1, machine_info
+from bench.util import finish, load1, machine_info
 from common.config import Config, default_config
 from seaservo.loop.vision import VisionMeasurement, VisionMeasurer
 from seaservo.report import build_summary
@@ -303,7 +303,7 @@ def current_step(seeds: tuple[int, ...], duration_s: float) -> dict[str, Any]:
         s = build_summary(result)
         err = np.linalg.norm(result.states[k_step:, :3] - xd[:3], axis=1)
         late = np.flatnonzero(err >= RECOVERED_M)
-        recovered = 0.0 if late.size == 0 else float((late[-1] + 1) * cfg.scenario.dt)
+        recovered: float | None = 0.0 if late.size == 0 else float((late[-1] + 1) * cfg.scenario.dt)
         if err.size == 0 or (late.size and late[-1] == err.size - 1):
             recovered = None  # the mission ended before the step, or before the recovery
         rows.append({
@@ -524,16 +524,9 @@ def main(argv: list[str] | None = None) -> int:
         overrides=parse_overrides(args.set),
         with_checks=not args.no_checks,
     )
-    result["command"] = " ".join(["python -m bench.bench_missions", *(argv or sys.argv[1:])])
-    print(report(result))
-    if not args.no_save:
-        from bench.util import RESULTS, merge_results
-
-        key = f"bench_missions_{args.key}" if args.key else "bench_missions"
-        merge_results(RESULTS, {key: result})
-    else:
-        print(json.dumps(result["machine"]))
-    return 0
+    command = " ".join(["python -m bench.bench_missions", *(argv or sys.argv[1:])])
+    key = f"bench_missions_{args.key}" if args.key else "bench_missions"
+    return finish(result, key, command, report(result), save=not args.no_save)
 
 
 if __name__ == "__main__":

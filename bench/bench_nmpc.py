@@ -44,6 +44,7 @@ import casadi as ca
 import msgspec
 import numpy as np
 
+from bench.util import finish
 from common.config import Config, default_config
 from services.planner.core import Planner, rollout_with
 from services.planner.ocp import OcpParams, OcpSolver
@@ -431,15 +432,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     horizons = tuple(int(n) for n in args.N.split(","))
     result = run(variants or None, horizons, args.repeats)
-    result["command"] = "python -m bench.bench_nmpc " + " ".join(argv or sys.argv[1:])
-    print(report(result))
-    if not args.no_save:
-        from bench.util import RESULTS, merge_results
-
-        merge_results(RESULTS, {"bench_nmpc_variants" if args.all else "bench_nmpc": result})
-        print(f"wrote {RESULTS}")
-    else:
-        print(json.dumps(result["machine"]))
+    command = "python -m bench.bench_nmpc " + " ".join(argv or sys.argv[1:])
+    key = "bench_nmpc_variants" if args.all else "bench_nmpc"
+    finish(result, key, command, report(result), save=not args.no_save)
+    if args.no_save:
         print(markdown(result))
     return 0
 

@@ -24,7 +24,6 @@ final errors and the time to 5 cm. ``python -m bench.bench_sweep [--seeds 3]
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from pathlib import Path
@@ -33,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from bench.bench_missions import one_mission
-from bench.util import machine_info
+from bench.util import finish, machine_info
 from common.config import Config, default_config
 
 SEEDS = (1, 2, 3)
@@ -224,15 +223,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-save", action="store_true", help="do not write bench/results.json")
     args = ap.parse_args(argv)
     result = run(tuple(range(1, args.seeds + 1)), args.duration, plot=args.plot)
-    result["command"] = " ".join(["python -m bench.bench_sweep", *(argv or sys.argv[1:])])
-    print(report(result))
-    if not args.no_save:
-        from bench.util import RESULTS, merge_results
-
-        merge_results(RESULTS, {"bench_sweep": result})
-    else:
-        print(json.dumps(result["machine"]))
-    return 0
+    command = " ".join(["python -m bench.bench_sweep", *(argv or sys.argv[1:])])
+    return finish(result, "bench_sweep", command, report(result), save=not args.no_save)
 
 
 if __name__ == "__main__":

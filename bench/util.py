@@ -146,3 +146,17 @@ def merge_results(path: Path, new: dict[str, Any]) -> dict[str, Any]:
         tmp.write_text(json.dumps(merged, indent=1, sort_keys=True) + "\n")
         tmp.replace(path)
     return merged
+
+
+def finish(result: dict[str, Any], key: str, command: str, text: str, *, save: bool = True) -> int:
+    """End a benchmark's command line: note ``command`` in ``result``, print the report
+    ``text``, then merge ``result`` under ``key`` into :data:`RESULTS` (``save``) or print
+    its machine figures; return the exit status 0."""
+    result["command"] = command
+    print(text)
+    if save:
+        merge_results(RESULTS, {key: result})
+        print(f"saved under {key} in {RESULTS.name}")
+    else:
+        print(json.dumps(result["machine"]))
+    return 0
