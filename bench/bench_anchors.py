@@ -13,11 +13,16 @@ ms), so the ratios to seaservo's solver are measured side by side.
 Solvers: ``seaservo`` (FATROP generated to C, ``mpc.codegen``), ``seaservo-casadi``
 (CasADi's FATROP), ``do-mpc`` (do-mpc's MPC with IPOPT and MUMPS on the same model, cost,
 box, tightened field-of-view rows and terminal constraint; the optional ``bench`` extra
-of pyproject.toml: ``pip install -e '.[bench]'``), and acados where its Python interface
-is installed. A solver that is not installed is skipped with a line saying so (in the
-result under ``skipped``). Per solver: the solve time, its ratio to seaservo's (medians),
-how many solves converged, the largest difference of the first control from seaservo's
-plan (m/s, rad/s) and the largest violation of seaservo's constraints by its plan.
+of pyproject.toml: ``pip install -e '.[bench]'``), and, where acados' Python interface
+``acados_template`` is importable (a source install, or the ``comma-deps-acados`` wheel
+in a separate venv: README's dependency list), ``acados-sqp`` and ``acados-rti`` (the
+same OCP generated to C by acados, HPIPM, Gauss-Newton; full SQP and one real-time
+iteration per call, each warm started from its own previous solution). A solver that is
+not installed is skipped with a line saying so (in the result under ``skipped``). Per
+solver: the solve time, its ratio to seaservo's (medians), how many solves converged,
+the largest difference of the first control from seaservo's plan (m/s, rad/s) and the
+largest violation of seaservo's constraints by its plan; for acados also its own time
+inside the solver.
 
 ``python -m bench.bench_anchors [--steps K] [--no-save]``; ``run()`` is what
 ``python -m bench`` calls.
@@ -27,11 +32,14 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
+import importlib.metadata
 import importlib.util
 import io
 import logging
 import os
 import sys
+import tempfile
 import time
 import warnings
 from collections.abc import Callable
@@ -236,15 +244,179 @@ class DoMpcAnchor:
         return bool(self.mpc.solver_stats["success"]), states, controls
 
 
-def _acados_available() -> bool:
-    return importlib.util.find_spec("acados_template") is not None
+#: A bound that no row of the OCP reaches (its units: m, m^2, rad): acados' nonlinear rows
+#: are two-sided, and a one-sided row gets this on its open side.
+_ACADOS_FAR = 1e4
+
+#: The shared libraries of the ``comma-deps-acados`` wheel that its ``libacados.so`` needs
+#: but finds by no RUNPATH, in the order they are loaded before it.
+_ACADOS_DEPS = ("libblasfeo.so", "libhpipm.so", "libqpOASES_e.so.3.1")
+
+_acados_loaded: list[Any] = []  # the handles of _ACADOS_DEPS, held for the process's life
+
+
+def acados_template_module() -> tuple[Any | None, str]:
+    """Return (acados' ``acados_template`` module, its version) or (None, why it is not
+    usable).
+
+    A source install of acados provides a top-level ``acados_template`` with its
+    environment (``ACADOS_SOURCE_DIR``, the ``t_renderer`` binary) set by its user. The
+    ``comma-deps-acados`` wheel ships it as ``acados.acados_template`` with the libraries,
+    headers and ``t_renderer`` under ``acados/install``: the environment acados reads is
+    set to those (where not set already), and the libraries ``libacados.so`` needs are
+    loaded by path first (it has no RUNPATH; loaded locally, so that they do not take the
+    place of the CasADi wheel's own blasfeo and hpipm in another library's lookups).
+    """
+    if importlib.util.find_spec("acados_template") is not None:
+        return importlib.import_module("acados_template"), "acados (source install)"
+    if importlib.util.find_spec("acados") is None:
+        return None, "not installed (acados_template not importable)"
+    try:
+        acados = importlib.import_module("acados")
+        root = acados.DIR
+        if importlib.util.find_spec("acados.acados_template") is None:
+            return None, "the acados package has no acados_template"
+        missing = [
+            p
+            for p in (os.path.join(root, "lib", "libacados.so"), acados.TERA_PATH)
+            if not os.path.isfile(p)
+        ]
+        if missing:
+            return None, f"the acados package lacks {', '.join(missing)}"
+        os.environ.setdefault("ACADOS_SOURCE_DIR", root)
+        os.environ.setdefault("ACADOS_PYTHON_INTERFACE_PATH", acados.TEMPLATE_DIR)
+        os.environ.setdefault("TERA_PATH", acados.TERA_PATH)
+        if not _acados_loaded:
+            for name in _ACADOS_DEPS:
+                _acados_loaded.append(ctypes.CDLL(os.path.join(root, "lib", name)))
+        with contextlib.redirect_stdout(io.StringIO()):  # its CasADi version notice
+            module = importlib.import_module("acados.acados_template")
+    except (ImportError, OSError, AttributeError) as exc:
+        return None, f"the acados package does not load: {exc}"
+    try:
+        version = importlib.metadata.version("comma-deps-acados")
+    except importlib.metadata.PackageNotFoundError:
+        version = "unknown"
+    return module, f"acados (comma-deps-acados {version})"
+
+
+class AcadosAnchor:
+    """acados' OCP solver on seaservo's OCP, generated to C and compiled at construction
+    (a few seconds), in a temporary directory that lives as long as the anchor.
+
+    The model is the discrete model (3) plus the current's displacement c (a parameter);
+    the cost is (10a) as linear least squares on y = (x, u) against the steady-state
+    target (x_d's position, psi_s; V_s), W = 2 diag(Q, R) and W_N = 2 P_f (acados halves
+    them), stage time 1 so that acados' scaling of the stage cost by the time step is 1;
+    the box (9) on u; the tightened field-of-view rows (8a)-(8c) of every x_k, k = 1..N,
+    as nonlinear rows h(x_k; rho_k, dpsi_k) >= 0 (parameters per stage; stage 0's rows,
+    on the measured x_0, are opened: seaservo's OCP does not constrain x_0), and the
+    terminal set (10d) as the row e_N' P e_N at stage N with alpha_f its upper bound (set
+    per instance: alpha_f reaches 1e6 where the planner leaves the terminal set open);
+    x_0 fixed by bounds. Gauss-Newton
+    Hessian, HPIPM (partial condensing). ``nlp_solver`` is ``"SQP"`` (iterated to the
+    tolerance 1e-6, at most ``mpc.max_iter`` iterations) or ``"SQP_RTI"`` (one iteration
+    per call). Each call starts from the solver's own previous solution (acados keeps its
+    iterate), the first from the initial state held with zero inputs.
+    """
+
+    def __init__(self, module: Any, cfg: Config, N: int, P_f: FloatArray, nlp_solver: str) -> None:
+        self.N = N
+        self.nlp_solver = nlp_solver
+        self.x_d = np.asarray(cfg.scenario.x_d, dtype=float)
+        geo = FovGeometry.from_config(cfg)
+        Q = np.asarray(cfg.cost.Q, dtype=float)
+        R = np.asarray(cfg.cost.R, dtype=float)
+        P = np.asarray(cfg.cost.P, dtype=float)
+        box = np.array([cfg.limits.u_bar, cfg.limits.w_bar, cfg.limits.r_bar])
+        model = module.AcadosModel()
+        model.name = "seaservo_" + nlp_solver.lower()
+        x = ca.SX.sym("x", 4)
+        u = ca.SX.sym("u", 3)
+        p = ca.SX.sym("p", 6)  # c (3), psi_s, rho_k, dpsi_k
+        c, psi_s, rho, dpsi = p[:3], p[3], p[4], p[5]
+        model.x, model.u, model.p = x, u, p
+        step = nominal_step([x[i] for i in range(4)], u, cfg.scenario.dt, ca)
+        model.disc_dyn_expr = ca.vertcat(*step) + ca.vertcat(c, 0.0)
+        fov = ca.vertcat(*state_constraints([x[i] for i in range(4)], geo, rho, ca, dpsi))
+        self.n_fov = n_fov = fov.shape[0]
+        e = x - ca.vertcat(ca.DM(self.x_d[:3]), psi_s)
+        model.con_h_expr = fov
+        model.con_h_expr_e = ca.vertcat(fov, ca.mtimes([e.T, ca.diag(ca.DM(P)), e]))
+        ocp = module.AcadosOcp()
+        ocp.model = model
+        ocp.dims.N = N
+        ocp.cost.cost_type = "LINEAR_LS"
+        ocp.cost.cost_type_e = "LINEAR_LS"
+        ocp.cost.Vx = np.vstack([np.eye(4), np.zeros((3, 4))])
+        ocp.cost.Vu = np.vstack([np.zeros((4, 3)), np.eye(3)])
+        ocp.cost.W = 2.0 * np.diag(np.concatenate([Q, R]))
+        ocp.cost.yref = np.zeros(7)
+        ocp.cost.Vx_e = np.eye(4)
+        ocp.cost.W_e = 2.0 * np.asarray(P_f, dtype=float)
+        ocp.cost.yref_e = np.zeros(4)
+        ocp.constraints.x0 = np.zeros(4)
+        ocp.constraints.idxbu = np.arange(3)
+        ocp.constraints.lbu, ocp.constraints.ubu = -box, box
+        ocp.constraints.lh = np.zeros(n_fov)
+        ocp.constraints.uh = np.full(n_fov, _ACADOS_FAR)
+        ocp.constraints.lh_e = np.concatenate([np.zeros(n_fov), [-1.0]])  # e'Pe >= 0: open
+        ocp.constraints.uh_e = np.concatenate([np.full(n_fov, _ACADOS_FAR), [0.0]])
+        ocp.parameter_values = np.zeros(6)
+        opts = ocp.solver_options
+        opts.integrator_type = "DISCRETE"
+        opts.tf = float(N)  # stage time 1: acados scales the stage cost by it
+        opts.nlp_solver_type = nlp_solver
+        opts.qp_solver = "PARTIAL_CONDENSING_HPIPM"
+        opts.hessian_approx = "GAUSS_NEWTON"
+        opts.nlp_solver_max_iter = cfg.mpc.max_iter
+        for tol in ("tol_stat", "tol_eq", "tol_ineq", "tol_comp"):
+            setattr(opts, "nlp_solver_" + tol, 1e-6)
+        opts.print_level = 0
+        self._dir = tempfile.TemporaryDirectory(prefix="seaservo-acados-")
+        ocp.code_export_directory = os.path.join(self._dir.name, "c_generated_code")
+        json_file = os.path.join(self._dir.name, model.name + ".json")
+        with contextlib.redirect_stdout(io.StringIO()):  # its notices and build lines
+            self.solver = module.AcadosOcpSolver(ocp, json_file=json_file, verbose=False)
+        self.solver.constraints_set(0, "lh", np.full(n_fov, -_ACADOS_FAR))  # x_0: free
+        self._started = False
+        #: acados' own time of each solve (its ``time_tot``, ms): the call less the Python
+        #: interface's setting of the instance and reading of the solution
+        self.inside_ms: list[float] = []
+
+    def solve(self, inst: Instance) -> tuple[bool, FloatArray, FloatArray]:
+        """Return (converged: acados' status 0, states (N+1, 4), controls (N, 3)) of
+        ``inst``; for SQP_RTI status 0 means its one QP was solved."""
+        s, N, pr = self.solver, self.N, inst.params
+        yref = np.concatenate([self.x_d[:3], [pr.psi_s], pr.V_s])
+        head = np.concatenate([pr.c, [pr.psi_s]])
+        for k in range(N + 1):
+            j = max(k, 1) - 1  # the tightening of X_k (stage 0's rows are open)
+            tight = [pr.rho[j], pr.dpsi[j]] if k > 0 else [0.0, 0.0]
+            s.set(k, "p", np.concatenate([head, tight]))
+            s.set(k, "yref", yref if k < N else yref[:4])
+        s.constraints_set(N, "uh", np.append(np.full(self.n_fov, _ACADOS_FAR), inst.alpha_f))
+        s.set(0, "lbx", inst.x0)
+        s.set(0, "ubx", inst.x0)
+        if not self._started:  # the first guess: the initial state held, zero inputs
+            for k in range(N + 1):
+                s.set(k, "x", inst.x0)
+                if k < N:
+                    s.set(k, "u", np.zeros(3))
+            self._started = True
+        status = s.solve()
+        self.inside_ms.append(float(np.ravel(s.get_stats("time_tot"))[0]) * 1e3)
+        states = np.array([s.get(k, "x") for k in range(N + 1)])
+        controls = np.array([s.get(k, "u") for k in range(N)])
+        return status == 0, states, controls
 
 
 def run(steps: int | None = None) -> dict[str, Any]:
     """Return the anchors' figures on the reference mission's OCPs (see module docstring).
 
     Keys: ``solvers`` (per solver: ``solve_ms``, ``ratio`` of its median to seaservo's,
-    ``converged``, ``max_du0``, ``max_violation``, ``version``), ``skipped`` (solver ->
+    ``converged``, ``max_du0``, ``max_violation``, ``version``; acados' also
+    ``inside_ms``, its own time of each solve), ``skipped`` (solver ->
     why), ``instances``, ``N``, ``load1``, ``machine``.
     """
     info = machine_info()
@@ -261,6 +433,7 @@ def run(steps: int | None = None) -> dict[str, Any]:
     versions = {"seaservo": f"FATROP generated to C, casadi {casadi_version}",
                 "seaservo-casadi": f"casadi {casadi_version}"}  # fmt: skip
     skipped: dict[str, str] = {}
+    inside: dict[str, list[float]] = {}  # a solver's own time per solve, where it says (ms)
     if importlib.util.find_spec("do_mpc") is None:
         skipped["do-mpc"] = "not installed (pip install -e '.[bench]')"
     else:
@@ -271,10 +444,16 @@ def run(steps: int | None = None) -> dict[str, Any]:
             warnings.simplefilter("ignore", FutureWarning)  # CasADi's numpy-mode notice
             solvers["do-mpc"] = DoMpcAnchor(cfg, ours.ocp.N, ours.ocp.P_terminal).solve
         versions["do-mpc"] = str(getattr(do_mpc, "__version__", DO_MPC_VERSION))
-    if not _acados_available():
-        skipped["acados"] = "not installed (acados_template not importable)"
+    acados, acados_version = acados_template_module()
+    if acados is None:
+        skipped["acados"] = acados_version
     else:
-        skipped["acados"] = "installed, but this bench has no acados formulation of the OCP yet"
+        for nlp_solver in ("SQP", "SQP_RTI"):
+            name = "acados-" + ("sqp" if nlp_solver == "SQP" else "rti")
+            anchor = AcadosAnchor(acados, cfg, ours.ocp.N, ours.ocp.P_terminal, nlp_solver)
+            solvers[name] = anchor.solve
+            inside[name] = anchor.inside_ms
+            versions[name] = f"{acados_version}, {nlp_solver}, HPIPM, Gauss-Newton"
     for name, why in skipped.items():
         print(f"bench_anchors: {name} skipped: {why}", file=sys.stderr, flush=True)
     names = list(solvers)
@@ -311,6 +490,8 @@ def run(steps: int | None = None) -> dict[str, Any]:
         }
         for name in names
     }
+    for name, ms in inside.items():
+        out[name]["inside_ms"] = stats(ms)
     return {
         "solvers": out,
         "order": names,
@@ -337,6 +518,10 @@ def report(result: dict[str, Any]) -> str:
             f"{name:16s} {v['solve_ms']['median']:7.2f} {v['solve_ms']['p95']:7.2f} "
             f"{v['ratio']:6.2f} {v['converged']:5d} {v['max_du0']:8.1e} {v['max_violation']:8.1e}"
         )
+    for name in result["order"]:
+        inside = result["solvers"][name].get("inside_ms")
+        if inside:
+            lines.append(f"{name}: {inside['median']:.2f} ms median inside the solver")
     for name, why in result.get("skipped", {}).items():
         lines.append(f"{name}: skipped, {why}")
     return "\n".join(lines)

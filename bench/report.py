@@ -741,6 +741,13 @@ def anchors_section(res: dict[str, Any]) -> str:
         )
     for name, why in res.get("skipped", {}).items():
         rows.append(f"| {name} | - | - | - | - | skipped: {why} | - | - |")
+    inside = [
+        f"{name} {_f(v['inside_ms']['median'])} ms"
+        for name, v in res["solvers"].items()
+        if "inside_ms" in v
+    ]
+    if inside:
+        rows += ["", "Median time inside the solver (its own clock): " + ", ".join(inside) + "."]
     return "\n".join(rows)
 
 

@@ -3,8 +3,13 @@ generated Markdown. Benchmarks are not tests: nothing here checks a time."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
 
 from bench import (
     bench_anchors,
@@ -18,6 +23,7 @@ from bench import (
 )
 from bench.__main__ import discover
 from bench.util import merge_results
+from common.config import default_config
 
 
 def test_every_bench_module_is_discovered() -> None:
@@ -82,8 +88,9 @@ def test_plan_bench_against_a_revision_and_the_anchors_tiny() -> None:
     anchors = bench_anchors.run(steps=4)
     assert anchors["instances"] == 4 and "seaservo" in anchors["order"]
     assert anchors["solvers"]["seaservo-casadi"]["max_du0"] < 1e-6  # the same OCP, solved
-    for name in ("do-mpc", "acados"):  # either measured or skipped, with the reason said
-        assert (name in anchors["solvers"]) != (name in anchors["skipped"])
+    assert ("do-mpc" in anchors["solvers"]) != ("do-mpc" in anchors["skipped"])
+    acados = {"acados-sqp", "acados-rti"} <= anchors["solvers"].keys()
+    assert acados != ("acados" in anchors["skipped"])  # measured, or skipped with its reason
     assert "| seaservo |" in report.anchors_section(anchors)
 
 
@@ -98,3 +105,43 @@ def test_certificate_bench_takes_apart_each_uncertified_trigger_of_the_approach(
     # with every bound at 0 the plan's own decrease is what is left: certified
     assert ab["every bound at 0"]["median_ratio"] < 1.0
     assert "I(1) / L_Q(1)" in bench_certificate.report(res)
+
+
+def test_anchors_skip_acados_with_its_reason_where_acados_template_is_absent(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    real = importlib.util.find_spec
+
+    def without_acados(name: str, *args: Any) -> Any:
+        return None if name.split(".")[0] in ("acados", "acados_template") else real(name, *args)
+
+    monkeypatch.setattr(importlib.util, "find_spec", without_acados)
+    assert bench_anchors.acados_template_module() == (
+        None,
+        "not installed (acados_template not importable)",
+    )
+    anchors = bench_anchors.run(steps=2)
+    assert anchors["skipped"]["acados"] == "not installed (acados_template not importable)"
+    assert not any(name.startswith("acados") for name in anchors["solvers"])
+    assert "| acados | - | - | - | - | skipped: not installed" in report.anchors_section(anchors)
+
+
+def test_acados_sqp_solves_the_ocps_of_the_reference_mission_as_seaservo_does() -> None:
+    module, version = bench_anchors.acados_template_module()
+    if module is None:
+        pytest.skip(f"acados: {version}")
+    cfg = default_config()
+    instances = bench_anchors.reference_instances(cfg, 3)
+    ours = bench_anchors.SeaservoAnchor(cfg, codegen=True)
+    sqp = bench_anchors.AcadosAnchor(module, cfg, ours.ocp.N, ours.ocp.P_terminal, "SQP")
+    rti = bench_anchors.AcadosAnchor(module, cfg, ours.ocp.N, ours.ocp.P_terminal, "SQP_RTI")
+    for inst in instances:
+        _, _, controls = ours.solve(inst)
+        ok, states_a, controls_a = sqp.solve(inst)
+        assert ok
+        assert np.max(np.abs(controls_a - controls)) < 1e-4  # the same OCP, the same optimum
+        viol = ours.ocp.max_violation(states_a, controls_a, inst.x0, inst.alpha_f, inst.params)
+        assert viol < 1e-6
+        ok_rti, _, controls_rti = rti.solve(inst)  # one iteration: its QP solved, in the box
+        assert ok_rti and np.all(np.abs(controls_rti) <= ours.ocp.bounds + 1e-9)
+    assert len(sqp.inside_ms) == len(instances) and min(sqp.inside_ms) > 0.0
