@@ -380,6 +380,7 @@ class AcadosAnchor:
             self.solver = module.AcadosOcpSolver(ocp, json_file=json_file, verbose=False)
         self.solver.constraints_set(0, "lh", np.full(n_fov, -_ACADOS_FAR))  # x_0: free
         self._started = False
+        self._last: tuple[FloatArray, FloatArray, float] | None = None  # p, yref, alpha_f
         #: acados' own time of each solve (its ``time_tot``, ms): the call less the Python
         #: interface's setting of the instance and reading of the solution
         self.inside_ms: list[float] = []
@@ -389,13 +390,20 @@ class AcadosAnchor:
         ``inst``; for SQP_RTI status 0 means its one QP was solved."""
         s, N, pr = self.solver, self.N, inst.params
         yref = np.concatenate([self.x_d[:3], [pr.psi_s], pr.V_s])
-        head = np.concatenate([pr.c, [pr.psi_s]])
-        for k in range(N + 1):
-            j = max(k, 1) - 1  # the tightening of X_k (stage 0's rows are open)
-            tight = [pr.rho[j], pr.dpsi[j]] if k > 0 else [0.0, 0.0]
-            s.set(k, "p", np.concatenate([head, tight]))
-            s.set(k, "yref", yref if k < N else yref[:4])
-        s.constraints_set(N, "uh", np.append(np.full(self.n_fov, _ACADOS_FAR), inst.alpha_f))
+        # per stage: c, psi_s, the tightening of X_k (stage 0's rows are open)
+        p = np.empty((N + 1, 6))
+        p[:, :3], p[:, 3], p[0, 4:] = pr.c, pr.psi_s, 0.0
+        p[1:, 4], p[1:, 5] = pr.rho, pr.dpsi
+        last = self._last
+        for k in range(N + 1):  # what the previous instance set already is not set again
+            if last is None or not np.array_equal(p[k], last[0][k]):
+                s.set(k, "p", p[k])
+            if last is None or not np.array_equal(yref, last[1]):
+                s.set(k, "yref", yref if k < N else yref[:4])
+        if last is None or inst.alpha_f != last[2]:
+            uh = np.append(np.full(self.n_fov, _ACADOS_FAR), inst.alpha_f)
+            s.constraints_set(N, "uh", uh)
+        self._last = (p, yref, inst.alpha_f)
         s.set(0, "lbx", inst.x0)
         s.set(0, "ubx", inst.x0)
         if not self._started:  # the first guess: the initial state held, zero inputs
