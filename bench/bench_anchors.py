@@ -64,6 +64,10 @@ FloatArray = npt.NDArray[np.float64]
 #: The do-mpc version the anchor was measured with (the ``bench`` extra pins it).
 DO_MPC_VERSION = "5.1.2"
 
+#: A plan breaks the OCP's constraints when it violates one by more than this (the
+#: tolerance with which ``OcpSolver.solve`` accepts a solution; units of each row)
+VIOLATION_TOL = 1e-5
+
 
 @dataclass(frozen=True)
 class Instance:
@@ -423,7 +427,8 @@ def run(steps: int | None = None) -> dict[str, Any]:
     """Return the anchors' figures on the reference mission's OCPs (see module docstring).
 
     Keys: ``solvers`` (per solver: ``solve_ms``, ``ratio`` of its median to seaservo's,
-    ``converged``, ``max_du0``, ``max_violation``, ``version``; acados' also
+    ``converged``, ``max_du0``, ``max_violation``, ``violating`` (plans that break a
+    constraint by more than :data:`VIOLATION_TOL`), ``version``; acados' also
     ``inside_ms``, its own time of each solve), ``skipped`` (solver ->
     why), ``instances``, ``N``, ``load1``, ``machine``.
     """
@@ -469,6 +474,7 @@ def run(steps: int | None = None) -> dict[str, Any]:
     converged = dict.fromkeys(names, 0)
     du = dict.fromkeys(names, 0.0)
     viol = dict.fromkeys(names, 0.0)
+    violating = dict.fromkeys(names, 0)
     ocp = ours.ocp
     t0 = time.perf_counter()
     for i, inst in enumerate(instances):
@@ -484,6 +490,7 @@ def run(steps: int | None = None) -> dict[str, Any]:
             du[name] = max(du[name], float(np.max(np.abs(controls[0] - ref_u0))))
             v = ocp.max_violation(states, controls, inst.x0, inst.alpha_f, inst.params)
             viol[name] = max(viol[name], v)
+            violating[name] += int(v > VIOLATION_TOL)
     load.append(load1())
     info["loadavg_after"] = [round(v, 2) for v in os.getloadavg()]
     med = float(np.median(times["seaservo"]))
@@ -494,6 +501,7 @@ def run(steps: int | None = None) -> dict[str, Any]:
             "converged": converged[name],
             "max_du0": du[name],
             "max_violation": viol[name],
+            "violating": violating[name],
             "version": versions[name],
         }
         for name in names
@@ -518,13 +526,14 @@ def report(result: dict[str, Any]) -> str:
         f"anchors: {result['instances']} OCPs of the reference mission, N = {result['N']}, "
         f"interleaved; load {result['load1']}",
         f"{'solver':16s} {'median':>7s} {'p95':>7s} {'ratio':>6s} {'conv':>5s} "
-        f"{'max du0':>8s} {'max viol':>8s}",
+        f"{'max du0':>8s} {'max viol':>8s} {'broken':>6s}",
     ]
     for name in result["order"]:
         v = result["solvers"][name]
         lines.append(
             f"{name:16s} {v['solve_ms']['median']:7.2f} {v['solve_ms']['p95']:7.2f} "
-            f"{v['ratio']:6.2f} {v['converged']:5d} {v['max_du0']:8.1e} {v['max_violation']:8.1e}"
+            f"{v['ratio']:6.2f} {v['converged']:5d} {v['max_du0']:8.1e} {v['max_violation']:8.1e} "
+            f"{v.get('violating', 0):6d}"
         )
     for name in result["order"]:
         inside = result["solvers"][name].get("inside_ms")

@@ -728,8 +728,8 @@ def anchors_section(res: dict[str, Any]) -> str:
         "started from its own previous solution; ratio = median over seaservo's median.",
         "",
         "| solver | version | median ms | p95 | ratio | converged | max diff of the first "
-        "control | max violation of the OCP's constraints |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
+        "control | max violation of the OCP's constraints | plans over 1e-5 |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name in res["order"]:
         v = res["solvers"][name]
@@ -737,10 +737,10 @@ def anchors_section(res: dict[str, Any]) -> str:
             f"| {name} | {v['version']} | {_f(v['solve_ms']['median'])} "
             f"| {_f(v['solve_ms']['p95'])} | {_f(v['ratio'])} "
             f"| {v['converged']} / {res['instances']} | {v['max_du0']:.1e} "
-            f"| {v['max_violation']:.1e} |"
+            f"| {v['max_violation']:.1e} | {_f(v.get('violating'))} |"
         )
     for name, why in res.get("skipped", {}).items():
-        rows.append(f"| {name} | - | - | - | - | skipped: {why} | - | - |")
+        rows.append(f"| {name} | - | - | - | - | skipped: {why} | - | - | - |")
     inside = [
         f"{name} {_f(v['inside_ms']['median'])} ms"
         for name, v in res["solvers"].items()

@@ -88,6 +88,7 @@ def test_plan_bench_against_a_revision_and_the_anchors_tiny() -> None:
     anchors = bench_anchors.run(steps=4)
     assert anchors["instances"] == 4 and "seaservo" in anchors["order"]
     assert anchors["solvers"]["seaservo-casadi"]["max_du0"] < 1e-6  # the same OCP, solved
+    assert anchors["solvers"]["seaservo"]["violating"] == 0  # its plans within its tolerance
     assert ("do-mpc" in anchors["solvers"]) != ("do-mpc" in anchors["skipped"])
     acados = {"acados-sqp", "acados-rti"} <= anchors["solvers"].keys()
     assert acados != ("acados" in anchors["skipped"])  # measured, or skipped with its reason
