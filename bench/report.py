@@ -742,9 +742,9 @@ def anchors_section(res: dict[str, Any]) -> str:
     for name, why in res.get("skipped", {}).items():
         rows.append(f"| {name} | - | - | - | - | skipped: {why} | - | - | - |")
     inside = [
-        f"{name} {_f(v['inside_ms']['median'])} ms"
-        for name, v in res["solvers"].items()
-        if "inside_ms" in v
+        f"{name} {_f(res['solvers'][name]['inside_ms']['median'])} ms"
+        for name in res["order"]
+        if "inside_ms" in res["solvers"][name]
     ]
     if inside:
         rows += ["", "Median time inside the solver (its own clock): " + ", ".join(inside) + "."]
