@@ -25,8 +25,9 @@ def test_yaw_rate_sign_in_every_quadrant(command_mode: str, psi0: float, r_sign:
     heading = 0.4  # G's chi axis is not north: the offset must cancel out
     clock = SwitchableClock()
     cfg = make_config(
-        mavlink__command_mode=command_mode, vehicle__heading_of_chi_deg=math.degrees(heading)
-    )
+        mavlink__command_mode=command_mode, vehicle__heading_of_chi_deg=math.degrees(heading),
+        mavlink__attitude_hz=10.0,  # a GCS's rate: the match below is then within 0.04 rad
+    )  # fmt: skip
     x = [-1.0, 0.2, 0.1, psi0]
     with link_and_vehicle(cfg, clock=clock) as (link, vehicle):
         vehicle.set_state(x)
@@ -52,7 +53,8 @@ def test_yaw_rate_sign_in_every_quadrant(command_mode: str, psi0: float, r_sign:
         assert math.copysign(1.0, d_yaw) == -r_sign  # port is anticlockwise: NED yaw falls
         psi_tel = psi_from_yaw_ned(yaws[-1], heading)
         assert wrap_pi(psi_tel - psi0) * r_sign > 0.1
-        # at most one ATTITUDE period late (plus float rounding)
-        assert wrap_pi(psi_tel - x[3]) == pytest.approx(0.0, abs=0.25 * 0.15 + 1e-6)
+        # at most one ATTITUDE period and one poll late (plus float rounding)
+        late_s = 1.0 / cfg.mavlink.attitude_hz + DT
+        assert wrap_pi(psi_tel - x[3]) == pytest.approx(0.0, abs=0.25 * late_s + 1e-6)
         assert depths[-1] > depths[0] + 0.05  # w > 0 is down
         assert x[3] - psi0 == pytest.approx(r_sign * (abs(x[3] - psi0)))
