@@ -7,8 +7,9 @@ Each criterion of :func:`seaservo.soak.judge` is a test: RSS and CPU per minute 
 service flat over the second half, the recording growing linearly, no violation (the true
 state, the commanded inputs, and every set-point decoded on its way to the vehicle), every
 fault detected and recovered as its row of docs/failure-modes.md says, the mission
-converged. The recorder's memory is not flat today (~2.7 MB a minute over 30 minutes,
-docs/telemetry.md): its test holds the rise to what was measured, with a margin.
+converged. The recorder's memory is not flat today (~0.76 MB a minute, the file sink's
+index of its chunks, docs/telemetry.md): its test holds the rise below what it was before
+the Health counters became two components (~3 MB a minute).
 """
 
 from __future__ import annotations
@@ -51,11 +52,17 @@ def test_rss_of_every_control_service_stays_flat_through_the_faults(soak: dict[s
     assert soak["criteria"]["rss_limit"]["ok"], soak["criteria"]["rss_limit"]
 
 
-#: The recorder's RSS is not flat (docs/telemetry.md "A 30-minute mission": ~2.7 MB a
-#: minute, steadily, over 30 minutes; +6.3 MB over the second half of 3 minutes). Until it
-#: is, its rise is held to what was measured with a margin: a growth of 10 MB a minute of
-#: the second half fails (before issue 16's recorder it grew ~2 MB a second).
-RECORDER_RISE_MB_PER_MIN = 10.0
+#: The recorder's RSS is not flat yet (docs/telemetry.md "A 30-minute mission"): Rerun's
+#: file sink keeps a row per chunk in an index column of every component of the recording,
+#: for the footer it writes at close. With a component per Health counter it grew ~2.7 MB
+#: a minute over 30 minutes, 3.2 MB a minute over the second half of 10 minutes, +6.3 MB
+#: over the second half of 3 (4.2 MB a minute); with the counters as two components, 0.76
+#: MB a minute over the second half of 10 minutes, +3.3 MB over the second half of 3 (2.2
+#: MB a minute: the start's warm-up is still in it). A rise of 3.5 MB a minute of the
+#: second half fails: the old growth would. The cause itself is pinned without timing by
+#: tests/test_telemetry_recording.py (the recording's components do not grow with the
+#: counters).
+RECORDER_RISE_MB_PER_MIN = 3.5
 
 
 def test_rss_of_the_recorder_grows_no_faster_than_measured(soak: dict[str, Any]) -> None:

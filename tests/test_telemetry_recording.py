@@ -169,3 +169,92 @@ def test_recorder_shows_the_pilot_the_live_camera_at_a_low_rate(tmp_path: Path) 
     assert 3 <= live <= ran_s + 1, (ran_s, stats)
     assert stats["logged"]["Frame"] == live
     assert entity_rows(rrd)[ENTITY["image"]] == live
+
+
+# -- the recorder's memory: what Rerun's file sink keeps per chunk ---------------------------
+
+
+def _descriptors(rrd: Path) -> set[tuple[str, str, str]]:
+    """Return the component descriptors (archetype, component, type) of a recording: what
+    Rerun's file sink keeps a column of, for its footer, with one row per chunk written."""
+    from rerun.chunk import RrdReader
+
+    cols = RrdReader(str(rrd)).store().schema().component_columns()
+    return {(str(c.archetype), str(c.component), str(c.component_type)) for c in cols}
+
+
+def test_health_counters_are_two_components_of_the_recording_however_many_there_are(
+    tmp_path: Path,
+) -> None:
+    """Rerun 0.41's FileSink holds, until it writes the footer at close, one row per chunk
+    in every index column of the recording (one per component descriptor and timeline), so
+    each distinct component costs memory with every chunk written (docs/telemetry.md, "A
+    30-minute mission"). The Health counters (dozens per service, named differently by
+    each service) were one component each: 138 temporal descriptors, the recorder growing
+    ~2.7 MB a minute. They are two (names, values), whatever their number, and read back."""
+    from common.messages import Health
+    from seaservo.rrd import read_columns
+
+    cfg = default_config()
+    found: dict[int, set[tuple[str, str, str]]] = {}
+    for n in (1, 80):
+        rrd = tmp_path / f"health{n}.rrd"
+        tel = Telemetry(cfg, open_stream(str(rrd), None))
+        for i, service in enumerate(("vision", "planner", "actuator")):
+            counters = {f"{service}.counter{j}": 10 * j + i for j in range(n)}
+            tel.log(Health(stamp=1.0 + i, k=i, service=service, state="ok", counters=counters))
+        tel.close(compact=False)
+        found[n] = _descriptors(rrd)
+    assert found[80] == found[1]
+    back = read_columns(
+        tmp_path / "health80.rrd", "health/planner", ["counter_names", "counter_values"]
+    )
+    assert back["step"] == [1]
+    names, values = back["counter_names"][0], back["counter_values"][0]
+    assert dict(zip(names, values, strict=True)) == {
+        f"planner.counter{j}": 10 * j + 1 for j in range(80)
+    }
+
+
+def test_rerun_file_sink_memory_grows_with_chunks_times_components(tmp_path: Path) -> None:
+    """The library's behaviour the recorder works around, measured in a process of its own:
+    4,800 chunks of one scalar into a FileSink cost little with one other component in the
+    recording, and ~28 KB each with 300 other components (measured: +339 MB over 12,000
+    chunks): one row per chunk in each of their index columns. If this fails, a Rerun
+    upgrade changed it, and the recorder's workaround may be revisited."""
+    import subprocess
+    import sys
+
+    script = r"""
+import sys, datetime, numpy as np, psutil, rerun as rr
+d, path = int(sys.argv[1]), sys.argv[2]
+rec = rr.RecordingStream("seaservo", batcher_config=rr.ChunkBatcherConfig(
+    flush_tick=datetime.timedelta(seconds=3600)))
+rec.set_sinks(rr.FileSink(path))
+rec.set_time("step", sequence=0)
+rec.log("health/x", rr.AnyValues(**{f"c{i}": float(i) for i in range(d)}))
+rec.flush()
+p = psutil.Process()
+def chunks(n0):
+    for f in range(n0, n0 + 40):
+        for e in range(60):
+            steps = np.arange(10 * f, 10 * f + 10, dtype=np.int64)
+            rec.send_columns(f"plots/e{e}", indexes=[rr.TimeColumn("step", sequence=steps)],
+                             columns=rr.Scalars.columns(scalars=np.ones(10)))
+    rec.flush()
+chunks(0)  # warm up: 2,400 chunks
+before = p.memory_info().rss
+chunks(40)
+chunks(80)  # 4,800 more
+print((p.memory_info().rss - before) / 1e6)
+"""
+    grown = {}
+    for d in (1, 300):
+        done = subprocess.run(
+            [sys.executable, "-c", script, str(d), str(tmp_path / f"sink{d}.rrd")],
+            capture_output=True, text=True, timeout=120, check=True,
+        )  # fmt: skip
+        grown[d] = float(done.stdout.split()[-1])
+    print("RSS growth over 4,800 chunks, MB, by components in the recording:", grown)
+    assert grown[300] > 40.0  # ~75 B x 3 columns per component per chunk: ~90 MB
+    assert grown[1] < 0.2 * grown[300]

@@ -63,7 +63,8 @@ mavlink/commands                     TextLog          one per Command
 events/planner, events/vision        TextLog          one per Plan / failed Estimate
 health/<service>                     AnyValues        state and alarms per Health; the counters
                                                       every HEALTH_COUNTERS_S s per service (and
-                                                      at a change of state or alarms)
+                                                      at a change of state or alarms), as two
+                                                      lists: counter_names, counter_values
 vehicle/status                       AnyValues        one per VehicleStatus
 config                               TextDocument     static: the run's Config as JSON
 ===================================  ===============  ========================================
@@ -145,7 +146,7 @@ FILE_FLUSH_S = 30.0
 FILE_FLUSH_BYTES = 8 * 1024 * 1024
 #: Seconds between two logged sets of a service's Health counters (its state and alarms are
 #: logged with every Health): cumulative counts lose nothing at this resolution, and each
-#: set is ~60 columns.
+#: set is ~60 values.
 HEALTH_COUNTERS_S = 5.0
 
 
@@ -714,7 +715,14 @@ class Telemetry:
         """A service's health: state and alarms; its counters at most every
         :data:`HEALTH_COUNTERS_S` s (at once when the state or the alarms change); its CPU
         load (% of one core) since its previous Health, from the counter ``cpu_ms``
-        (process CPU, ms)."""
+        (process CPU, ms).
+
+        The counters are two components, ``counter_names`` (sorted) and ``counter_values``,
+        not one component per counter: Rerun's file sink keeps, for the footer it writes at
+        close, one row per chunk written in an index column of every component of the
+        recording (~25 B per index column and chunk; three columns per component), so the
+        ~110 counter names of the services made the recorder grow ~3 MB a minute instead
+        of ~0.8 (docs/telemetry.md, "A 30-minute mission")."""
         self._at(m.k, m.stamp)
         alarms = ", ".join(m.alarms) or "-"
         parts: list[Any] = [rr.AnyValues(state=m.state, alarms=alarms)]
@@ -725,8 +733,12 @@ class Telemetry:
             or shown[1] != (m.state, alarms)
         ):
             self._counters_at[m.service] = (m.stamp, (m.state, alarms))
-            counters: dict[str, Any] = dict(m.counters)
-            parts.append(rr.AnyValues(**counters))
+            names = sorted(m.counters)
+            parts.append(
+                rr.AnyValues(
+                    counter_names=names, counter_values=[int(m.counters[n]) for n in names]
+                )
+            )
         self._log(f"health/{m.service}", *parts)
         cpu = m.counters.get("cpu_ms")
         if cpu is None:
