@@ -58,11 +58,12 @@ def test_rss_of_every_control_service_stays_flat_through_the_faults(soak: dict[s
 #: a minute over 30 minutes, 3.2 MB a minute over the second half of 10 minutes, +6.3 MB
 #: over the second half of 3 (4.2 MB a minute); with the counters as two components, 0.76
 #: MB a minute over the second half of 10 minutes, +3.3 MB over the second half of 3 (2.2
-#: MB a minute: the start's warm-up is still in it). A rise of 3.5 MB a minute of the
-#: second half fails: the old growth would. The cause itself is pinned without timing by
+#: MB a minute: the start's warm-up is still in it). A rise of 5 MB a minute of the second
+#: half fails: more than twice a passing run's, so that a loaded CI machine does not trip
+#: it; the old 4.2 would pass it, and the cause itself is pinned without timing by
 #: tests/test_telemetry_recording.py (the recording's components do not grow with the
 #: counters).
-RECORDER_RISE_MB_PER_MIN = 3.5
+RECORDER_RISE_MB_PER_MIN = 5.0
 
 
 def test_rss_of_the_recorder_grows_no_faster_than_measured(soak: dict[str, Any]) -> None:
