@@ -598,10 +598,13 @@ class Stream(_Section):
 class RecorderSection(_Section):
     """The topside recorder (services/recorder): ``camera_stream``, a camera stream to
     show the pilot besides the frames of each wake (an RTSP URL or ``rtp://HOST:PORT``;
-    "" = none), of which only keyframes are decoded, at most ``camera_hz`` per second."""
+    "" = none), of which only keyframes are decoded, at most ``camera_hz`` per second;
+    ``part_s``: the recording file is written in parts of this many seconds, merged into
+    one at a clean close (0: one file; docs/telemetry.md "A 30-minute mission")."""
 
     camera_stream: str
     camera_hz: Annotated[float, Meta(ge=0.01, le=30.0)]
+    part_s: Annotated[float, Meta(ge=0.0)]
 
 
 class Config(_Section):

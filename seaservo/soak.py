@@ -225,7 +225,9 @@ class Sampler:
                 self.stop.set()
             if dt > 0:
                 self.cpu_per_min.setdefault(name, []).append((t_mission, 60.0 * used / dt))
-        self.rrd_bytes.append(self.rrd.stat().st_size if self.rrd.exists() else 0)
+        # the file and its parts (recorder.part_s: recording.part-NNN.rrd beside it)
+        files = [self.rrd, *self.rrd.parent.glob(f"{self.rrd.stem}.part-*{self.rrd.suffix}")]
+        self.rrd_bytes.append(sum(f.stat().st_size for f in files if f.exists()))
 
     def as_dict(self) -> dict[str, Any]:
         """Return the series (JSON-ready)."""

@@ -258,3 +258,79 @@ print((p.memory_info().rss - before) / 1e6)
     print("RSS growth over 4,800 chunks, MB, by components in the recording:", grown)
     assert grown[300] > 40.0  # ~75 B x 3 columns per component per chunk: ~90 MB
     assert grown[1] < 0.2 * grown[300]
+
+
+def test_a_recording_written_in_parts_is_one_recording_with_every_row_after_close(
+    tmp_path: Path,
+) -> None:
+    """With ``part_s``, the file's sink is closed and a new part begun every part_s s
+    (docs/telemetry.md, "A 30-minute mission"); at a clean close the parts are merged into
+    the one file and removed, and every row of every part is in it."""
+    import time
+
+    from common.messages import Health
+    from seaservo.rrd import read_columns
+    from services.recorder.telemetry import part_path
+
+    cfg = default_config()
+    rrd = tmp_path / "recording.rrd"
+    tel = Telemetry(cfg, open_stream(str(rrd), None, flush_s=0.1, part_s=0.3))
+    for k in range(12):  # 1.2 s: 3 rotations or more
+        # a new alarm each time: the counters are logged with every one (Telemetry.health)
+        tel.log(Health(stamp=float(k), k=k, service="planner", state="degraded",
+                       alarms=[f"alarm {k}"], counters={"k": k}))  # fmt: skip
+        time.sleep(0.1)
+    parts = list(tel.streams.parts)
+    assert len(parts) >= 3 and all(Path(p).is_file() for p in parts)
+    assert parts[0] == str(part_path(rrd, 1))
+    tel.close()
+    assert rrd.is_file() and not any(Path(p).exists() for p in parts)
+    back = read_columns(rrd, "health/planner", ["alarms", "counter_values"])
+    assert back["step"] == list(range(12))
+    assert back["alarms"] == [[f"alarm {k}"] for k in range(12)]
+    assert [v[0] for v in back["counter_values"]] == list(range(12))
+
+
+def test_closing_a_part_frees_the_file_sinks_index_of_its_chunks(tmp_path: Path) -> None:
+    """What the parts are for, in a process of its own: 4,800 chunks into a FileSink with
+    300 other components in the recording, written as one file and as parts of 1,200
+    chunks (``Streams.rotate``): the parts keep the growth to a small fraction."""
+    import subprocess
+    import sys
+
+    script = r"""
+import sys, numpy as np, psutil, rerun as rr
+from services.recorder.telemetry import Streams, file_batcher
+rotate, path = int(sys.argv[1]), sys.argv[2]
+rec = rr.RecordingStream("seaservo", batcher_config=file_batcher(3600.0))
+rec.set_sinks(rr.FileSink(path))
+streams = Streams(file=rec, rrd=path)
+rec.set_time("step", sequence=0)
+rec.log("health/x", rr.AnyValues(**{f"c{i}": float(i) for i in range(300)}))
+rec.flush()
+p = psutil.Process()
+def chunks(n0):
+    for f in range(n0, n0 + 40):
+        for e in range(60):
+            steps = np.arange(10 * f, 10 * f + 10, dtype=np.int64)
+            rec.send_columns(f"plots/e{e}", indexes=[rr.TimeColumn("step", sequence=steps)],
+                             columns=rr.Scalars.columns(scalars=np.ones(10)))
+        if rotate and (f + 1) % 20 == 0:
+            streams.rotate()
+    rec.flush()
+chunks(0)  # warm up: 2,400 chunks
+before = p.memory_info().rss
+chunks(40)
+chunks(80)  # 4,800 more
+print((p.memory_info().rss - before) / 1e6)
+"""
+    grown = {}
+    for rotate in (0, 1):
+        done = subprocess.run(
+            [sys.executable, "-c", script, str(rotate), str(tmp_path / f"r{rotate}.rrd")],
+            capture_output=True, text=True, timeout=120, check=True,
+        )  # fmt: skip
+        grown[rotate] = float(done.stdout.split()[-1])
+    print("RSS growth over 4,800 chunks, MB: one file, parts of 1,200 chunks:", grown)
+    assert grown[0] > 40.0  # the control: one file grows (~90 MB)
+    assert grown[1] < 0.2 * grown[0]

@@ -225,7 +225,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     if args.rrd is not None:
         Path(args.rrd).parent.mkdir(parents=True, exist_ok=True)
-    telemetry = Telemetry(cfg, open_stream(args.rrd, args.connect, recording_id=args.recording_id))
+    streams = open_stream(
+        args.rrd, args.connect, recording_id=args.recording_id, part_s=cfg.recorder.part_s
+    )
+    telemetry = Telemetry(cfg, streams)
     try:
         bus = open_session(cfg, SERVICE, alive=False)
     except Exception as exc:

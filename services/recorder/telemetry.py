@@ -17,8 +17,11 @@ batcher with the same tick (:func:`file_batcher`), so that a chunk holds the row
 steps instead of one. The true path is logged as the segment of each step, not the whole
 path again (the blueprint shows the segments up to the time cursor). At a clean close the
 file is compacted by Rerun's own ``rerun rrd optimize`` (:func:`compact_recording`: one
-chunk per entity where it fits), so that a recording of any length reads as optimized;
-a recorder that is killed leaves the file as written, every chunk in it. A live viewer
+chunk per entity where it fits), so that a recording of any length reads as optimized.
+With ``recorder.part_s`` the file is written in parts (:meth:`Streams.rotate`: Rerun's
+file sink keeps an index of every chunk until it closes a file), merged into the one file
+at that close; a recorder that is killed leaves the file and its parts as written (open
+them together), every chunk in them. A live viewer
 gets its own stream with Rerun's low-latency default (every row at once).
 
 Entities (frames: the target frame G of docs/math.md, x = chi toward the target's face,
@@ -80,7 +83,8 @@ import sys
 import time
 import uuid
 from collections import Counter, defaultdict
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
@@ -314,13 +318,24 @@ def rerun_executable() -> str:
     return shutil.which("rerun") or "rerun"
 
 
-def compact_recording(rrd: str | Path, timeout_s: float = 120.0) -> bool:
-    """Compact the recording file ``rrd`` in place with ``rerun rrd optimize`` (written
-    beside it, then renamed over it). Return True when compacted; False, with a warning
-    logged, when the tool is missing or fails (the file is then left as it was)."""
+def part_path(rrd: str | Path, n: int) -> Path:
+    """Return the file of part ``n`` >= 1 of the recording ``rrd`` (part 0 is ``rrd``
+    itself): ``<stem>.part-NNN.rrd`` beside it."""
+    path = Path(rrd)
+    return path.with_name(f"{path.stem}.part-{n:03d}{path.suffix}")
+
+
+def compact_recording(
+    rrd: str | Path, parts: Sequence[str | Path] = (), timeout_s: float = 120.0
+) -> bool:
+    """Compact the recording file ``rrd``, merged with its ``parts`` (the files written
+    after it, :func:`part_path`), in place with ``rerun rrd optimize`` (written beside it,
+    then renamed over it; the parts removed). Return True when compacted; False, with a
+    warning logged, when the tool is missing or fails (the files are then left as they
+    were: open them together in the viewer)."""
     path = Path(rrd)
     tmp = path.with_name(path.name + ".optimizing")
-    argv = [rerun_executable(), "rrd", "optimize", str(path), "-o", str(tmp)]
+    argv = [rerun_executable(), "rrd", "optimize", str(path), *map(str, parts), "-o", str(tmp)]
     try:
         done = subprocess.run(
             argv, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=timeout_s
@@ -328,6 +343,8 @@ def compact_recording(rrd: str | Path, timeout_s: float = 120.0) -> bool:
         if done.returncode != 0 or not tmp.is_file():
             raise RuntimeError(done.stderr.strip().splitlines()[-1:] or f"exit {done.returncode}")
         os.replace(tmp, path)
+        for part in parts:
+            Path(part).unlink(missing_ok=True)
         return True
     except (OSError, RuntimeError, subprocess.TimeoutExpired) as exc:
         log.warning("recording %s left uncompacted: %s", path, exc)
@@ -346,10 +363,27 @@ class Streams:
     live: rr.RecordingStream | None = None
     flush_s: float = FILE_FLUSH_S
     rrd: str | None = None  # the file's path
+    #: the file is written in parts of this many seconds (0: one file); see :meth:`rotate`
+    part_s: float = 0.0
+    parts: list[str] = field(default_factory=list)  # the parts after the first, in order
 
     def all(self) -> list[rr.RecordingStream]:
         """Return the streams that exist (file first)."""
         return [s for s in (self.file, self.live) if s is not None]
+
+    def rotate(self) -> str | None:
+        """Close the file's current part (its sink writes the part's footer and frees the
+        index of its chunks that Rerun's file sink keeps until then: a row per chunk for
+        every component of the recording) and go on in the next part; return its path
+        (None without a file). The parts are one recording (the same recording id):
+        :func:`compact_recording` merges them at a clean close."""
+        if self.file is None or self.rrd is None:
+            return None
+        self.file.flush()
+        path = str(part_path(self.rrd, len(self.parts) + 1))
+        self.file.set_sinks(rr.FileSink(path), default_blueprint=blueprint())
+        self.parts.append(path)
+        return path
 
 
 def open_stream(
@@ -358,16 +392,18 @@ def open_stream(
     *,
     recording_id: str | None = None,
     flush_s: float = FILE_FLUSH_S,
+    part_s: float = 0.0,
 ) -> Streams:
     """Return the streams writing to the file ``rrd`` and/or streaming to ``connect``.
 
     ``connect`` is a viewer's gRPC URL (``rerun+http://127.0.0.1:9876/proxy``). The
     blueprint is sent with each. Application id "seaservo"; ``recording_id`` lets several
     loggers join one recording (a new one when None, shared by the file and the viewer).
-    ``flush_s``: the file's chunk period (:data:`FILE_FLUSH_S`).
+    ``flush_s``: the file's chunk period (:data:`FILE_FLUSH_S`); ``part_s``: the file is
+    written in parts of that many seconds (:meth:`Streams.rotate`; 0: one file).
     """
     rid = recording_id or str(uuid.uuid4())
-    streams = Streams(flush_s=flush_s, rrd=None if rrd is None else str(rrd))
+    streams = Streams(flush_s=flush_s, rrd=None if rrd is None else str(rrd), part_s=part_s)
     if rrd is not None:
         streams.file = rr.RecordingStream(
             APPLICATION_ID, recording_id=rid, batcher_config=file_batcher(flush_s)
@@ -445,6 +481,12 @@ class Telemetry:
         self._recs = streams.all()
         self._columns = (
             _Columns(streams.file, streams.flush_s) if streams.file is not None else None
+        )
+        #: when the file's next part begins (monotonic s), None: one file
+        self._next_part = (
+            time.monotonic() + streams.part_s
+            if streams.file is not None and streams.part_s > 0
+            else None
         )
         self.geo = FovGeometry.from_config(cfg)
         self.intr = Intrinsics.from_config(cfg)
@@ -596,6 +638,10 @@ class Telemetry:
         self.logged[type(msg).__name__] += 1
         if self._columns is not None:
             self._columns.flush_if_due()
+            if self._next_part is not None and time.monotonic() >= self._next_part:
+                self._columns.flush()  # this part's rows in this part
+                self.streams.rotate()
+                self._next_part = time.monotonic() + self.streams.part_s
 
     def _projected(self, x: list[float] | FloatArray) -> list[FloatArray]:
         """Return the marker border projected from state ``x`` (px), [] if behind the camera."""
@@ -778,4 +824,4 @@ class Telemetry:
             rec.flush()
             rec.disconnect()
         if compact and self.streams.rrd is not None and Path(self.streams.rrd).is_file():
-            compact_recording(self.streams.rrd)
+            compact_recording(self.streams.rrd, self.streams.parts)
