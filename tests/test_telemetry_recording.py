@@ -216,21 +216,17 @@ def test_health_counters_are_two_components_of_the_recording_however_many_there_
     }
 
 
-def test_rerun_file_sink_memory_grows_with_chunks_times_components(tmp_path: Path) -> None:
-    """The library's behaviour the recorder works around, measured in a process of its own:
-    4,800 chunks of one scalar into a FileSink cost little with one other component in the
-    recording, and ~28 KB each with 300 other components (measured: +339 MB over 12,000
-    chunks): one row per chunk in each of their index columns. If this fails, a Rerun
-    upgrade changed it, and the recorder's workaround may be revisited."""
-    import subprocess
-    import sys
-
-    script = r"""
-import sys, datetime, numpy as np, psutil, rerun as rr
-d, path = int(sys.argv[1]), sys.argv[2]
-rec = rr.RecordingStream("seaservo", batcher_config=rr.ChunkBatcherConfig(
-    flush_tick=datetime.timedelta(seconds=3600)))
+#: A process that writes 2,400 chunks of one scalar into a FileSink (warm-up), then 4,800
+#: more, with COMPONENTS other components in the recording, the file closed and the next
+#: part begun every 1,200 chunks when ROTATE (``Streams.rotate``); prints its RSS growth
+#: over the 4,800, MB. argv: COMPONENTS ROTATE PATH.
+_SINK_SCRIPT = r"""
+import sys, numpy as np, psutil, rerun as rr
+from services.recorder.telemetry import Streams, file_batcher
+d, rotate, path = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
+rec = rr.RecordingStream("seaservo", batcher_config=file_batcher(3600.0))
 rec.set_sinks(rr.FileSink(path))
+streams = Streams(file=rec, rrd=path)
 rec.set_time("step", sequence=0)
 rec.log("health/x", rr.AnyValues(**{f"c{i}": float(i) for i in range(d)}))
 rec.flush()
@@ -241,20 +237,37 @@ def chunks(n0):
             steps = np.arange(10 * f, 10 * f + 10, dtype=np.int64)
             rec.send_columns(f"plots/e{e}", indexes=[rr.TimeColumn("step", sequence=steps)],
                              columns=rr.Scalars.columns(scalars=np.ones(10)))
+        if rotate and (f + 1) % 20 == 0:
+            streams.rotate()
     rec.flush()
-chunks(0)  # warm up: 2,400 chunks
+chunks(0)
 before = p.memory_info().rss
 chunks(40)
-chunks(80)  # 4,800 more
+chunks(80)
 print((p.memory_info().rss - before) / 1e6)
 """
-    grown = {}
-    for d in (1, 300):
-        done = subprocess.run(
-            [sys.executable, "-c", script, str(d), str(tmp_path / f"sink{d}.rrd")],
-            capture_output=True, text=True, timeout=120, check=True,
-        )  # fmt: skip
-        grown[d] = float(done.stdout.split()[-1])
+
+
+def _sink_growth_mb(tmp_path: Path, components: int, rotate: bool) -> float:
+    """Return the RSS growth (MB) of :data:`_SINK_SCRIPT` run in a process of its own."""
+    import subprocess
+    import sys
+
+    path = tmp_path / f"sink{components}-{int(rotate)}.rrd"
+    done = subprocess.run(
+        [sys.executable, "-c", _SINK_SCRIPT, str(components), str(int(rotate)), str(path)],
+        capture_output=True, text=True, timeout=120, check=True,
+    )  # fmt: skip
+    return float(done.stdout.split()[-1])
+
+
+def test_rerun_file_sink_memory_grows_with_chunks_times_components(tmp_path: Path) -> None:
+    """The library's behaviour the recorder works around, measured in a process of its own:
+    4,800 chunks of one scalar into a FileSink cost little with one other component in the
+    recording, and ~28 KB each with 300 other components (measured: +339 MB over 12,000
+    chunks): one row per chunk in each of their index columns. If this fails, a Rerun
+    upgrade changed it, and the recorder's workaround may be revisited."""
+    grown = {d: _sink_growth_mb(tmp_path, d, rotate=False) for d in (1, 300)}
     print("RSS growth over 4,800 chunks, MB, by components in the recording:", grown)
     assert grown[300] > 40.0  # ~75 B x 3 columns per component per chunk: ~90 MB
     assert grown[1] < 0.2 * grown[300]
@@ -295,42 +308,7 @@ def test_closing_a_part_frees_the_file_sinks_index_of_its_chunks(tmp_path: Path)
     """What the parts are for, in a process of its own: 4,800 chunks into a FileSink with
     300 other components in the recording, written as one file and as parts of 1,200
     chunks (``Streams.rotate``): the parts keep the growth to a small fraction."""
-    import subprocess
-    import sys
-
-    script = r"""
-import sys, numpy as np, psutil, rerun as rr
-from services.recorder.telemetry import Streams, file_batcher
-rotate, path = int(sys.argv[1]), sys.argv[2]
-rec = rr.RecordingStream("seaservo", batcher_config=file_batcher(3600.0))
-rec.set_sinks(rr.FileSink(path))
-streams = Streams(file=rec, rrd=path)
-rec.set_time("step", sequence=0)
-rec.log("health/x", rr.AnyValues(**{f"c{i}": float(i) for i in range(300)}))
-rec.flush()
-p = psutil.Process()
-def chunks(n0):
-    for f in range(n0, n0 + 40):
-        for e in range(60):
-            steps = np.arange(10 * f, 10 * f + 10, dtype=np.int64)
-            rec.send_columns(f"plots/e{e}", indexes=[rr.TimeColumn("step", sequence=steps)],
-                             columns=rr.Scalars.columns(scalars=np.ones(10)))
-        if rotate and (f + 1) % 20 == 0:
-            streams.rotate()
-    rec.flush()
-chunks(0)  # warm up: 2,400 chunks
-before = p.memory_info().rss
-chunks(40)
-chunks(80)  # 4,800 more
-print((p.memory_info().rss - before) / 1e6)
-"""
-    grown = {}
-    for rotate in (0, 1):
-        done = subprocess.run(
-            [sys.executable, "-c", script, str(rotate), str(tmp_path / f"r{rotate}.rrd")],
-            capture_output=True, text=True, timeout=120, check=True,
-        )  # fmt: skip
-        grown[rotate] = float(done.stdout.split()[-1])
+    grown = {rotate: _sink_growth_mb(tmp_path, 300, rotate) for rotate in (False, True)}
     print("RSS growth over 4,800 chunks, MB: one file, parts of 1,200 chunks:", grown)
-    assert grown[0] > 40.0  # the control: one file grows (~90 MB)
-    assert grown[1] < 0.2 * grown[0]
+    assert grown[False] > 40.0  # the control: one file grows (~90 MB)
+    assert grown[True] < 0.2 * grown[False]
