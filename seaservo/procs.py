@@ -225,12 +225,16 @@ class ProcessResult:
 
 
 # Run in the child's fresh interpreter, then exec'd into the real command line: asks the
-# kernel to SIGKILL the child when its parent dies, and exits if the parent is already
-# gone. (A preexec_fn would run Python in a fork of a multithreaded process.)
+# kernel to SIGKILL the child when its parent dies, exits if the parent is already gone,
+# and gives SIGINT its default action (a launcher started in the background by a shell
+# inherits SIGINT ignored, and an ignored signal stays ignored across exec: the stop's
+# SIGINT would not reach a child that has no handler of its own, each stop escalating to
+# SIGTERM). (A preexec_fn would run Python in a fork of a multithreaded process.)
 _PDEATHSIG_EXEC = (
-    "import ctypes, os, sys; "
+    "import ctypes, os, signal, sys; "
     f"ctypes.CDLL(None).prctl({_PR_SET_PDEATHSIG}, {int(signal.SIGKILL)}); "
     "os.getppid() == int(sys.argv[1]) or sys.exit(70); "
+    "signal.signal(signal.SIGINT, signal.SIG_DFL); "
     "os.execv(sys.argv[2], sys.argv[2:])"
 )
 
