@@ -44,6 +44,7 @@ from common.mavlink_io import dialect
 from common.messages import Command
 from seaservo.demo import DistributedRun, run_distributed
 from seaservo.procs import ProcessGroup, free_udp_port
+from services.recorder.telemetry import recording_files
 
 __all__ = [
     "CYCLE_S",
@@ -225,9 +226,8 @@ class Sampler:
                 self.stop.set()
             if dt > 0:
                 self.cpu_per_min.setdefault(name, []).append((t_mission, 60.0 * used / dt))
-        # the file and its parts (recorder.part_s: recording.part-NNN.rrd beside it)
-        files = [self.rrd, *self.rrd.parent.glob(f"{self.rrd.stem}.part-*{self.rrd.suffix}")]
-        self.rrd_bytes.append(sum(f.stat().st_size for f in files if f.exists()))
+        # the file and its parts (recorder.part_s)
+        self.rrd_bytes.append(sum(f.stat().st_size for f in recording_files(self.rrd)))
 
     def as_dict(self) -> dict[str, Any]:
         """Return the series (JSON-ready)."""

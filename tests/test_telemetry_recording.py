@@ -283,7 +283,7 @@ def test_a_recording_written_in_parts_is_one_recording_with_every_row_after_clos
 
     from common.messages import Health
     from seaservo.rrd import read_columns
-    from services.recorder.telemetry import part_path
+    from services.recorder.telemetry import part_path, recording_files
 
     cfg = default_config()
     rrd = tmp_path / "recording.rrd"
@@ -296,8 +296,10 @@ def test_a_recording_written_in_parts_is_one_recording_with_every_row_after_clos
     parts = list(tel.streams.parts)
     assert len(parts) >= 3 and all(Path(p).is_file() for p in parts)
     assert parts[0] == str(part_path(rrd, 1))
+    assert recording_files(rrd) == [rrd, *map(Path, parts)]
     tel.close()
     assert rrd.is_file() and not any(Path(p).exists() for p in parts)
+    assert recording_files(rrd) == [rrd]
     back = read_columns(rrd, "health/planner", ["alarms", "counter_values"])
     assert back["step"] == list(range(12))
     assert back["alarms"] == [[f"alarm {k}"] for k in range(12)]

@@ -75,6 +75,7 @@ config                               TextDocument     static: the run's Config a
 
 from __future__ import annotations
 
+import glob
 import logging
 import os
 import shutil
@@ -128,7 +129,9 @@ __all__ = [
     "input_entity",
     "jpeg_of",
     "open_stream",
+    "part_path",
     "power_entity",
+    "recording_files",
     "rerun_executable",
     "state_entity",
 ]
@@ -318,11 +321,23 @@ def rerun_executable() -> str:
     return shutil.which("rerun") or "rerun"
 
 
+#: The name of part n >= 1 of a recording ``<stem><suffix>``: ``<stem>.part-NNN<suffix>``.
+_PART_NAME = "{stem}.part-{n}{suffix}"
+
+
 def part_path(rrd: str | Path, n: int) -> Path:
     """Return the file of part ``n`` >= 1 of the recording ``rrd`` (part 0 is ``rrd``
     itself): ``<stem>.part-NNN.rrd`` beside it."""
     path = Path(rrd)
-    return path.with_name(f"{path.stem}.part-{n:03d}{path.suffix}")
+    return path.with_name(_PART_NAME.format(stem=path.stem, n=f"{n:03d}", suffix=path.suffix))
+
+
+def recording_files(rrd: str | Path) -> list[Path]:
+    """Return the files of the recording ``rrd`` that exist: ``rrd`` and its parts
+    (:func:`part_path`) in order, as a recorder leaves them while it runs or when killed."""
+    path = Path(rrd)
+    pattern = _PART_NAME.format(stem=glob.escape(path.stem), n="[0-9]" * 3, suffix=path.suffix)
+    return [f for f in (path, *sorted(path.parent.glob(pattern))) if f.is_file()]
 
 
 def compact_recording(
