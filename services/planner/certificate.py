@@ -593,11 +593,11 @@ def certify(
     # the deviation of the candidate's stages (D, N + 1, 4): chi, y, z and the heading's
     # shift with the target's change
     dev_c = np.empty((D, N + 1, 4))
-    dev_c[..., :3] = shift[:, None, :] + m[None, :, None] * jump[:, None, :]
-    if shift_decay_s is not None:
+    shift_m = shift[:, None, :]  # the start's shift, the same at every stage (open loop)
+    if shift_decay_s is not None:  # analysis only: decaying as a feedback's would
         tau_a = np.asarray(shift_decay_s, dtype=float)
-        decay = np.exp(-(m[:, None] * dt) / tau_a[None, :])  # (N + 1, 3)
-        dev_c[..., :3] = shift[:, None, :] * decay[None] + m[None, :, None] * jump[:, None, :]
+        shift_m = shift_m * np.exp(-(m[:, None] * dt) / tau_a[None, :])[None]  # (D, N + 1, 3)
+    dev_c[..., :3] = shift_m + m[None, :, None] * jump[:, None, :]
     dev_c[..., :2] += (shift_psi[:, None] * (u_abs[idx] - u_abs[d][:, None]))[..., None]
     dev_c[..., :2] += (tail * (du_s[:, None] * dt))[..., None]
     dev_c[..., 2] += tail * (dw_s[:, None] * dt)
