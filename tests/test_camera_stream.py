@@ -1,5 +1,6 @@
 """The camera stream as a BlueROV2 sends it: simplant's H.264 over RTP / RTSP, read by
-vision's stream source through FFmpeg (PyAV), power-down included.
+vision's stream source (RTP on a UDP port by common/rtp.py, RTSP and SDP through FFmpeg,
+decoded by FFmpeg), power-down included.
 
 Every stream here runs on loopback between a sender in this process and a receiver thread;
 each test picks free ports.
@@ -76,9 +77,9 @@ def test_a_stream_over_rtp_gives_the_newest_frame_decoded_from_its_keyframe(
     frame = source.latest()
     after = sender.sent
     assert frame is not None and frame.image.shape == (480, 640)
-    # the newest frame there was: FFmpeg's parser holds a frame until the next one begins,
-    # and the sender may have sent one more meanwhile
-    recent = {i % 50 for i in range(before - 3, after)}
+    # the newest frame there was (complete at its marker bit), or one the sender sent
+    # meanwhile
+    recent = {i % 50 for i in range(before - 1, after)}
     assert index_of(frame.image) in recent, (index_of(frame.image), before, after)
     assert 1 <= frame.decoded <= GOP  # from the keyframe of its group, never more
     assert frame.capture <= frame.arrival

@@ -100,7 +100,9 @@ def test_vision_on_a_stream_answers_at_once_while_the_camera_is_down_then_estima
             assert h1 is not None and h2 is not None
             assert h2.counters["stream.connected"] == 1 and h2.counters["stream.connects"] == 1
             assert h2.counters["stream.decoded_frames"] == h1.counters["stream.decoded_frames"]
-            assert h2.counters["stream.packets"] > h1.counters["stream.packets"]
+            # the port is still read (datagrams kept raw), nothing is depacketized
+            assert h2.counters["stream.datagrams"] > h1.counters["stream.datagrams"]
+            assert h2.counters["stream.packets"] == h1.counters["stream.packets"]
             assert h2.counters["camera_unavailable"] >= 1 and h2.counters["wake_frames"] >= 1
             for c in ("cpu_ms.asleep", "cpu_ms.awake", "wall_ms.asleep", "wall_ms.awake"):
                 assert c in h2.counters

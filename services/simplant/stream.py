@@ -15,9 +15,10 @@ Owns the simulated vehicle's video server, the stand-in for BlueOS's camera mana
   sending every packet to the configured RTP/UDP destinations (``simplant.stream_rtp``,
   e.g. the topside's port 5600) and to the RTSP clients (``simplant.stream_rtsp``).
 
-The receiving side is FFmpeg's (common/video.py, through PyAV): an independent
-implementation of the same RFCs, so that a stream vision can read from simplant is one
-it can read from a real camera. Nothing here does I/O at import time.
+The receiving side is common/rtp.py for RTP on a UDP port (tested against FFmpeg's RTP
+muxer, an independent packetizer, in tests/test_rtp.py) and FFmpeg's for RTSP and SDP
+(common/video.py, through PyAV): a stream vision reads from simplant is one it reads from a
+real camera, and the other way round. Nothing here does I/O at import time.
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ import numpy as np
 import numpy.typing as npt
 
 from common.config import parse_hostport
+from common.rtp import FU_A, NAL_AUD, NAL_PPS, NAL_SPS, PAYLOAD_TYPE, RTP_CLOCK_HZ
+from common.rtp import RTP_HEADER as _RTP_HEADER
 
 __all__ = [
     "RTP_CLOCK_HZ",
@@ -54,17 +57,9 @@ __all__ = [
 
 log = logging.getLogger("seaservo.simplant.stream")
 
-#: The RTP clock of H.264 video (RFC 6184 section 8.2.1), Hz.
-RTP_CLOCK_HZ = 90_000
-#: The dynamic payload type of the stream (what BlueOS and GStreamer use).
-PAYLOAD_TYPE = 96
 #: Largest RTP packet sent (bytes, header included): fits an Ethernet MTU with IP/UDP.
 MAX_RTP_PACKET = 1400
-_RTP_HEADER = struct.Struct("!BBHII")
 _START_CODE = re.compile(b"\x00\x00\x00\x01|\x00\x00\x01")
-#: H.264 NAL unit types (ITU-T H.264 table 7-1) used here.
-NAL_IDR, NAL_SPS, NAL_PPS, NAL_AUD = 5, 7, 8, 9
-_FU_A, _STAP_A = 28, 24
 
 U8Array = npt.NDArray[np.uint8]
 
@@ -175,7 +170,7 @@ class RtpPacketizer:
             if len(nal) <= self.max_payload:
                 out.append(self._header(last_nal, ts) + nal)
                 continue
-            indicator = (nal[0] & 0xE0) | _FU_A
+            indicator = (nal[0] & 0xE0) | FU_A
             body = nal[1:]
             step = self.max_payload - 2
             for start in range(0, len(body), step):

@@ -96,6 +96,7 @@ class VisionService:
             "frames_while_asleep": 0,
             "frames_stale": 0,
             "frames_corrupt": 0,
+            "frames_damaged": 0,  # stream frames decoded from a lost or corrupt packet
             "estimates_ok": 0,
             "estimates_failed": 0,
         }
@@ -332,6 +333,9 @@ class VisionService:
             self._timing["frame_wait"] = self._timing.get("frame_wait", 0.0) + 1e3 * (now() - t1)
             return
         self._stream_seq = frame.seq
+        if frame.damaged:  # concealed by the decoder: wait for an undamaged frame
+            self.counters["frames_damaged"] += 1
+            return
         self._publish_estimate(
             self.process(frame.image, self._step_of(frame.capture), frame.capture), frame.image
         )
