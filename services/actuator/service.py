@@ -65,8 +65,14 @@ log = logging.getLogger("seaservo.actuator")
 #: link's housekeeping runs: the heartbeat (1 Hz), the set-point refresh (0.5 s), the
 #: pilot keep-alive (2 Hz) and noticing a takeover.
 POLL_PERIOD_S: Final = 0.25
-#: Period of the VehicleStatus message, s.
+#: The same while the vehicle is not ours (s): no set-point to refresh and no pilot
+#: keep-alive to send, only the heartbeat (1 Hz) and noticing that it is handed over
+#: (within this long).
+IDLE_POLL_PERIOD_S: Final = 0.5
+#: Period of the VehicleStatus message, s; while the vehicle is not ours, the longer one
+#: (a change of engagement is published at once either way).
 STATUS_PERIOD_S: Final = 0.5
+IDLE_STATUS_PERIOD_S: Final = 1.0
 #: While the vehicle is not ours (a pilot's, or taken over) nothing goes to it; the neutral
 #: Command saying so is published at each change of reason and then once per this period
 #: (s), not every step, and the loop wakes only every POLL_PERIOD_S: an idle actuator is
@@ -248,7 +254,7 @@ class ActuatorService:
                 self.counters["engagements" if st.engaged else "disengagements"] += 1
                 self._next_status = t  # the planner learns it at once
             if t >= self._next_status:
-                self._next_status = t + STATUS_PERIOD_S
+                self._next_status = t + (STATUS_PERIOD_S if st.engaged else IDLE_STATUS_PERIOD_S)
                 self._publish_status(t, st)
             if self._named_period is not None and t >= self._next_named:
                 self._next_named = t + self._named_period
@@ -385,7 +391,9 @@ class ActuatorService:
     def _wait_s(self) -> float:
         """Return how long (s) the loop may sleep: until the next step, at most the poll
         period."""
-        if self.clock is None or self._taken_over:
+        if self._taken_over:
+            return IDLE_POLL_PERIOD_S
+        if self.clock is None:
             return POLL_PERIOD_S
         return max(0.0, min(self.clock.until(self._k_next), POLL_PERIOD_S))
 
