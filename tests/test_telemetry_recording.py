@@ -281,6 +281,8 @@ def test_a_recording_written_in_parts_is_one_recording_with_every_row_after_clos
     the one file and removed, and every row of every part is in it."""
     import time
 
+    from rerun.chunk import RrdReader
+
     from common.messages import Health
     from seaservo.rrd import read_columns
     from services.recorder.telemetry import part_path, recording_files
@@ -297,9 +299,14 @@ def test_a_recording_written_in_parts_is_one_recording_with_every_row_after_clos
     assert len(parts) >= 3 and all(Path(p).is_file() for p in parts)
     assert parts[0] == str(part_path(rrd, 1))
     assert recording_files(rrd) == [rrd, *map(Path, parts)]
+    tel.streams.file.flush()  # type: ignore[union-attr]
+    # the blueprint is sent once, with the first file: Rerun keeps memory for good at
+    # every set_sinks that sends one (docs/telemetry.md, "The hour")
+    assert [len(RrdReader(p).blueprints()) for p in parts[:-1]] == [0] * (len(parts) - 1)
     tel.close()
     assert rrd.is_file() and not any(Path(p).exists() for p in parts)
     assert recording_files(rrd) == [rrd]
+    assert len(RrdReader(str(rrd)).blueprints()) == 1
     back = read_columns(rrd, "health/planner", ["alarms", "counter_values"])
     assert back["step"] == list(range(12))
     assert back["alarms"] == [[f"alarm {k}"] for k in range(12)]

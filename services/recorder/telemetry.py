@@ -396,7 +396,10 @@ class Streams:
             return None
         self.file.flush()
         path = str(part_path(self.rrd, len(self.parts) + 1))
-        self.file.set_sinks(rr.FileSink(path), default_blueprint=blueprint())
+        # No default blueprint for a part: the first file has it (and so the merged one),
+        # and Rerun 0.41 keeps ~2.5 MB for good at every set_sinks that sends one (12
+        # parts: 127 -> 154 MB with it, 118 -> 119 MB without; docs/telemetry.md).
+        self.file.set_sinks(rr.FileSink(path))
         self.parts.append(path)
         return path
 
