@@ -586,13 +586,16 @@ class Stream(_Section):
     """How a camera stream is read (common/video.py: vision's source, the recorder's live
     view): without a packet for ``timeout_s`` it is lost and reopened with a backoff from
     ``reconnect_min_s`` doubling to ``reconnect_max_s`` (s); ``latency_s``: the camera's
-    exposure-to-arrival delay (s); ``rtsp_transport``: "tcp" (interleaved) or "udp"."""
+    exposure-to-arrival delay (s); ``rtsp_transport``: "tcp" (interleaved) or "udp";
+    ``rtp_receiver``: who depacketizes an ``rtp://`` port, "seaservo" (common/rtp.py) or
+    "ffmpeg" (through an SDP written for it, as before common/rtp.py)."""
 
     timeout_s: StreamSeconds
     reconnect_min_s: StreamSeconds
     reconnect_max_s: StreamSeconds
     latency_s: Annotated[float, Meta(ge=0.0, le=5.0)]
     rtsp_transport: Literal["tcp", "udp"]
+    rtp_receiver: Literal["seaservo", "ffmpeg"]
 
 
 class RecorderSection(_Section):

@@ -44,6 +44,7 @@ import select
 import socket
 import statistics
 import struct
+import tempfile
 import threading
 import time
 from collections import deque
@@ -121,6 +122,7 @@ class StreamSettings:
     reconnect_max_s: float = 10.0
     latency_s: float = 0.0
     rtsp_transport: str = "tcp"
+    rtp_receiver: str = "seaservo"
 
     @classmethod
     def from_config(cls, stream: Any) -> StreamSettings:
@@ -131,6 +133,7 @@ class StreamSettings:
             reconnect_max_s=stream.reconnect_max_s,
             latency_s=stream.latency_s,
             rtsp_transport=stream.rtsp_transport,
+            rtp_receiver=stream.rtp_receiver,
         )
 
 
@@ -184,10 +187,21 @@ class StreamSource:
         self.width, self.height = width, height
         self.clock = clock
         self.transport = "rtsp" if spec.startswith(("rtsp://", "rtsps://")) else "rtp-h264"
-        self._rtp_addr = _rtp_address(spec) if spec.startswith("rtp://") else None
-        #: who depacketizes: "seaservo" (common/rtp.py, rtp://) or "ffmpeg" (rtsp://, sdp:)
+        self._sdp_dir: tempfile.TemporaryDirectory[str] | None = None
+        rtp = _rtp_address(spec) if spec.startswith("rtp://") else None
+        if rtp is not None and settings.rtp_receiver == "ffmpeg":
+            # FFmpeg reads the port through an SDP of its own (a BlueROV2 sends none)
+            self._sdp_dir = tempfile.TemporaryDirectory(prefix="seaservo-rtp-")
+            sdp = Path(self._sdp_dir.name) / "stream.sdp"
+            sdp.write_text(rtp_sdp(*rtp), encoding="ascii")
+            spec_open, rtp = f"sdp:{sdp}", None
+        else:
+            spec_open = spec
+        self._rtp_addr = rtp
+        #: who depacketizes: "seaservo" (common/rtp.py, rtp://) or "ffmpeg" (rtsp://, sdp:,
+        #: and rtp:// with stream.rtp_receiver = "ffmpeg")
         self.receiver = "seaservo" if self._rtp_addr is not None else "ffmpeg"
-        self.url, self.options = ("", {}) if self._rtp_addr else self._open_args(spec)
+        self.url, self.options = ("", {}) if self._rtp_addr else self._open_args(spec_open)
         self.counters: dict[str, int] = {
             "connects": 0,
             "connect_failures": 0,
@@ -692,6 +706,9 @@ class StreamSource:
         with self._lock:
             self._lock.notify_all()
         self._thread.join(timeout=0.5)
+        if self._sdp_dir is not None:
+            self._sdp_dir.cleanup()
+            self._sdp_dir = None
 
 
 def _kernel_timestamps(sock: socket.socket) -> bool:

@@ -297,3 +297,21 @@ def test_a_frame_decoded_after_a_lost_packet_is_damaged_until_the_next_keyframe(
     finally:
         tx.close()
         source.close()
+
+
+def test_rtp_through_ffmpeg_stays_selectable_and_reads_the_same_port() -> None:
+    """``stream.rtp_receiver = "ffmpeg"``: the rtp:// port is read by FFmpeg through an
+    SDP written for it (the path before common/rtp.py), for comparison and as a fallback."""
+    port = free_udp_port()
+    sender = Sender(streamer(rtp_to=[f"127.0.0.1:{port}"])).start()
+    source = StreamSource(
+        f"rtp://127.0.0.1:{port}", StreamSettings(timeout_s=1.0, rtp_receiver="ffmpeg"), 640, 480
+    )
+    try:
+        assert source.receiver == "ffmpeg" and source.transport == "rtp-h264"
+        assert wait_for(lambda: source.latest() is not None), source.counters
+        assert "datagrams" not in source.counters and source.problem_now() == ""
+    finally:
+        source.close()
+        sender.close()
+    assert source._sdp_dir is None  # its SDP removed at close
