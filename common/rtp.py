@@ -35,6 +35,8 @@ __all__ = [
     "STAP_A",
     "AccessUnit",
     "H264Depacketizer",
+    "keyframe_start",
+    "payload_span",
 ]
 
 #: The RTP clock of H.264 video (RFC 6184 section 8.2.1), Hz.
@@ -48,6 +50,48 @@ NAL_IDR, NAL_SPS, NAL_PPS, NAL_AUD = 5, 7, 8, 9
 #: RFC 6184 payload structures (NAL unit type field of the payload header).
 STAP_A, FU_A = 24, 28
 _START = b"\x00\x00\x00\x01"
+
+
+def payload_span(datagram: bytes | memoryview) -> tuple[int, int] | None:
+    """Return where the payload of the RTP packet ``datagram`` lies, (start, end) byte
+    offsets past the fixed header, its CSRCs and a header extension and before its padding
+    (RFC 3550 5.1, 5.3.1); None if it is not an RTP version 2 packet with a payload."""
+    n = len(datagram)
+    if n < RTP_HEADER.size or datagram[0] >> 6 != 2:
+        return None
+    b0 = datagram[0]
+    start = RTP_HEADER.size + 4 * (b0 & 0x0F)
+    if b0 & 0x10:  # a header extension: 16-bit profile, 16-bit length in words
+        if n < start + 4:
+            return None
+        start += 4 + 4 * int.from_bytes(datagram[start + 2 : start + 4], "big")
+    end = n - (datagram[n - 1] if b0 & 0x20 else 0)
+    return (start, end) if start < end else None
+
+
+def keyframe_start(data: bytes, ssrc: int | None) -> tuple[bool, int | None]:
+    """Return whether ``data`` is an RTP packet of ``ssrc`` (any, if None), and its RTP
+    timestamp if it also begins a keyframe (an SPS or IDR slice alone, a STAP-A whose first
+    NAL unit is one, or the first FU-A fragment of an IDR slice; else None). Reads only the
+    header and the first payload bytes, no state: the asleep receiver's whole work per
+    datagram (common/video.py), where :class:`H264Depacketizer` waits for the wake."""
+    if len(data) < RTP_HEADER.size + 2 or data[0] >> 6 != 2:
+        return False, None
+    ts, who = struct.unpack_from("!II", data, 4)
+    if ssrc is not None and who != ssrc:
+        return False, None
+    span = payload_span(data)
+    if span is None or span[0] + 1 >= span[1]:
+        return True, None
+    i, end = span
+    kind, fu = data[i] & 0x1F, data[i + 1]
+    if (
+        kind in (NAL_IDR, NAL_SPS)
+        or (kind == STAP_A and i + 3 < end and data[i + 3] & 0x1F in (NAL_IDR, NAL_SPS))
+        or (kind == FU_A and fu & 0x80 and fu & 0x1F in (NAL_IDR, NAL_SPS))
+    ):
+        return True, int(ts)
+    return True, None
 
 
 @dataclass(frozen=True, slots=True)
@@ -123,24 +167,12 @@ class H264Depacketizer:
         the access units it completes (none, one, or two when a frame lost its marker
         packet and this one also ends its own). Never raises on bad input."""
         c = self.counters
-        n = len(datagram)
-        if n < RTP_HEADER.size:
+        span = payload_span(datagram)
+        if span is None:
             c["not_rtp"] += 1
             return []
-        b0, b1, seq, ts, ssrc = RTP_HEADER.unpack_from(datagram)
-        if b0 >> 6 != 2:
-            c["not_rtp"] += 1
-            return []
-        start = RTP_HEADER.size + 4 * (b0 & 0x0F)
-        if b0 & 0x10:  # a header extension: 16-bit profile, 16-bit length in words
-            if n < start + 4:
-                c["not_rtp"] += 1
-                return []
-            start += 4 + 4 * int.from_bytes(datagram[start + 2 : start + 4], "big")
-        end = n - (datagram[n - 1] if b0 & 0x20 else 0)
-        if start >= end:
-            c["not_rtp"] += 1
-            return []
+        start, end = span
+        _b0, b1, seq, ts, ssrc = RTP_HEADER.unpack_from(datagram)
         out: list[AccessUnit] = []
         if ssrc != self.ssrc:
             if self.ssrc is not None and now - self._last_heard < self.switch_after_s:

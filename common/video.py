@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from common.rtp import FU_A, NAL_IDR, NAL_SPS, RTP_CLOCK_HZ, STAP_A, H264Depacketizer
+from common.rtp import NAL_IDR, NAL_SPS, RTP_CLOCK_HZ, H264Depacketizer, keyframe_start
 
 __all__ = ["DecodedFrame", "StreamSettings", "StreamSource", "is_stream_spec", "rtp_sdp"]
 
@@ -225,7 +225,6 @@ class StreamSource:
         self._stamped = False
         self._dep = H264Depacketizer(switch_after_s=settings.timeout_s)
         self._raw: list[tuple[bytes, float]] = []
-        self._raw_bytes = 0
         self._raw_key_ts: int | None = None
         self._newest: float | None = None
         self._interest = -float("inf")  # when a caller last asked (clock s)
@@ -440,30 +439,31 @@ class StreamSource:
             data = bytes(self._rxview[:n])
             c["datagrams"] += 1
             c["bytes"] += n
-            ours, ts = _classify(data, self._dep.ssrc)
+            ours, ts = keyframe_start(data, self._dep.ssrc)
             if ours and (self._newest is None or t > self._newest):
                 self._newest = t
             if ts is not None and ts != self._raw_key_ts:
                 c["keyframes"] += 1
                 self._raw_key_ts = ts
-                self._raw = []
-                self._raw_bytes = 0
-                self._gop = []
+                self._drop_kept()
                 self._gop_id += 1
-                self._dep.resync()
             elif len(self._raw) >= _MAX_RAW_DATAGRAMS:
                 c["gop_overflows"] += 1
-                self._raw = []
-                self._raw_bytes = 0
-                self._gop = []
-                self._dep.resync()
+                self._drop_kept()
             self._raw.append((data, t))
-            self._raw_bytes += n
             if not self.connected:
                 self.connected = True
                 log.info("stream %s: receiving", self.spec)
             self.problem = ""
         return total
+
+    def _drop_kept(self) -> None:
+        """Forget the group of pictures kept so far, raw and parsed (the lock held): a new
+        one begins, or a stream without keyframes overflowed. Not a loss to the
+        depacketizer."""
+        self._raw = []
+        self._gop = []
+        self._dep.resync()
 
     def _parse(self) -> None:
         """Depacketize the raw datagrams kept so far into access units of the group of
@@ -471,7 +471,7 @@ class StreamSource:
         if not self._raw:
             return
         dep, c = self._dep, self.counters
-        raw, self._raw, self._raw_bytes = self._raw, [], 0
+        raw, self._raw = self._raw, []
         for data, t in raw:
             ssrc = dep.ssrc
             units = dep.push(data, t)
@@ -728,32 +728,6 @@ def _timespec(data: bytes) -> float:
     return float(sec + 1e-9 * nsec)
 
 
-def _classify(data: bytes, ssrc: int | None) -> tuple[bool, int | None]:
-    """Return whether ``data`` is an RTP packet of ``ssrc`` (any, if None), and its RTP
-    timestamp if it also begins a keyframe (an SPS or IDR slice alone, a STAP-A whose first
-    NAL unit is one, or the first FU-A fragment of an IDR slice; else None). Reads only the
-    header and the first payload bytes: the asleep receiver's whole work per datagram."""
-    n = len(data)
-    if n < 14 or data[0] >> 6 != 2:
-        return False, None
-    ts, who = struct.unpack_from("!II", data, 4)
-    if ssrc is not None and who != ssrc:
-        return False, None
-    i = 12 + 4 * (data[0] & 0x0F)
-    if data[0] & 0x10 and n >= i + 4:
-        i += 4 + 4 * int.from_bytes(data[i + 2 : i + 4], "big")
-    if i + 1 >= n:
-        return True, None
-    kind, fu = data[i] & 0x1F, data[i + 1]
-    if (
-        kind in (NAL_IDR, NAL_SPS)
-        or (kind == STAP_A and i + 3 < n and data[i + 3] & 0x1F in (NAL_IDR, NAL_SPS))
-        or (kind == FU_A and fu & 0x80 and fu & 0x1F in (NAL_IDR, NAL_SPS))
-    ):
-        return True, int(ts)
-    return True, None
-
-
 def _rtp_address(spec: str) -> tuple[str, int]:
     """Return the (host, port) an ``rtp://HOST:PORT`` source listens on; raise ValueError
     naming the form otherwise."""
@@ -806,7 +780,7 @@ def _starts_keyframe(packet: Any) -> bool:
     if packet.is_keyframe:
         return True
     head = memoryview(packet)[:64].tobytes()
-    return any(t in (5, 7) for t in _nal_types(head))
+    return any(t in (NAL_IDR, NAL_SPS) for t in _nal_types(head))
 
 
 def _short(exc: BaseException) -> str:
