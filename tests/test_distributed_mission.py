@@ -72,7 +72,13 @@ def test_distributed_run_agrees_with_the_one_process_loop(mission: dict) -> None
             duration_s=DURATION,
         )
     )
-    assert abs(mission["final_error"] - sim["final_error"]) <= 0.02
+    # Position: the distributed vehicle settles where the one-process loop does.
+    assert abs(mission["settled_position_error"] - sim["settled_position_error"]) <= 0.01
+    # Heading: held against the current (surge ~0.03 m/s), a lateral error of a few mm is
+    # corrected by yawing (1 mm/s sideways at 0.035 rad), so the distributed heading moves
+    # by a few 0.01 rad with its measurements' lateral noise (docs/performance.md); the
+    # one-process loop, measuring at step starts without lag, hardly turns.
+    assert mission["settled_yaw_error"] <= 0.05, mission["settled_yaw_error"]
     # The distributed vehicle lags its commands (limits.thrust_tau_s), its frames are
     # 0.07 s old and its steps jitter; the one-process loop has none of it. During the
     # approach the certified rule re-solves at every uncertified trigger, so those
