@@ -92,11 +92,19 @@ class SimplantService:
             self.wake_id = req.wake_id
 
     def _state_now(self, t: float, clock: StepClock) -> np.ndarray:
-        """Return the true state at ``t``: the last step's state advanced by the velocity
-        applied now over the part of the step already gone (m, rad)."""
-        frac = max(0.0, min(self.dt, t - clock.time_of(self.k)))
+        """Return the true state at ``t`` (m, rad, in G): the last step's state advanced
+        over the part of the step already gone by the velocity applied now and by the
+        disturbance (current and sway) drifting as it did over the last step, so that a
+        frame taken within a step shows the vehicle where the current has moved it by then
+        (the step's close applies this step's own disturbance, which differs from the
+        last one's by the current's rate bound and the sway's change)."""
+        elapsed = max(0.0, min(self.dt, t - clock.time_of(self.k)))
         V = self.vehicle.body_velocity(t)
-        return np.asarray(nominal_step(self.plant.state, V, frac), dtype=float)
+        x = np.asarray(nominal_step(self.plant.state, V, elapsed), dtype=float)
+        last = self.plant.last
+        if last is not None:
+            x = x + (elapsed / self.dt) * np.asarray(last.omega, dtype=float)
+        return x
 
     def attitude(self, t: float) -> tuple[float, float]:
         """Return (roll, pitch) (rad, FRD) of the vehicle at ``t``: what its motion tilts
