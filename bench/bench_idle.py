@@ -8,7 +8,8 @@ the actuator only keeps its link (heartbeat, status) and never drives, the plann
 decodes none). Beside them runs a bare Zenoh session (``--bare``: a process that opens one
 session of the same mesh and sleeps): the floor of a Python process on the bus.
 
-Each process's CPU (user + sys, psutil) is read after ``warmup_s`` and again
+Each process's CPU (the scheduler's run time of its threads, ns; psutil's user + sys
+where /proc is not readable) is read after ``warmup_s`` and again
 ``duration_s`` later; the figure is CPU seconds per minute. Vision, planner and actuator
 are the vehicle-side services whose idle cost issue 17 bounds (<= 0.15 s/min).
 ``python -m bench.bench_idle [--duration 60]``.
@@ -28,6 +29,23 @@ from bench.util import finish, load1, machine_info
 
 #: The processes measured: the four services and the bare session.
 MEASURED = ("vision", "planner", "actuator", "simplant", "bare_session")
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """Return the CPU seconds process ``pid`` has run so far, summed over its live threads
+    from ``/proc/PID/task/*/schedstat`` (nanoseconds; ``psutil``'s times count 10 ms clock
+    ticks, 0.01 s per minute over the window, a tenth of the 0.15 s/min bound), or None
+    where that is not readable."""
+    total = 0
+    try:
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            try:
+                total += int((task / "schedstat").read_text().split()[0])
+            except (OSError, IndexError, ValueError):
+                continue  # a thread that ended between the listing and the read
+    except OSError:
+        return None
+    return total / 1e9
 
 
 def run(duration_s: float = 60.0, warmup_s: float = 8.0) -> dict[str, Any]:
@@ -51,10 +69,16 @@ def run(duration_s: float = 60.0, warmup_s: float = 8.0) -> dict[str, Any]:
                 group.wait_alive(observer, timeout=60.0, names=("vision", "planner"))
                 load = load1()
                 time.sleep(warmup_s)
-                cpu0 = {n: group.cpu_seconds(n) for n in MEASURED}
+                pids = {n: group.procs[n].pid for n in MEASURED}
+
+                def cpu(n: str) -> float:
+                    precise = cpu_seconds(pids[n])
+                    return group.cpu_seconds(n) if precise is None else precise
+
+                cpu0 = {n: cpu(n) for n in MEASURED}
                 t0 = time.monotonic()
                 time.sleep(duration_s)
-                cpu1 = {n: group.cpu_seconds(n) for n in MEASURED}
+                cpu1 = {n: cpu(n) for n in MEASURED}
                 wall = time.monotonic() - t0
                 died = [n for n in MEASURED if group.poll(n) is not None]
                 group.stop()
