@@ -212,6 +212,7 @@ class Vision(_Section):
     corner_sigma_px: Positive
     roi_margin: NonNegative
     roi_min_px: Annotated[int, Meta(ge=16)]
+    fast_threshold_window_px: Annotated[int, Meta(ge=0, le=99)]
 
 
 class Simplant(_Section):
@@ -1048,6 +1049,11 @@ def _validate_vision(cfg: Config) -> None:
         or (rtp is not None and 0 < int(rtp.group(1)) < 65536),
         f"'vision.source' = {vis.source!r}: use 'sim', 'device:N', 'file:PATH', "
         "'rtsp://HOST[:PORT]/PATH', 'rtp://HOST:PORT' or 'sdp:PATH'",
+    )
+    _require(
+        vis.fast_threshold_window_px == 0 or vis.fast_threshold_window_px >= 3,
+        "'vision.fast_threshold_window_px' must be 0 (off) or at least 3 (OpenCV's smallest "
+        f"adaptive-threshold window), got {vis.fast_threshold_window_px}",
     )
     lead = cfg.planner.wake_lead_s
     _require(

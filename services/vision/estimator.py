@@ -179,6 +179,31 @@ def estimate_message(
     )
 
 
+def detector_parameters(refine: str, window_px: int | None = None) -> Any:
+    """Return the ArUco DetectorParameters of the estimator: OpenCV's corner refinement for
+    ``refine`` (``vision.refine``; none for "edges", ours), and the adaptive threshold's
+    windows 3, 13 and 23 px, or the one window ``window_px``."""
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = {
+        "edges": cv2.aruco.CORNER_REFINE_NONE,
+        "none": cv2.aruco.CORNER_REFINE_NONE,
+        "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
+        "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
+    }[refine]
+    # One marker is expected: the white plate's outline (a quad 2 modules outside the
+    # marker) must not count as "too close" a candidate, or OpenCV drops the marker.
+    params.minMarkerDistanceRate = 0.02
+    params.adaptiveThreshWinSizeMin = 3 if window_px is None else window_px
+    params.adaptiveThreshWinSizeMax = 23 if window_px is None else window_px
+    params.adaptiveThreshWinSizeStep = 10
+    params.minMarkerPerimeterRate = 0.03
+    params.maxMarkerPerimeterRate = 4.0
+    params.perspectiveRemovePixelPerCell = 6
+    params.detectInvertedMarker = False
+    params.minDistanceToBorder = 1
+    return params
+
+
 def use_one_opencv_thread() -> None:
     """Run OpenCV's functions on the calling thread only (process-wide setting).
 
@@ -206,27 +231,15 @@ class PoseEstimator:
         self.K = self.intrinsics.K
         self._obj_M = self.layout.corners_M().astype(np.float64)
         self._obj_G = self.layout.corners_G()
-        params = cv2.aruco.DetectorParameters()
-        params.cornerRefinementMethod = {
-            "edges": cv2.aruco.CORNER_REFINE_NONE,
-            "none": cv2.aruco.CORNER_REFINE_NONE,
-            "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
-            "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
-        }[self.vis.refine]
-        # One marker is expected: the white plate's outline (a quad 2 modules outside the
-        # marker) must not count as "too close" a candidate, or OpenCV drops the marker.
-        params.minMarkerDistanceRate = 0.02
-        params.adaptiveThreshWinSizeMin = 3
-        params.adaptiveThreshWinSizeMax = 23
-        params.adaptiveThreshWinSizeStep = 10
-        params.minMarkerPerimeterRate = 0.03
-        params.maxMarkerPerimeterRate = 4.0
-        params.perspectiveRemovePixelPerCell = 6
-        params.detectInvertedMarker = False
-        params.minDistanceToBorder = 1
-        self._params = params
         self._open_kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
-        self._detector = cv2.aruco.ArucoDetector(aruco_dictionary(self.layout.dictionary), params)
+        dictionary = aruco_dictionary(self.layout.dictionary)
+        self._detector = cv2.aruco.ArucoDetector(dictionary, detector_parameters(self.vis.refine))
+        #: the same detector with one threshold window (vision.fast_threshold_window_px),
+        #: tried first; None when 0 (off)
+        self._fast_detector: Any = None
+        if self.vis.fast_threshold_window_px > 0:
+            fast = detector_parameters(self.vis.refine, self.vis.fast_threshold_window_px)
+            self._fast_detector = cv2.aruco.ArucoDetector(dictionary, fast)
         #: when the current estimate's corners were found (perf_counter s; :meth:`_accept`)
         self._t_detected: float | None = None
 
@@ -402,9 +415,16 @@ class PoseEstimator:
         A bright particle (marine snow) on the black border breaks the border's contour,
         so detection runs on a 3x3 median of the image and, if that finds nothing, once
         more on a 5x5 morphological opening (which removes bright specks up to ~5 px).
-        Only the detector's coarse corners come from these filtered images.
+        Only the detector's coarse corners come from these filtered images. On the median,
+        one adaptive-threshold window (``vision.fast_threshold_window_px``) is tried before
+        the detector's three: a third of their cost where it finds the marker.
         """
-        corners, rejected = self._detect_in(np.asarray(cv2.medianBlur(grey, 3), dtype=np.uint8))
+        blurred = np.asarray(cv2.medianBlur(grey, 3), dtype=np.uint8)
+        if self._fast_detector is not None:
+            corners, _ = self._detect_in(blurred, self._fast_detector)
+            if corners is not None:
+                return corners, 0
+        corners, rejected = self._detect_in(blurred)
         if corners is None:
             opened = cv2.morphologyEx(grey, cv2.MORPH_OPEN, self._open_kernel)
             corners, rejected = self._detect_in(np.asarray(opened, dtype=np.uint8))
@@ -419,9 +439,12 @@ class PoseEstimator:
                 big += 1
         return None, big
 
-    def _detect_in(self, img: npt.NDArray[np.uint8]) -> tuple[FloatArray | None, Any]:
-        """Return (the configured marker's corners (4, 2) or None, rejected candidates)."""
-        corners, ids, rejected = self._detector.detectMarkers(img)
+    def _detect_in(
+        self, img: npt.NDArray[np.uint8], detector: Any = None
+    ) -> tuple[FloatArray | None, Any]:
+        """Return (the configured marker's corners (4, 2) or None, rejected candidates)
+        found by ``detector`` (default: the one with all threshold windows)."""
+        corners, ids, rejected = (detector or self._detector).detectMarkers(img)
         found = [
             np.asarray(c, dtype=np.float64).reshape(4, 2)
             for c, i in zip(corners, np.asarray(ids).reshape(-1), strict=False)
