@@ -676,7 +676,8 @@ def idle_section(res: dict[str, Any]) -> str:
         f"`{res.get('command', 'python -m bench.bench_idle')}` at {m.get('date', '-')}, "
         f"load {_f(res.get('load1_before'))} -> {_f(m.get('loadavg_after', ['-'])[0])}: "
         f"every service alive and idle for {_f(res['duration_s'], 0)} s (the vehicle never "
-        "armed), process CPU (user + sys) per minute, beside a bare Zenoh session.",
+        "armed), each process's CPU per minute (its threads' run time from the scheduler), "
+        "beside a bare Zenoh session.",
         "",
         "| process | CPU s per minute | x the bare session |",
         "|---|---:|---:|",
