@@ -34,7 +34,7 @@ MEASURED = ("vision", "planner", "actuator", "simplant", "bare_session")
 def cpu_seconds(pid: int) -> float | None:
     """Return the CPU seconds process ``pid`` has run so far, summed over its live threads
     from ``/proc/PID/task/*/schedstat`` (nanoseconds; ``psutil``'s times count 10 ms clock
-    ticks, 0.01 s per minute over the window, a tenth of the 0.15 s/min bound), or None
+    ticks, 0.01 s per minute over the window, a fifteenth of the 0.15 s/min bound), or None
     where that is not readable."""
     total = 0
     try:
