@@ -26,7 +26,7 @@ from common import keys
 from common.bus import Bus, Inbox, PeerChange, open_session
 from common.clock import PeerClock, now, sleep_until
 from common.config import Config, build_config
-from common.messages import Command, Estimate, Plan, PowerCommand
+from common.messages import Command, Estimate, Health, Plan, PowerCommand
 from seaservo.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
 from services.actuator.link import LoggingLink
 from services.actuator.service import ActuatorService
@@ -326,7 +326,8 @@ def test_a_planner_started_while_the_actuator_flies_joins_the_missions_step_cloc
     tmp_path: Path,
 ) -> None:
     """``t0 < 0`` (the role configs): a planner restarted mid-mission hears the actuator's
-    commands and plans for the mission's steps, not for a mission of its own from step 0."""
+    commands and plans for the mission's steps, not for a mission of its own from step 0;
+    once joined it stops hearing them (one a step, which nothing reads after the join)."""
     table = nested({**peer_port_overrides(), "planner.estimate_timeout_s": 2.0})
     cfg = build_config(table)
     cfg_file = write_toml(tmp_path / "planner.toml", table)
@@ -336,8 +337,10 @@ def test_a_planner_started_while_the_actuator_flies_joins_the_missions_step_cloc
     vision = open_session(cfg, "vision")
     power: Inbox[PowerCommand] = Inbox(maxsize=256)
     plans: Inbox[Plan] = Inbox(maxsize=256)
+    health: Inbox[Health] = Inbox(maxsize=256)
     vision.subscribe(keys.power_key(vid), PowerCommand, power.put)
     vision.subscribe(keys.plan_key(vid), Plan, plans.put)
+    vision.subscribe(keys.health_key(vid, "planner"), Health, health.put)
     stop = threading.Event()
 
     def fly() -> None:  # the actuator's neutral commands, each at its step's start
@@ -363,6 +366,15 @@ def test_a_planner_started_while_the_actuator_flies_joins_the_missions_step_cloc
             assert plan.k_start >= 500 and wake.k >= 500
             assert abs(plan.t_start - (t0 + plan.k_start * dt)) < 0.01
             assert "joined the mission in flight" in group.log_tail("planner", 20000)
+            # what the planner received over two health periods (its Health's bus counter):
+            # no estimate was sent since, and the actuator's ~13 commands must not count
+            while (first := next_message(health)).stamp <= plan.stamp:
+                pass
+            while (last := next_message(health)).stamp < first.stamp + 2.0:
+                pass
+            received = last.counters["bus.rx"] - first.counters["bus.rx"]
+            print(f"received over {last.stamp - first.stamp:.2f} s after the join: {received}")
+            assert received <= 2, received
     finally:
         stop.set()
         flying.join(timeout=2.0)

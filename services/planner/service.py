@@ -36,8 +36,9 @@ if an actuator is already flying the mission (its Commands come within
 ``planner.join_wait_s``: this planner was restarted), the planner takes the actuator's step
 clock instead (its commands leave at the start of their steps; their stamps are taken to
 the planner's clock through a PeerClock), so that its plans are for the mission's steps.
-Vision's stamps (another host's clock on a tether) are taken to the planner's clock the same
-way, through a PeerClock measured from the estimates' arrivals.
+Once that is decided it stops hearing the actuator's Commands (one a step; nothing reads
+them after it). Vision's stamps (another host's clock on a tether) are taken to the
+planner's clock the same way, through a PeerClock measured from the estimates' arrivals.
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ from collections.abc import Callable
 import numpy as np
 
 from common import keys
-from common.bus import Bus, Inbox
+from common.bus import Bus, Inbox, Subscription
 from common.clock import PeerClock, StepClock, now, process_cpu_ms, sleep_until
 from common.config import Config
 from common.messages import (
@@ -121,10 +122,15 @@ class PlannerService:
         if isinstance(stop, StopEvent):  # a stop ends the hold's wait at once
             stop.on_set(self._engaged_changed.set)
         bus.subscribe(keys.status_key(self.vid), VehicleStatus, self._on_status)
-        #: the actuator's clock and its latest commands (stamp, k): its step clock to join
+        #: the actuator's clock and its latest commands (stamp, k): its step clock to join.
+        #: Heard only until :meth:`run` has decided whether to join a mission in flight:
+        #: after that nothing reads them, and each of the actuator's per-step Commands
+        #: would cost this process a decode (docs/performance.md, "vehicle side").
         self.actuator_clock = PeerClock()
         self._commands: deque[tuple[float, int]] = deque(maxlen=32)
-        bus.subscribe(keys.command_key(self.vid), Command, self._on_command)
+        self._command_sub: Subscription | None = bus.subscribe(
+            keys.command_key(self.vid), Command, self._on_command
+        )
 
     def _on_estimate(self, est: Estimate) -> None:
         """Measure vision's clock by the estimate's arrival, then queue it (Zenoh's thread)."""
@@ -155,6 +161,12 @@ class PlannerService:
         if not heard or offset is None:
             return None
         return StepClock(min(stamp - offset - k * self.dt for stamp, k in heard), self.dt)
+
+    def _stop_hearing_commands(self) -> None:
+        """Undeclare the Command subscription (the step clock is settled; idempotent)."""
+        sub, self._command_sub = self._command_sub, None
+        if sub is not None:
+            sub.undeclare()
 
     def _on_status(self, status: VehicleStatus) -> None:
         """Note the actuator's engagement (Zenoh's thread: no blocking)."""
@@ -247,6 +259,7 @@ class PlannerService:
                 log.info("planner: joined the mission in flight at step %d (the actuator's"
                          " step clock, its clock %+.3f s from ours)", k,
                          self.actuator_clock.offset or 0.0)  # fmt: skip
+        self._stop_hearing_commands()
         log.info("planner: t0 = %.3f s (monotonic), first trigger at step %d", self.clock.t0, k)
         try:
             while not self.stop.is_set():
