@@ -399,30 +399,35 @@ def project_points_with_jacobian(
     With E = X_G - (chi, y, z) and the mount offset m, the body coordinates of a point are
     b = R_GB^T E - m, and u = fx b_y / b_x + cx, v = fy b_z / b_x + cy.
     """
-    P = np.asarray(points_G, dtype=float).reshape(-1, 3)
-    m = np.asarray(mount_xyz_m, dtype=float)
-    c, s = math.cos(float(x[3])), math.sin(float(x[3]))
-    E0 = P[:, 0] - float(x[0])
-    E1 = P[:, 1] - float(x[1])
-    E2 = P[:, 2] - float(x[2])
-    bx = c * E0 - s * E1 - m[0]
-    by = s * E0 + c * E1 - m[1]
-    bz = E2 - m[2]
-    safe = np.where(np.abs(bx) < 1e-12, 1e-12, bx)
-    uv = np.column_stack((intr.fx * by / safe + intr.cx, intr.fy * bz / safe + intr.cy))
-    n = P.shape[0]
-    zeros, ones = np.zeros(n), np.ones(n)
-    # d b / d [chi, y, z, psi], each (n, 4).
-    dbx = np.column_stack((-c * ones, s * ones, zeros, -s * E0 - c * E1))
-    dby = np.column_stack((-s * ones, -c * ones, zeros, c * E0 - s * E1))
-    dbz = np.column_stack((zeros, zeros, -ones, zeros))
-    inv2 = 1.0 / (safe * safe)
-    du = intr.fx * (dby * bx[:, None] - by[:, None] * dbx) * inv2[:, None]
-    dv = intr.fy * (dbz * bx[:, None] - bz[:, None] * dbx) * inv2[:, None]
-    J = np.empty((2 * n, 4))
-    J[0::2] = du
-    J[1::2] = dv
-    return uv, bx, J
+    # On Python floats, point by point: for the marker's 4 corners (its one use, up to a
+    # dozen calls a frame in the 4-DOF fit) two dozen numpy calls on (4,)-arrays cost
+    # several times the arithmetic (61 against ~15 us a call).
+    P = np.asarray(points_G, dtype=float).reshape(-1, 3).tolist()
+    m0, m1, m2 = (float(v) for v in np.asarray(mount_xyz_m, dtype=float).reshape(3))
+    x0, x1, x2, psi = (float(v) for v in np.asarray(x, dtype=float).reshape(-1)[:4])
+    c, s = math.cos(psi), math.sin(psi)
+    fx, fy, cx, cy = float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy)
+    uv_rows: list[tuple[float, float]] = []
+    depth: list[float] = []
+    J_rows: list[tuple[float, float, float, float]] = []
+    for X, Y, Z in P:
+        E0, E1, E2 = X - x0, Y - x1, Z - x2
+        bx = c * E0 - s * E1 - m0
+        by = s * E0 + c * E1 - m1
+        bz = E2 - m2
+        safe = 1e-12 if abs(bx) < 1e-12 else bx
+        uv_rows.append((fx * by / safe + cx, fy * bz / safe + cy))
+        depth.append(bx)
+        # d b / d [chi, y, z, psi]: bx (-c, s, 0, -s E0 - c E1), by (-s, -c, 0, c E0 - s E1),
+        # bz (0, 0, -1, 0); d(u, v) by the quotient rule
+        p_x, p_y = -s * E0 - c * E1, c * E0 - s * E1
+        ku, kv = fx / (safe * safe), fy / (safe * safe)
+        J_rows.append((ku * (-s * bx + by * c), ku * (-c * bx - by * s), 0.0,
+                       ku * (p_y * bx - by * p_x)))  # fmt: skip
+        J_rows.append((kv * (bz * c), kv * (-bz * s), kv * (-bx), kv * (-bz * p_x)))
+    uv = np.array(uv_rows, dtype=float).reshape(-1, 2)
+    J = np.array(J_rows, dtype=float).reshape(-1, 4)
+    return uv, np.array(depth, dtype=float), J
 
 
 def target_plane_homography(
