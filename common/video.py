@@ -75,11 +75,11 @@ _INTERVAL_WINDOW = 31
 _RTP_RCVBUF = 1 << 20
 #: Longest blocking receive (s): how soon a closed source's receiver notices.
 _RTP_POLL_S = 0.5
-#: An rtp:// caller counts as awake this long after it last asked (s): the receiver then
-#: takes each datagram as it comes; asleep, it drains the port every 0.05-1 s, as long as
-#: a fifth of the socket's buffer lasts at the stream's rate (a wake of the receiver costs
-#: ~0.3 ms of CPU here: at 4 wakes a s it was 2/3 of the asleep cost, bench_stream), and
-#: keeps the datagrams raw.
+#: An rtp:// caller counts as awake this long after it last asked (s), or until it says it
+#: rests (:meth:`StreamSource.rest`): the receiver then takes each datagram as it comes;
+#: asleep, it drains the port every 0.05-1 s, as long as a fifth of the socket's buffer
+#: lasts at the stream's rate (a wake of the receiver costs ~0.3 ms of CPU here: at 4
+#: wakes a s it was 2/3 of the asleep cost, bench_stream), and keeps the datagrams raw.
 _AWAKE_HOLD_S = 1.0
 _RTP_DRAIN_MIN_S, _RTP_DRAIN_MAX_S = 0.05, 1.0
 _RTP_FILL = 0.2
@@ -221,6 +221,8 @@ class StreamSource:
         if self._rtp_addr is not None:
             self.counters |= {"datagrams": 0, "rtp_lost": 0, "rtp_late": 0}
             self.counters |= {"rtp_foreign": 0, "rtp_not_rtp": 0}
+            #: the receiver's passes that depacketized at once (awake) rather than keeping
+            self.counters |= {"awake_passes": 0}
         self._sock: socket.socket | None = None
         self._stamped = False
         self._dep = H264Depacketizer(switch_after_s=settings.timeout_s)
@@ -392,6 +394,7 @@ class StreamSource:
                     got = self._drain()
                     if awake:
                         self._parse()
+                        c["awake_passes"] += 1
                     newest = self._newest
             except OSError as exc:
                 self._set_problem(f"camera stream {self.spec}: {_short(exc)}; reopening")
@@ -583,6 +586,13 @@ class StreamSource:
         if self._rtp_addr is not None:
             return self._newest if self._raw or self._gop else None
         return self._gop[-1].arrival if self._gop else None
+
+    def rest(self) -> None:
+        """Say that the caller sleeps until it next asks (rtp:// only; a no-op otherwise):
+        the receiver goes back to draining the port now and then and keeping the datagrams
+        raw, instead of depacketizing each as it comes for ``_AWAKE_HOLD_S`` after the last
+        ask. The next :meth:`latest` (or :meth:`wait_packet`) wakes it again."""
+        self._interest = -float("inf")
 
     def wait_packet(self, after_seq: int, timeout: float) -> bool:
         """Wait up to ``timeout`` s for a decodable packet newer than ``after_seq``;

@@ -100,6 +100,31 @@ def test_a_stream_over_rtp_gives_the_newest_frame_decoded_from_its_keyframe(
     assert np.linalg.norm(est.x[:3] - np.array(X[:3])) < 0.01  # through the codec
 
 
+def test_a_resting_caller_puts_the_receiver_back_to_keeping_and_the_next_ask_is_fresh(
+    rtp_pair: tuple[Sender, StreamSource],
+) -> None:
+    """After an ask the receiver depacketizes each datagram as it comes (for a second);
+    after :meth:`StreamSource.rest` it keeps them raw again at once, and the next ask still
+    gives the newest frame."""
+    sender, source = rtp_pair
+    assert wait_for(lambda: source.counters["keyframes"] >= 2), source.counters
+    assert source.latest() is not None
+    passes = source.counters["awake_passes"]
+    time.sleep(0.5)
+    awake = source.counters["awake_passes"] - passes
+    assert awake >= 0.5 * FPS * 0.5, awake  # about one pass a frame while awake
+    source.rest()
+    time.sleep(0.1)  # the pass in flight ends
+    passes = source.counters["awake_passes"]
+    time.sleep(0.5)
+    assert source.counters["awake_passes"] == passes  # resting: none
+    before = sender.sent
+    frame = source.latest()
+    after = sender.sent
+    assert frame is not None
+    assert index_of(frame.image) in {i % 50 for i in range(before - 1, after)}
+
+
 def test_rtsp_server_serves_ffmpegs_client_over_tcp_and_udp() -> None:
     port = free_tcp_ports(1)[0]
     sender = Sender(streamer(rtsp=f"127.0.0.1:{port}/video0")).start()

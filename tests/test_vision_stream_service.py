@@ -152,6 +152,17 @@ def test_vision_decodes_the_kept_packets_before_the_next_wake_so_the_wake_decode
             # the wake frame was kept off the latency path and goes out at the asleep command
             f = first_match(frames, lambda m: m.wake_id == wid, timeout=2.0)
             assert f is not None and f.encoding == "jpeg"
+            # asleep for more than a step, the receiver rests at once: it keeps the
+            # datagrams raw, with no pass that depacketizes (it did each frame for 1 s)
+            time.sleep(0.25)
+            health.drain()
+            h_rest = first_match(health, lambda m: m.state == "asleep", timeout=3.0)
+            time.sleep(max(0.0, t_wake - 0.2 - now()))
+            health.drain()
+            h_late = first_match(health, lambda m: m.state == "asleep", timeout=3.0)
+            assert h_rest is not None and h_late is not None
+            assert h_late.stamp - h_rest.stamp > 0.5
+            assert h_late.counters["stream.awake_passes"] == h_rest.counters["stream.awake_passes"]
             time.sleep(max(0.0, t_wake - 0.02 - now()))
             health.drain()
             h = first_match(health, lambda m: m.state == "asleep", timeout=3.0)

@@ -209,6 +209,10 @@ class VisionService:
             self.awake = False
             self.frames.drain()
             self._flush_wake_frame()
+            if self.stream is not None and (cmd.until_k < 0 or cmd.until_k > cmd.k + 1):
+                # not woken again at the next step: the receiver keeps the datagrams raw
+                # from now on instead of depacketizing each for a second after the last ask
+                self.stream.rest()
             lead = self.cfg.vision.predecode_lead_s
             clock = self._clock
             if self.stream is not None and clock is not None and lead > 0 and cmd.until_k >= 0:
