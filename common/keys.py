@@ -215,7 +215,8 @@ TOPICS: Final[tuple[Topic, ...]] = (
           priority="interactive_high", what="wake / sleep commands to vision"),
     Topic("actuator", "command", Command, (("planner", 0), ("recorder", _RECORDER)),
           readers="tests", priority="interactive_low",
-          what="what the actuator sent over MAVLink, each step (the planner: its step clock)"),
+          what="what the actuator sent over MAVLink, each step (the planner: its step clock, "
+               "until it has started or joined the mission)"),
     Topic("actuator", "status", VehicleStatus, (("planner", 0), ("recorder", _RECORDER)),
           readers="launcher, seaservo status", priority="data",
           what="the vehicle as the actuator sees it (armed, mode, engaged, link)"),
