@@ -401,7 +401,7 @@ def project_points_with_jacobian(
     """
     # On Python floats, point by point: for the marker's 4 corners (its one use, up to a
     # dozen calls a frame in the 4-DOF fit) two dozen numpy calls on (4,)-arrays cost
-    # several times the arithmetic (61 against ~15 us a call).
+    # several times the arithmetic (34 against 9 us a call).
     P = np.asarray(points_G, dtype=float).reshape(-1, 3).tolist()
     m0, m1, m2 = (float(v) for v in np.asarray(mount_xyz_m, dtype=float).reshape(3))
     x0, x1, x2, psi = (float(v) for v in np.asarray(x, dtype=float).reshape(-1)[:4])
