@@ -1,9 +1,11 @@
-"""Why a trigger of the approach is not certified: the increase bound I(1) taken apart.
+"""Why a trigger of the approach needs a held promise: the increase bound I(1) taken apart.
 
-For every trigger whose certificate is "none" (docs/math.md 8.4: no d whose bound
-``J - L_Q(d) + I(d)`` shows a decrease), the same plan is certified again with one part of
-the error bound removed at a time, and the ratio ``I(1) / L_Q(1)`` (the increase bound over
-the first stage cost; >= 1: no decrease) is recorded for each:
+The missions run with the next observer update at its own gains only
+(``trigger.promise_scales = []``). For every trigger whose certificate is then "none"
+(docs/math.md 8.4: no d whose bound ``J - L_Q(d) + I(d)`` shows a decrease), the same plan
+is certified again with one part of the error bound removed at a time, and the ratio
+``I(1) / L_Q(1)`` (the increase bound over the first stage cost; >= 1: no decrease) is
+recorded for each:
 
 - ``as flown``: the certificate the planner computed;
 - ``no measurement error``: ``eta = 0`` (the next update then trusts the measurement
@@ -17,12 +19,15 @@ the first stage cost; >= 1: no decrease) is recorded for each:
 - ``every bound at 0``: exact observer, no jump, sway, lag or drift;
 - ``feedback in ...``: the bound of a candidate with feedback that is not built: the
   shift of its start decaying along the horizon with a 1 s time constant in those axes
-  (``certify``'s ``shift_decay_s``) instead of persisting as the open-loop candidate's.
+  (``certify``'s ``shift_decay_s``) instead of persisting as the open-loop candidate's;
+- ``held promise (the default)``: the default ``trigger.promise_scales``: the ratio at
+  the promise the certificate settled on, and the conditions it reached.
 
 The missions are the one-process loop through vision (``VisionMeasurer``), the default
-config, seeds 1-3, 20 s. The planner's own ``certify`` is wrapped for the run (the
-wrapper returns the planner's certificate unchanged: the missions are those of
-``seaservo sim --vision``). ``python -m bench.bench_certificate [--seeds 3]``.
+config with ``trigger.promise_scales = []``, seeds 1-3, 20 s. The planner's own
+``certify`` is wrapped for the run (the wrapper returns the planner's certificate
+unchanged: the missions are those of ``seaservo sim --vision`` with that setting).
+``python -m bench.bench_certificate [--seeds 3]``.
 """
 
 from __future__ import annotations
@@ -50,6 +55,7 @@ ABLATIONS = (
     "feedback in chi, z (tau 1 s)",
     "feedback in y (tau 1 s)",
     "feedback in chi, y, z (tau 1 s)",
+    "held promise (the default)",
 )
 
 
@@ -76,6 +82,11 @@ def _ablated(name: str, args: dict[str, Any]) -> dict[str, Any]:
         return {**args, "shift_decay_s": (inf, 1.0, inf)}
     if name == "feedback in chi, y, z (tau 1 s)":
         return {**args, "shift_decay_s": (1.0, 1.0, 1.0)}
+    if name == "held promise (the default)":
+        from common.config import default_config
+
+        scales = tuple(default_config().trigger.promise_scales)
+        return {**args, "s": dataclasses.replace(s, promise_scales=scales)}
     every = dataclasses.replace(s, sway=0.0, tau=0.0, drift=0.0, max_jump=0.0)
     return {**args, "eta": np.zeros(4), "base": zero_base, "s": every}
 
@@ -113,7 +124,7 @@ def run(seeds: int = 3, duration_s: float = 20.0) -> dict[str, Any]:
             rows.append(row)
         return cert
 
-    cfg = default_config()
+    cfg = default_config(trigger__promise_scales=[])
     core.certify = wrapped
     try:
         for seed in range(1, seeds + 1):

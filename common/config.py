@@ -12,6 +12,7 @@ resulting :class:`Config` is passed in to whatever needs it.
 from __future__ import annotations
 
 import copy
+import itertools
 import math
 import re
 import tomllib
@@ -324,6 +325,7 @@ class Trigger(_Section):
     ultimate_level: NonNegative
     ultimate_scaling: Literal["fixed", "disturbance"]
     ultimate_reference_mps: Positive
+    promise_scales: list[Annotated[float, Meta(ge=0.0, lt=1.0)]]
 
 
 class Estimator(_Section):
@@ -841,6 +843,7 @@ def validate(cfg: Config) -> None:
     _validate_bus(cfg.bus)
     _validate_vision(cfg)
     _validate_services(cfg)
+    _validate_trigger(cfg.trigger)
     _validate_horizon(cfg)
     sc = cfg.scenario
     names = ("chi", "y", "z", "psi")
@@ -940,6 +943,16 @@ def _validate_disturbance(cfg: Config) -> None:
             w[0] < w[1],
             f"'simplant.occlusions': window {w} must be [t_start, t_end] with t_start < t_end",
         )
+
+
+def _validate_trigger(tr: Trigger) -> None:
+    """Refuse ``trigger.promise_scales`` that are not strictly decreasing (each is tried
+    only when the larger ones certified nothing)."""
+    sc = tr.promise_scales
+    _require(
+        all(a > b for a, b in itertools.pairwise(sc)),
+        f"'trigger.promise_scales' must be strictly decreasing, got {sc}",
+    )
 
 
 def _validate_horizon(cfg: Config) -> None:

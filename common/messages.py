@@ -255,6 +255,8 @@ class Plan(Message, tag="plan", kw_only=True):
     ``certificate``: the condition that certified the trigger ("decrease", "ultimate",
     "partial", "none"; "" when unknown), ``certificate_fraction`` I(d_i) / L_Q(d_i) (the
     share of the nominal decrease the disturbance may take; -1 when undefined),
+    ``certificate_promise`` the fraction of its own gains the planner's next observer
+    update is held to so that the trigger is certified (1: not held; docs/math.md 8.4),
     ``current`` the planner's estimate of the current's velocity in G (m/s, 3 entries, or
     none).
     """
@@ -271,12 +273,15 @@ class Plan(Message, tag="plan", kw_only=True):
     t_start: float = -1.0
     certificate: Literal["", "decrease", "ultimate", "partial", "none"] = ""
     certificate_fraction: float = -1.0
+    certificate_promise: float = 1.0
     current: list[float] = []
 
     def __post_init__(self) -> None:
         self._check_header()
         _finite("dt", self.dt)
         _finite("certificate_fraction", self.certificate_fraction)
+        if not 0.0 <= self.certificate_promise <= 1.0:
+            _fail("range", f"certificate_promise = {self.certificate_promise}, not in [0, 1]")
         if self.current:
             _speeds("current", self.current)
         if not 0.0 < self.dt <= 10.0:

@@ -85,19 +85,29 @@ def certificates_of(plans: Sequence[Any], sigma: float) -> dict[str, Any]:
     """Return the ``certificates`` of summary.json from the Plan messages: how many triggers
     a condition certified (decrease, ultimate, partial) and how many none did, per
     condition, and for "partial" (sigma missed) the certified fraction I(d) / L_Q(d)
-    (docs/math.md section 8); plans made before the certificate existed count as "none"."""
+    (docs/math.md section 8); ``held_promise``: how many triggers were certified with the
+    next observer update held below its own gains, and the smallest such promise;
+    plans made before the certificate existed count as "none"."""
     by = {c: 0 for c in ("decrease", "ultimate", "partial", "none")}
     fractions: list[float] = []
+    promises: list[float] = []
     for p in plans:
         cond = getattr(p, "certificate", "") or "none"
         by[cond] = by.get(cond, 0) + 1
         if cond == "partial":
             fractions.append(float(p.certificate_fraction))
+        promise = float(getattr(p, "certificate_promise", 1.0))
+        if cond != "none" and promise < 1.0:
+            promises.append(promise)
     out: dict[str, Any] = {
         "certified": len(plans) - by["none"],
         "uncertified": by["none"],
         "by_condition": by,
         "sigma": sigma,
+        "held_promise": {
+            "triggers": len(promises),
+            "smallest": min(promises) if promises else 1.0,
+        },
     }
     if fractions:
         out["partial_fraction"] = {"median": float(np.median(fractions)),

@@ -73,7 +73,7 @@ def test_the_cost_bound_holds_for_the_plan_applied_at_the_next_trigger(policy: s
     rng = np.random.default_rng(7)
     vehicle = LaggedVehicle(cfg, 7)
     planner = Planner(cfg, policy=policy)
-    k, checked, prev = 0, 0, None
+    k, checked, held, prev = 0, 0, 0, None
     while k < 200:
         res = planner.plan(_noisy(vehicle.state, rng), k, ETA)
         assert res.update is None or not res.update.violated
@@ -81,14 +81,17 @@ def test_the_cost_bound_holds_for_the_plan_applied_at_the_next_trigger(policy: s
             cert = prev.certificate
             assert cert is not None
             i = prev.d - 1
-            if cert.feasible[i]:
+            # a hold plan (neutral after repeated solver failures) carries no bound
+            if cert.increase.size and cert.feasible[i]:
                 assert res.cost <= cert.J - cert.decrease[i] + cert.increase[i] + 1e-6
                 checked += 1
+                held += cert.scale < 1.0  # the bound with the next update held (8.4)
         for V in res.open_loop_controls:
             vehicle.step(V)
         k += res.d
         prev = res
     assert checked >= 10
+    assert held >= 1
 
 
 def test_every_plan_carries_the_condition_that_certified_it() -> None:
@@ -135,3 +138,66 @@ def _params_of(planner: Planner, res: PlanResult) -> object:
 
     rho, dpsi = planner.ocp.default_params.rho, planner.ocp.default_params.dpsi
     return OcpParams(res.current, rho, dpsi, res.target_heading, res.target)
+
+
+@pytest.mark.parametrize("policy", ["selftriggered", "periodic"])
+def test_every_trigger_of_a_noisy_approach_is_certified_by_a_promise_the_observer_keeps(
+    policy: str,
+) -> None:
+    """With vision-sized measurement errors and the current unknown, the first triggers
+    are certified only with the next update held below its own gains (docs/math.md 8.4);
+    every trigger is certified then, and every update keeps the promise it was given: the
+    filtered state moves from the prediction and the current estimate by no more. Without
+    the smaller promises (``trigger.promise_scales = []``) the approach is not certified."""
+    for scales, expect_all in (([0.5, 0.25, 0.125, 0.0625, 0.0], True), ([], False)):
+        cfg = default_config(mpc__time_budget_ms=10_000.0, trigger__promise_scales=scales)
+        rng = np.random.default_rng(3)
+        vehicle = LaggedVehicle(cfg, 3)
+        planner = Planner(cfg, policy=policy)
+        k, held, conditions, prev = 0, 0, [], None
+        while k < 120:
+            res = planner.plan(_noisy(vehicle.state, rng), k, ETA)
+            cert = res.certificate
+            assert cert is not None
+            conditions.append(cert.condition)
+            held += cert.scale < 1.0
+            if prev is not None and res.update is not None and not res.update.violated:
+                promise = prev.certificate.promise()
+                assert promise is not None
+                shift, jump = promise
+                nu = res.update.innovation
+                assert np.all(np.abs(res.update.gain_p * nu) <= shift + 1e-12)
+                assert np.all(np.abs(res.update.gain_c * nu)[:3] <= jump[:3] + 1e-12)
+            for V in res.open_loop_controls:
+                vehicle.step(V)
+            k += res.d
+            prev = res
+        if expect_all:
+            assert "none" not in conditions, conditions
+            assert held >= 1
+        else:
+            assert "none" in conditions
+            assert held == 0
+
+
+def test_the_heading_target_s_catch_up_is_in_its_change_bound() -> None:
+    """The heading target follows the estimate's at most max_turn_rate per step: with the
+    estimate unchanged it still moves at the next trigger, by up to the gap left, and
+    target_change bounds that (without the gap it would say 0)."""
+    from services.planner.certificate import steady_target, target_change
+
+    cfg = default_config()
+    s = BoundSettings.from_config(cfg, 2.0)
+    psi_d = float(s.x_d[3])
+    c = np.array([-0.03, 0.02, 0.0]) * s.dt  # a side current: the target heading turns
+    psi_free, _ = steady_target(c, psi_d, s.psi_range, s.c0, s.dt, s.box)
+    psi_s, _ = s.target(c, psi_d, 1)  # one step of turn from x_d's heading
+    assert 0 < abs(psi_s - psi_d) < abs(psi_free - psi_d)  # rate-limited
+    for d in (1, 3, 10):
+        nxt, _ = s.target(c, psi_s, d)  # the next trigger, the estimate unchanged
+        dpsi, _, _ = target_change(c, np.zeros((1, 3)), psi_d, s.c0, s.dt,
+                                   s.max_turn_rate * d, abs(psi_free - psi_s))  # fmt: skip
+        assert abs(nxt - psi_s) > 0
+        assert abs(nxt - psi_s) <= dpsi[0] + 1e-12
+        none, _, _ = target_change(c, np.zeros((1, 3)), psi_d, s.c0, s.dt, s.max_turn_rate * d)
+        assert none[0] == 0.0

@@ -51,6 +51,7 @@ __all__ = [
 ]
 
 FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
 
 #: The conditions a trigger can be certified by, and "none".
 Condition = Literal["decrease", "ultimate", "partial", "none"]
@@ -121,6 +122,9 @@ class BoundSettings:
     max_jump: float = math.inf
     max_turn_rate: float = math.inf
     psi_range: tuple[float, float] = (-math.pi / 2, math.pi / 2)
+    #: the smaller promises tried, in this order, when none certifies at the gains' own
+    #: (``trigger.promise_scales``; docs/math.md 8.4)
+    promise_scales: tuple[float, ...] = ()
 
     @functools.cached_property
     def abs_P_f(self) -> FloatArray:
@@ -157,6 +161,7 @@ class BoundSettings:
             max_jump=cfg.estimator.max_jump * dt,
             max_turn_rate=math.radians(cfg.estimator.max_turn_rate_deg_s) * dt,
             psi_range=(lo, hi),
+            promise_scales=tuple(cfg.trigger.promise_scales),
         )
 
     def target(self, c: FloatArray, psi_prev: float, steps: int) -> tuple[float, FloatArray]:
@@ -212,13 +217,16 @@ def target_change(
     c0: float,
     dt: float,
     max_turn: npt.ArrayLike = math.inf,
+    gap: float = 0.0,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Return bounds (each (D,)) of the change of :func:`steady_target` at the next trigger
     when the current moves by at most ``jump`` (D, 3) per axis from ``c`` (m/step): of
-    psi_s (rad), u_s and w_s (m/s). The heading moves by at most ``max_turn`` (per d), and by the
-    mean value theorem with |atan'| <= 1 on the box by at most L_perp j_perp + L_along
-    j_along (the clipping only shrinks a change); |d (u_s dt)| <= j_along + j_perp +
-    (|along| + |perp|) |d psi|."""
+    psi_s (rad), u_s and w_s (m/s). The heading moves by at most ``max_turn`` (per d), and
+    by at most ``gap`` (rad: how far the heading target is from the target of ``c`` without
+    the turn-rate limit, which it catches up on) plus, by the mean value theorem with
+    |atan'| <= 1 on the box, L_perp j_perp + L_along j_along (the clipping to the allowed
+    headings is 1-Lipschitz); |d (u_s dt)| <= j_along + j_perp + (|along| + |perp|)
+    |d psi|."""
     h_d = np.array([math.cos(psi_d), -math.sin(psi_d)])
     s_d = np.array([math.sin(psi_d), math.cos(psi_d)])
     along, perp = -float(h_d @ c[:2]), float(s_d @ c[:2])
@@ -235,7 +243,7 @@ def target_change(
     )
     # |d/d a| of p a / (a^2 + c0^2) = p |c0^2 - a^2| / (a^2 + c0^2)^2 <= p / (a_min^2 + c0^2)
     L_along = p_max / (a_min * a_min + c02 + 1e-300)
-    dpsi = np.minimum(np.minimum(L_perp * j_perp + L_along * j_along, math.pi), max_turn)
+    dpsi = np.minimum(np.minimum(gap + L_perp * j_perp + L_along * j_along, math.pi), max_turn)
     du = (j_along + j_perp + (a_max + p_max) * dpsi) / dt
     return dpsi, du, jump[:, 2] / dt
 
@@ -411,6 +419,14 @@ class Certificate:
     best: int = 0
     shift: FloatArray = field(default_factory=lambda: np.zeros((0, 4)))
     jump: FloatArray = field(default_factory=lambda: np.zeros((0, 4)))
+    #: (D,) the promise's size per d: the fraction of the next update's own gains that
+    #: ``shift`` and ``jump`` allow (1: the gains themselves; less: the update is held to it)
+    scales: FloatArray = field(default_factory=lambda: np.ones(0))
+
+    @property
+    def scale(self) -> float:
+        """The promise's size of :attr:`d` (1.0 without a bound)."""
+        return float(self.scales[self.d - 1]) if 1 <= self.d <= self.scales.size else 1.0
 
     def promise(self) -> tuple[FloatArray, FloatArray] | None:
         """Return (shift (4,), jump (4,)) the bound of :attr:`d` assumed, or None."""
@@ -459,6 +475,7 @@ class Certificate:
             self.best,
             self.shift,
             self.jump,
+            self.scales,
         )
 
     def chosen(self) -> Certificate:
@@ -565,7 +582,6 @@ def certify(
     N = controls.shape[0]
     D = max(1, min(d_max, N - 1))
     dt = s.dt
-    x_s = np.array([*s.x_d[:3], psi_s])  # the target state
     xs, us = _extended(states, controls, c, V_s, D, dt)
     geo = s.geo
     # safe(j): the true states of steps 1..j in X, j = 1..D + 1 (one step beyond d: the
@@ -583,66 +599,110 @@ def certify(
     nu = eta[:3][None, :] + dev.pos[1 : D + 1]  # (D, 3)
     nu_psi = eta[3] + dev.psi[1 : D + 1]  # (D,)
     Kp, Kc = observer.gains(d, eta, dev.other[1 : D + 1])  # (D, 4) each
-    shift = Kp[:, :3] * nu  # the candidate's start moves by K_p nu
-    jump = np.minimum(Kc[:, :3] * nu, s.max_jump)  # |c_next - c| per step
-    shift_psi = Kp[:, 3] * nu_psi
-    dpsi_s, du_s, dw_s = target_change(c, jump, float(s.x_d[3]), s.c0, dt, s.max_turn_rate * d)
+    full_shift = Kp[:, :3] * nu  # the candidate's start moves by K_p nu
+    full_jump = np.minimum(Kc[:, :3] * nu, s.max_jump)  # |c_next - c| per step
+    full_shift_psi = Kp[:, 3] * nu_psi
+    # the heading target's catch-up: psi_s is moved towards the target of the estimate by at
+    # most max_turn_rate per step, so at the next trigger it may move by the gap left even
+    # when the estimate does not (target_change)
+    psi_free, _ = steady_target(c, float(s.x_d[3]), s.psi_range, s.c0, dt, s.box)
+    gap = abs(psi_free - psi_s)
+    x_s = np.array([*s.x_d[:3], psi_s])  # the target state
     # the candidate at k_i + d, stage m = 0..N at absolute index d + m
     u_abs = np.zeros(N + D + 1)  # sum_{l<i} |u_l| dt
     np.cumsum(np.abs(us[:, 0]) * dt, out=u_abs[1:])
-    # the deviation of the candidate's stages (D, N + 1, 4): chi, y, z and the heading's
-    # shift with the target's change
-    dev_c = np.empty((D, N + 1, 4))
-    shift_m = shift[:, None, :]  # the start's shift, the same at every stage (open loop)
-    if shift_decay_s is not None:  # analysis only: decaying as a feedback's would
-        tau_a = np.asarray(shift_decay_s, dtype=float)
-        shift_m = shift_m * np.exp(-(m[:, None] * dt) / tau_a[None, :])[None]  # (D, N + 1, 3)
-    dev_c[..., :3] = shift_m + m[None, :, None] * jump[:, None, :]
-    dev_c[..., :2] += (shift_psi[:, None] * (u_abs[idx] - u_abs[d][:, None]))[..., None]
-    dev_c[..., :2] += (tail * (du_s[:, None] * dt))[..., None]
-    dev_c[..., 2] += tail * (dw_s[:, None] * dt)
-    dev_c[..., 3] = (shift_psi + dpsi_s)[:, None]
     ex = xs - x_s  # nominal errors of the continued plan's stages
     e = ex[idx]  # those of the candidate's stages
-    inc_x = np.sum(W * (2 * np.abs(e) * dev_c + dev_c * dev_c), axis=2)
+    e_N = e[:, N, :]  # (D, 4), signed
+    abs_e, abs_PfeN = np.abs(e), np.abs(e_N @ s.P_f)
     # the inputs in the horizon (stages d .. N-1) against the target's change (du_s, dw_s,
     # none in r): sum over the stages as suffix sums of |V_i - V_s|
     Ve = np.abs(us[:N, :2] - V_s[:2])  # (N, 2)
     suffix = np.cumsum(Ve[::-1], axis=0)[::-1][d]  # (D, 2): sum_{i >= d} |V_i - V_s|
     count = N - d
-    inc_u = s.R[0] * (2 * du_s * suffix[:, 0] + count * du_s * du_s)
-    inc_u += s.R[1] * (2 * dw_s * suffix[:, 1] + count * dw_s * dw_s)
-    # terminal: (e + dev)' P_f (e + dev) - e' P_f e <= 2 sum |P_f e| dev + dev' |P_f| dev
-    e_N = e[:, N, :]  # (D, 4), signed
-    dev_N = dev_c[:, N, :]  # (D, 4)
-    inc_term = 2 * np.sum(np.abs(e_N @ s.P_f) * dev_N, axis=1)
-    inc_term += np.einsum("ja,ab,jb->j", dev_N, s.abs_P_f, dev_N)
-    increase_dev = np.sum(inc_x, axis=1) + inc_u + inc_term
-
     # the nominal continuation: the tail's stage costs and terminal cost, minus E(e_N)
     Fq = np.sum(s.Q * ex * ex, axis=1)
     Ex = np.einsum("ja,ab,jb->j", ex, s.P_f, ex)
-
     F = Fq[:N] + np.sum(s.R * (controls - V_s) ** 2, axis=1)
     decrease = np.cumsum(F)[:D]
     tail_cost = np.cumsum(Fq[N : N + D]) + Ex[N + 1 : N + D + 1] - Ex[N]
-    increase = tail_cost + increase_dev
-    # feasible(d): the candidate at k_i + d can be applied: its first step keeps the truth in
-    # X (safe(d + 1)) and its inputs, the tail's V_s of the next estimate too, are in (9)
-    box_ok = (np.abs(V_s[0]) + du_s <= s.box[0] + 1e-12) & (
-        np.abs(V_s[1]) + dw_s <= s.box[1] + 1e-12
-    )
-    feasible = safe_all[1 : D + 1] & box_ok
-    ok = safe & feasible
-    good = np.flatnonzero(
-        ok & ((increase <= s.sigma * decrease) | (J - decrease + increase <= s.J_ub))
-    )
-    best = int(good[-1]) + 1 if good.size and math.isfinite(J) else 0
-    if not best and math.isfinite(J):  # sigma missed: the largest certified decrease, if any
-        gain = np.where(ok & (increase < decrease), decrease - increase, -np.inf)
-        best = int(np.argmax(gain)) + 1 if np.isfinite(np.max(gain)) else 0
+    max_turn = s.max_turn_rate * d
+
+    def bound_at(scale: float) -> tuple[FloatArray, BoolArray, FloatArray, FloatArray,
+                                        FloatArray]:  # fmt: skip
+        """Return (I(d), feasible(d), shift, shift_psi, jump) with the next update's move
+        promised at ``scale`` times the gains' (docs/math.md 8.3)."""
+        shift, shift_psi, jump = scale * full_shift, scale * full_shift_psi, scale * full_jump
+        dpsi_s, du_s, dw_s = target_change(c, jump, float(s.x_d[3]), s.c0, dt, max_turn, gap)
+        # the deviation of the candidate's stages (D, N + 1, 4): chi, y, z and the heading's
+        # shift with the target's change
+        dev_c = np.empty((D, N + 1, 4))
+        shift_m = shift[:, None, :]  # the start's shift, the same at every stage (open loop)
+        if shift_decay_s is not None:  # analysis only: decaying as a feedback's would
+            tau_a = np.asarray(shift_decay_s, dtype=float)
+            shift_m = shift_m * np.exp(-(m[:, None] * dt) / tau_a[None, :])[None]
+        dev_c[..., :3] = shift_m + m[None, :, None] * jump[:, None, :]
+        dev_c[..., :2] += (shift_psi[:, None] * (u_abs[idx] - u_abs[d][:, None]))[..., None]
+        dev_c[..., :2] += (tail * (du_s[:, None] * dt))[..., None]
+        dev_c[..., 2] += tail * (dw_s[:, None] * dt)
+        dev_c[..., 3] = (shift_psi + dpsi_s)[:, None]
+        inc_x = np.sum(W * (2 * abs_e * dev_c + dev_c * dev_c), axis=2)
+        inc_u = s.R[0] * (2 * du_s * suffix[:, 0] + count * du_s * du_s)
+        inc_u += s.R[1] * (2 * dw_s * suffix[:, 1] + count * dw_s * dw_s)
+        # terminal: (e + dev)' P_f (e + dev) - e' P_f e <= 2 sum |P_f e| dev + dev' |P_f| dev
+        dev_N = dev_c[:, N, :]  # (D, 4)
+        inc_term = 2 * np.sum(abs_PfeN * dev_N, axis=1)
+        inc_term += np.einsum("ja,ab,jb->j", dev_N, s.abs_P_f, dev_N)
+        increase = tail_cost + np.sum(inc_x, axis=1) + inc_u + inc_term
+        # feasible(d): the candidate at k_i + d can be applied: its first step keeps the
+        # truth in X (safe(d + 1)) and its inputs, the tail's V_s of the next estimate too,
+        # are in (9)
+        box_ok = (np.abs(V_s[0]) + du_s <= s.box[0] + 1e-12) & (
+            np.abs(V_s[1]) + dw_s <= s.box[1] + 1e-12
+        )
+        return increase, safe_all[1 : D + 1] & box_ok, shift, shift_psi, jump
+
+    def certified_of(increase: FloatArray, feasible: BoolArray) -> tuple[BoolArray, BoolArray]:
+        """Return per d (whether "decrease" or "ultimate" certifies it, whether any
+        condition does: those or "partial")."""
+        ok = safe & feasible
+        strong = ok & ((increase <= s.sigma * decrease) | (J - decrease + increase <= s.J_ub))
+        return strong, strong | (ok & (increase < decrease))
+
+    def choice(increase: FloatArray, strong: BoolArray, any_: BoolArray) -> int:
+        """Return the rule's d: the largest certified by "decrease" or "ultimate", else
+        the one with the largest certified decrease L_Q(d) - I(d) > 0, else 0."""
+        if strong.any():
+            return int(np.flatnonzero(strong)[-1]) + 1
+        if any_.any():
+            return int(np.argmax(np.where(any_, decrease - increase, -np.inf))) + 1
+        return 0
+
+    # the promise at the gains' own size first; when no d is certified by any condition,
+    # smaller promises (the next update held to a fraction of its gains, which any gain
+    # allows, docs/math.md 7.4) make the candidate's shift smaller (8.4): the rule takes the
+    # largest promise that certifies some d, and each d keeps the largest that certifies
+    # it (what a policy that chooses another d is promised)
+    increase, feasible, shift, shift_psi, jump = bound_at(1.0)
+    scales = np.ones(D)
+    strong, any_ = certified_of(increase, feasible)
+    best = choice(increase, strong, any_) if math.isfinite(J) else 0
+    if not any_.all() and math.isfinite(J) and s.promise_scales:
+        taken = any_.copy()
+        increase, feasible = increase.copy(), feasible.copy()
+        for scale in s.promise_scales:
+            inc_s, feas_s, sh_s, shp_s, jp_s = bound_at(scale)
+            strong_s, any_s = certified_of(inc_s, feas_s)
+            if not best:
+                best = choice(inc_s, strong_s, any_s)
+            new = any_s & ~taken
+            increase[new], feasible[new], scales[new] = inc_s[new], feas_s[new], scale
+            shift[new], shift_psi[new], jump[new] = sh_s[new], shp_s[new], jp_s[new]
+            taken |= new
+            if best and taken.all():
+                break
     promise_shift = np.concatenate([shift, shift_psi[:, None]], axis=1)
     promise_jump = np.concatenate([jump, np.zeros((D, 1))], axis=1)
     full = Certificate(best or 1, "none", 0.0, "", J, s.sigma, s.J_ub, increase, decrease, safe,
-                       feasible, best, promise_shift, promise_jump)  # fmt: skip
+                       feasible, best, promise_shift, promise_jump, scales)  # fmt: skip
     return full.chosen()

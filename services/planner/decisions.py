@@ -231,6 +231,7 @@ class TriggerDecisions:
             t_start=t_start,
             certificate=cert.condition if cert is not None else "",
             certificate_fraction=fraction,
+            certificate_promise=cert.scale if cert is not None else 1.0,
             current=[float(v) for v in result.current / self.dt],
         )
 
