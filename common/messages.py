@@ -280,6 +280,7 @@ class Plan(Message, tag="plan", kw_only=True):
         self._check_header()
         _finite("dt", self.dt)
         _finite("certificate_fraction", self.certificate_fraction)
+        _finite("certificate_promise", self.certificate_promise)
         if not 0.0 <= self.certificate_promise <= 1.0:
             _fail("range", f"certificate_promise = {self.certificate_promise}, not in [0, 1]")
         if self.current:

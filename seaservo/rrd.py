@@ -50,46 +50,57 @@ def _store(path: Path | str) -> Any:
     return RrdReader(str(path)).store()
 
 
+#: The column of a chunk's row ids: a row split over several chunks (Rerun splits a
+#: chunk by its components when it grows large) has the same id in each.
+ROW_ID = "rerun.controls.RowId"
+
+
 def entity_rows(path: Path | str) -> dict[str, int]:
-    """Return {entity path (no leading "/"): number of temporal rows} of a recording."""
-    rows: dict[str, int] = defaultdict(int)
+    """Return {entity path (no leading "/"): number of temporal rows} of a recording (a row
+    split over several chunks counts once)."""
+    ids: dict[str, set[Any]] = defaultdict(set)
     for chunk in _store(path).stream():
         if not chunk.is_static:
-            rows[str(chunk.entity_path).lstrip("/")] += chunk.num_rows
-    return dict(rows)
+            batch = chunk.to_record_batch()
+            ids[str(chunk.entity_path).lstrip("/")].update(batch.column(ROW_ID).to_pylist())
+    return {k: len(v) for k, v in ids.items()}
 
 
 def read_columns(path: Path | str, entity: str, names: Sequence[str]) -> dict[str, list[Any]]:
     """Return the temporal rows of ``entity``: {"step": [...], name: [...]} sorted by step.
 
-    ``names`` are the column names (e.g. ``"Scalars:scalars"`` or an AnyValues field);
-    rows without one of them are skipped. Ties in step are ordered by the ``wall`` time
-    line (the message's stamp), then as stored (rows sent as columns have no log time).
+    ``names`` are the column names (e.g. ``"Scalars:scalars"`` or an AnyValues field),
+    joined by row id over the chunks the row was split into; rows without one of them are
+    skipped. Ties in step are ordered by the ``wall`` time line (the message's stamp), then
+    as stored (rows sent as columns have no log time).
     """
-    rows: list[tuple[int, float, int, list[Any]]] = []
+    found: dict[Any, dict[str, Any]] = {}
+    order: dict[Any, tuple[int, float, int]] = {}
     want = "/" + entity.lstrip("/")
     for chunk in _store(path).stream():
         if chunk.is_static or str(chunk.entity_path) != want:
             continue
         batch = chunk.to_record_batch()
-        if any(n not in batch.schema.names for n in names):
+        present = [n for n in names if n in batch.schema.names]
+        if not present:
             continue
+        row_ids = batch.column(ROW_ID).to_pylist()
         steps = batch.column("step").to_pylist()
         wall = (
             batch.column("wall").cast("int64").to_pylist()
             if "wall" in batch.schema.names
             else [0] * len(steps)
         )
-        cols = [batch.column(n).to_pylist() for n in names]
-        base = len(rows)
-        rows.extend(
-            (s, t, base + i, [c[i] for c in cols])
-            for i, (s, t) in enumerate(zip(steps, wall, strict=True))
-        )
-    rows.sort(key=lambda r: (r[0], r[1], r[2]))
-    out: dict[str, list[Any]] = {"step": [r[0] for r in rows]}
-    for j, n in enumerate(names):
-        out[n] = [r[3][j] for r in rows]
+        cols = {n: batch.column(n).to_pylist() for n in present}
+        for i, (rid, st, t) in enumerate(zip(row_ids, steps, wall, strict=True)):
+            row = found.setdefault(rid, {})
+            order.setdefault(rid, (st, t, len(order)))
+            for n in present:
+                row[n] = cols[n][i]
+    rows = sorted((order[rid], row) for rid, row in found.items() if len(row) == len(names))
+    out: dict[str, list[Any]] = {"step": [key[0] for key, _ in rows]}
+    for n in names:
+        out[n] = [row[n] for _, row in rows]
     return out
 
 

@@ -190,6 +190,8 @@ def test_out_of_range_values_are_rejected_as_range() -> None:
     assert kind_of(payload(plan, d_i=3), Plan) == "range"
     assert kind_of(payload(plan, dt=0.0), Plan) == "range"
     assert kind_of(payload(plan, controls=[[50.0, 0.0, 0.0], [0, 0, 0]]), Plan) == "range"
+    assert kind_of(payload(plan, certificate_promise=1.5), Plan) == "range"
+    assert kind_of(payload(plan, certificate_promise=-0.1), Plan) == "range"
     assert kind_of(payload(power, wake_id=0), PowerCommand) == "range"
     assert kind_of(payload(power, state="dozing"), PowerCommand) == "range"
     assert kind_of(payload(cmd, u=0.1), Command) == "range"  # "neutral" but not zero
