@@ -201,3 +201,34 @@ def test_the_heading_target_s_catch_up_is_in_its_change_bound() -> None:
         assert abs(nxt - psi_s) <= dpsi[0] + 1e-12
         none, _, _ = target_change(c, np.zeros((1, 3)), psi_d, s.c0, s.dt, s.max_turn_rate * d)
         assert none[0] == 0.0
+
+
+def test_a_solve_infeasible_at_the_candidate_s_terminal_level_is_retried_relaxed(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """When the OCP has no plan within the candidate's terminal level (the tightened sets
+    grew), the planner solves again with a first solve's level instead of falling back."""
+    from services.planner import core
+
+    cfg = default_config()
+    planner = Planner(cfg, policy="periodic")
+    plant = Plant(cfg, seed=1)
+    first = planner.plan(plant.state, 0)
+    plant.step(first.controls[0])
+    real = planner.ocp.solve
+    levels: list[float] = []
+
+    def infeasible_at_the_level(x0: object, alpha_f: float, *args: object) -> OcpSolution:
+        levels.append(alpha_f)
+        sol = real(x0, alpha_f, *args)  # type: ignore[arg-type]
+        if alpha_f < core._ALPHA_FIRST:
+            return OcpSolution(sol.controls, sol.states, sol.cost, False, "infeasible",
+                               sol.solve_ms, sol.iterations)  # fmt: skip
+        return sol
+
+    monkeypatch.setattr(planner.ocp, "solve", infeasible_at_the_level)
+    res = planner.plan(plant.state, 1)
+    assert levels[0] < core._ALPHA_FIRST and levels[1] == core._ALPHA_FIRST
+    assert res.status in ("optimal", "suboptimal")  # not a fallback
+    assert "terminal level relaxed" in res.solver_status
+    assert planner.failures == 0

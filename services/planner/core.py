@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -299,6 +299,20 @@ class Planner:
             guess_states = rollout_with(x0a, guess_controls, c, self.dt)
             alpha_f = _ALPHA_FIRST
         sol = self.ocp.solve(x0a, alpha_f, guess_states, guess_controls, params)
+        if not sol.ok and cand is not None and alpha_f < _ALPHA_FIRST:
+            # The terminal level of the candidate (15) can leave no plan within the tightened
+            # sets, when they grew since the last trigger (docs/math.md 8.4 (b)): solve again
+            # with the level of a first solve. The certificate does not rest on the level;
+            # the applied plan still costs no more than the candidate (below).
+            first = sol
+            sol = self.ocp.solve(x0a, _ALPHA_FIRST, guess_states, guess_controls, params)
+            sol = replace(
+                sol,
+                status=f"{sol.status} (terminal level relaxed: {first.status})",
+                solve_ms=first.solve_ms + sol.solve_ms,
+            )
+            if sol.ok:
+                alpha_f = _ALPHA_FIRST
         self._planned = True
         alarms: list[str] = []
 
