@@ -110,14 +110,20 @@ def test_every_plan_carries_the_condition_that_certified_it() -> None:
     assert planner.last is not None and planner.last.certificate.certified  # type: ignore[union-attr]
 
 
-def test_a_solve_costlier_than_the_candidate_gives_way_to_the_candidate(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
+def _after_one_step() -> tuple[Planner, Plant, PlanResult]:
+    """Return a periodic planner after its first plan, the plant one step on, that plan."""
     cfg = default_config()
     planner = Planner(cfg, policy="periodic")
     plant = Plant(cfg, seed=1)
     first = planner.plan(plant.state, 0)
     plant.step(first.controls[0])
+    return planner, plant, first
+
+
+def test_a_solve_costlier_than_the_candidate_gives_way_to_the_candidate(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    planner, plant, first = _after_one_step()
     real = planner.ocp.solve
 
     def costlier(*args: object, **kwargs: object) -> OcpSolution:
@@ -210,11 +216,7 @@ def test_a_solve_infeasible_at_the_candidate_s_terminal_level_is_retried_relaxed
     grew), the planner solves again with a first solve's level instead of falling back."""
     from services.planner import core
 
-    cfg = default_config()
-    planner = Planner(cfg, policy="periodic")
-    plant = Plant(cfg, seed=1)
-    first = planner.plan(plant.state, 0)
-    plant.step(first.controls[0])
+    planner, plant, _ = _after_one_step()
     real = planner.ocp.solve
     levels: list[float] = []
 
