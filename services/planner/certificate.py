@@ -682,12 +682,13 @@ def certify(
     # smaller promises (the next update held to a fraction of its gains, which any gain
     # allows, docs/math.md 7.4) make the candidate's shift smaller (8.4): the rule takes the
     # largest promise that certifies some d, and each d keeps the largest that certifies
-    # it (what a policy that chooses another d is promised)
+    # it (what a policy that chooses another d is promised) until the rule's d and d = 1
+    # (periodic's) have theirs (lean: the search stops there)
     increase, feasible, shift, shift_psi, jump = bound_at(1.0)
     scales = np.ones(D)
     strong, any_ = certified_of(increase, feasible)
     best = choice(increase, strong, any_) if math.isfinite(J) else 0
-    if not any_.all() and math.isfinite(J) and s.promise_scales:
+    if not (best and any_[0]) and math.isfinite(J) and s.promise_scales:
         taken = any_.copy()
         increase, feasible = increase.copy(), feasible.copy()
         for scale in s.promise_scales:
@@ -699,7 +700,7 @@ def certify(
             increase[new], feasible[new], scales[new] = inc_s[new], feas_s[new], scale
             shift[new], shift_psi[new], jump[new] = sh_s[new], shp_s[new], jp_s[new]
             taken |= new
-            if best and taken.all():
+            if best and taken[0]:
                 break
     promise_shift = np.concatenate([shift, shift_psi[:, None]], axis=1)
     promise_jump = np.concatenate([jump, np.zeros((D, 1))], axis=1)
