@@ -88,3 +88,13 @@ def test_a_horizon_whose_tightened_set_leaves_x_d_outside_is_refused_by_name() -
     with pytest.raises(ConfigError, match=r"'mpc\.N' = 30"):
         default_config(mpc__N=30, mpc__disturbance_model="none")
     default_config(mpc__N=20, mpc__disturbance_model="none")
+
+
+@pytest.mark.parametrize("scales", [[0.5, 0.5], [0.25, 0.5], [1.0, 0.5], [0.5, -0.1]])
+def test_promise_scales_that_do_not_decrease_within_0_1_are_refused(scales: list[float]) -> None:
+    with pytest.raises(ConfigError, match=r"trigger\.promise_scales"):
+        default_config(trigger__promise_scales=scales)
+
+
+def test_no_promise_scales_is_a_valid_config() -> None:
+    assert default_config(trigger__promise_scales=[]).trigger.promise_scales == []
