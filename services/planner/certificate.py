@@ -402,7 +402,8 @@ class Certificate:
     ``best``: the rule's d: the largest certified by "decrease" or "ultimate", else the
     one with the largest certified decrease L_Q(d) - I(d) > 0, 0 when none is.
     ``shift`` (D, 4) and ``jump`` (D, 4): the bounds of the observer's move at the next
-    trigger the bound assumed (the update keeps them: its promise).
+    trigger the bound assumed (the update keeps them: its promise), ``scales`` times what
+    the gains would do.
     """
 
     d: int
@@ -572,6 +573,12 @@ def certify(
     measurement as good as this one; the chosen d is the largest with safe and feasible and
     (I(d) <= sigma L_Q(d) or J - L_Q(d) + I(d) <= J_ub); else the safe and feasible d with
     the largest certified decrease L_Q(d) - I(d) > 0 ("partial"); else d = 1, "none".
+    I(d) includes the heading target's catch-up on the target of ``c`` (the gap, 8.3).
+    When no d is certified with the next update's move at its gains' own size, the
+    smaller promises ``s.promise_scales`` are tried in turn (the held promise, 8.4): the
+    rule's d is then chosen at the largest that certifies some d, and the arrays of the
+    rule's d and of d = 1 are those of the largest promise that certifies them
+    (``Certificate.scales``).
     ``base``: the observer's :meth:`~Observer.prediction_bound` at j = 0, 1, ... when the
     caller has it already (at least D + 2 rows; computed here otherwise).
     ``shift_decay_s``: for analysis only (``bench/bench_certificate.py``), the bound a
@@ -689,8 +696,7 @@ def certify(
     strong, any_ = certified_of(increase, feasible)
     best = choice(increase, strong, any_) if math.isfinite(J) else 0
     if not (best and any_[0]) and math.isfinite(J) and s.promise_scales:
-        taken = any_.copy()
-        increase, feasible = increase.copy(), feasible.copy()
+        taken = any_.copy()  # (bound_at's arrays are fresh: updated in place below)
         for scale in s.promise_scales:
             inc_s, feas_s, sh_s, shp_s, jp_s = bound_at(scale)
             strong_s, any_s = certified_of(inc_s, feas_s)
