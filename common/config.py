@@ -451,11 +451,14 @@ class Actuator(_Section):
     ``clock_tolerance_s`` (s): how far the planner's start of a plan's first step (its
     ``t_start``, taken to the actuator's clock) may lie from the actuator's own before the
     plan is refused as made on another step clock (docs/deploy.md "Mission clock across
-    hosts")."""
+    hosts"). ``command_batch``: how many steps' commands one
+    :class:`common.messages.Commands` message carries at most (a neutral one leaves at
+    once); its steps must last less than ``planner.join_wait_s``."""
 
     link: Literal["mavlink", "log"]
     box_tolerance: Annotated[float, Meta(ge=0.0, le=1e-3)]
     clock_tolerance_s: Annotated[float, Meta(ge=0.001, le=1.0)]
+    command_batch: Annotated[int, Meta(ge=1, le=64)] = 5
 
 
 class PlannerSection(_Section):
@@ -845,6 +848,13 @@ def validate(cfg: Config) -> None:
     _validate_services(cfg)
     _validate_trigger(cfg.trigger)
     _validate_horizon(cfg)
+    batch_s = cfg.actuator.command_batch * cfg.scenario.dt
+    _require(
+        batch_s < cfg.planner.join_wait_s,
+        f"'actuator.command_batch' = {cfg.actuator.command_batch} steps last {batch_s:g} s, "
+        f"not less than 'planner.join_wait_s' = {cfg.planner.join_wait_s:g} s: a planner "
+        "that starts while a mission flies would not hear the actuator's step clock",
+    )
     sc = cfg.scenario
     names = ("chi", "y", "z", "psi")
     for key, vec in (("scenario.x_in", sc.x_in), ("scenario.x_d", sc.x_d)):

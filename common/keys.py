@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from typing import Final, Literal
 
 from common.messages import (
-    Command,
+    Commands,
     Estimate,
     Frame,
     Health,
@@ -116,7 +116,8 @@ def power_key(vehicle_id: str) -> str:
 
 
 def command_key(vehicle_id: str) -> str:
-    """Return the key of the commands sent over MAVLink: actuator -> telemetry; :class:`Command`."""
+    """Return the key of the commands sent over MAVLink: actuator -> telemetry;
+    :class:`Commands` (a few steps' commands in one message)."""
     return _key(vehicle_id, "actuator", "command")
 
 
@@ -213,10 +214,10 @@ TOPICS: Final[tuple[Topic, ...]] = (
           priority="interactive_high", what="the open-loop controls from k_start on"),
     Topic("planner", "power", PowerCommand, (("vision", 16), ("recorder", _RECORDER)),
           priority="interactive_high", what="wake / sleep commands to vision"),
-    Topic("actuator", "command", Command, (("planner", 0), ("recorder", _RECORDER)),
+    Topic("actuator", "command", Commands, (("planner", 0), ("recorder", _RECORDER)),
           readers="tests", priority="interactive_low",
-          what="what the actuator sent over MAVLink, each step (the planner: its step clock, "
-               "until it has started or joined the mission)"),
+          what="what the actuator sent over MAVLink, each step, a few steps a message (the "
+               "planner: its step clock, until it has started or joined the mission)"),
     Topic("actuator", "status", VehicleStatus, (("planner", 0), ("recorder", _RECORDER)),
           readers="launcher, seaservo status", priority="data",
           what="the vehicle as the actuator sees it (armed, mode, engaged, link)"),

@@ -21,6 +21,7 @@ Nothing here does I/O.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterable, Sequence
 from typing import Any, ClassVar, Final, Literal, TypeVar
@@ -31,6 +32,7 @@ __all__ = [
     "CAMERA_UNAVAILABLE",
     "MESSAGE_TYPES",
     "Command",
+    "Commands",
     "DecodeError",
     "Estimate",
     "Frame",
@@ -71,6 +73,7 @@ MAX_ABS_SPEED = 10.0  # m/s or rad/s
 MAX_STEPS = 1000  # longest plan, in steps
 MAX_TEXT = 256  # characters of a short text field (mode, reason, service, ...)
 MAX_ITEMS = 256  # entries of a counters dict or an alarms list
+MAX_BATCH = 64  # commands in one Commands message
 
 
 class DecodeError(ValueError):
@@ -411,7 +414,8 @@ class Health(Message, tag="health", kw_only=True):
 
 
 class Command(Message, tag="command", kw_only=True):
-    """What the actuator actually sent to the vehicle during step ``k``.
+    """What the actuator actually sent to the vehicle during step ``k`` (an entry of
+    :class:`Commands`; ``stamp`` is when it was sent).
 
     [u, w, r] in m/s, m/s, rad/s (body frame), ``mode`` the MAVLink way it was sent
     ("guided" velocity set-point or "manual" control), ``neutral`` True for a stop
@@ -433,6 +437,31 @@ class Command(Message, tag="command", kw_only=True):
         _text("reason", self.reason, empty=False)
         if self.neutral and (self.u, self.w, self.r) != (0.0, 0.0, 0.0):
             _fail("range", "a neutral command must be zero")
+
+
+class Commands(Message, tag="commands", kw_only=True):
+    """What the actuator sent to the vehicle over its last steps (actuator -> telemetry, and
+    a planner that starts while a mission flies): ``commands``, oldest first, each with its
+    own step and the time it was sent.
+
+    One message carries up to ``actuator.command_batch`` of them: it leaves when it holds
+    that many, at once with a neutral command (a start, a stop, a loss, a plan run out),
+    and on stop. The header's ``stamp`` is when it left (the sender's monotonic s), ``k``
+    the step of its last command. The steps never decrease (a neutral command may repeat a
+    step that was already commanded).
+    """
+
+    commands: list[Command]
+
+    def __post_init__(self) -> None:
+        self._check_header()
+        if not 1 <= len(self.commands) <= MAX_BATCH:
+            _fail("shape", f"{len(self.commands)} commands, expected 1 to {MAX_BATCH}")
+        ks = [c.k for c in self.commands]
+        if any(b < a for a, b in itertools.pairwise(ks)):
+            _fail("range", f"command steps {ks} decrease")
+        if ks[-1] != self.k:
+            _fail("range", f"k = {self.k} is not the last command's step {ks[-1]}")
 
 
 class Truth(Message, tag="truth", kw_only=True):
@@ -461,6 +490,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     VehicleStatus,
     Health,
     Command,
+    Commands,
     Truth,
 )
 

@@ -38,7 +38,7 @@ from common.bus import PeerChange, open_session
 from common.clock import now
 from common.config import Config, ConfigError, build_config, merge_tables
 from common.config_layers import dotted
-from common.messages import Command, Estimate, Health, Plan, PowerCommand, Truth
+from common.messages import Command, Commands, Estimate, Health, Plan, PowerCommand, Truth
 from seaservo.loop.mission import MissionResult
 from seaservo.procs import (
     ProcessGroup,
@@ -114,6 +114,11 @@ class DistributedRun:
             self.commands[m.k] = m
             self.command_log.append(m)
             self.command_sources.append(source)
+
+    def on_commands(self, m: Commands, source: str | None = None) -> None:
+        """Record each command of the actuator's Commands message, oldest first."""
+        for c in m.commands:
+            self.on_command(c, source)
 
     def on_plan(self, m: Plan, source: str | None = None) -> None:
         with self.lock:
@@ -492,7 +497,7 @@ def run_distributed(
     vid = cfg.bus.vehicle_id
     try:
         observer.subscribe(keys.truth_key(vid), Truth, rec.on_truth)
-        observer.subscribe_with_source(keys.command_key(vid), Command, rec.on_command)
+        observer.subscribe_with_source(keys.command_key(vid), Commands, rec.on_commands)
         observer.subscribe_with_source(keys.plan_key(vid), Plan, rec.on_plan)
         observer.subscribe(keys.estimate_key(vid), Estimate, rec.on_estimate)
         observer.subscribe(keys.power_key(vid), PowerCommand, rec.on_power)

@@ -47,6 +47,7 @@ from common.clock import PeerClock, now
 from common.config import Config
 from common.messages import (
     Command,
+    Commands,
     Estimate,
     Health,
     Plan,
@@ -237,7 +238,7 @@ class MissionMonitor:
         vid = self.cfg.bus.vehicle_id
         rec = self.rec
         bus.subscribe(keys.truth_key(vid), Truth, rec.on_truth)
-        bus.subscribe(keys.command_key(vid), Command, rec.on_command)
+        bus.subscribe(keys.command_key(vid), Commands, rec.on_commands)
         bus.subscribe_with_source(keys.plan_key(vid), Plan, rec.on_plan)
         bus.subscribe(keys.estimate_key(vid), Estimate, rec.on_estimate)
         bus.subscribe(keys.power_key(vid), PowerCommand, rec.on_power)

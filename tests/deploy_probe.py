@@ -45,7 +45,7 @@ from typing import Any
 import zenoh
 
 from common import keys
-from common.messages import Command, Health, Plan, decode, encode
+from common.messages import Command, Commands, Health, Plan, decode, encode
 
 
 def _config(endpoint: str, certs: str | None, cert: str | None) -> zenoh.Config:
@@ -143,10 +143,11 @@ def watch(args: argparse.Namespace) -> dict[str, Any]:
     health: dict[str, Any] = {}
 
     def on_command(sample: zenoh.Sample) -> None:
-        c = decode(sample.payload.to_bytes(), Command)
-        reasons[c.reason] += 1
-        max_u[0] = max(max_u[0], abs(c.u))
-        commands.append([time.monotonic(), c.k, c.reason, c.plan_id, c.neutral, c.u])
+        t = time.monotonic()
+        for c in decode(sample.payload.to_bytes(), Commands).commands:
+            reasons[c.reason] += 1
+            max_u[0] = max(max_u[0], abs(c.u))
+            commands.append([t, c.k, c.reason, c.plan_id, c.neutral, c.u])
 
     def on_plan(sample: zenoh.Sample) -> None:
         p = decode(sample.payload.to_bytes(), Plan)
@@ -229,7 +230,7 @@ def intrude(args: argparse.Namespace) -> dict[str, Any]:
         sent["plans"] += 1
         cmd = Command(stamp=time.monotonic(), k=k, u=0.2, w=0.0, r=0.0, mode="guided",
                       neutral=False, plan_id=FOREIGN_ID, reason="intruder")  # fmt: skip
-        session.put(keys.command_key(vid), encode(cmd))
+        session.put(keys.command_key(vid), encode(Commands(stamp=cmd.stamp, k=k, commands=[cmd])))
         sent["commands"] += 1
         time.sleep(0.15)
     time.sleep(0.5)

@@ -19,7 +19,7 @@ from common import keys
 from common.bus import Bus, Inbox, open_session
 from common.clock import StepClock
 from common.config import Config, build_config
-from common.messages import Command, Health, Plan
+from common.messages import Command, Commands, Health, Plan
 from seaservo.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
 
 DT = 0.15
@@ -40,6 +40,8 @@ class Rig:
     observer: Bus
     planner: Bus
     commands: Inbox[tuple[float, Command]]
+    #: every Commands message as it arrived (monotonic s)
+    batches: list[tuple[float, Commands]]
 
 
 @pytest.fixture
@@ -52,14 +54,20 @@ def rig(tmp_path: Path) -> Iterator[Rig]:
     observer = open_session(cfg, "launcher", alive=False)
     planner = open_session(cfg, "planner")
     commands: Inbox[tuple[float, Command]] = Inbox(maxsize=10_000)
-    observer.subscribe(
-        keys.command_key(cfg.bus.vehicle_id), Command, lambda c: commands.put((time.monotonic(), c))
-    )
+    batches: list[tuple[float, Commands]] = []
+
+    def on_commands(m: Commands) -> None:
+        t = time.monotonic()
+        batches.append((t, m))
+        for c in m.commands:
+            commands.put((t, c))
+
+    observer.subscribe(keys.command_key(cfg.bus.vehicle_id), Commands, on_commands)
     try:
         with ProcessGroup([ServiceSpec("actuator")], config=cfg_file, log_dir=tmp_path) as group:
             group.wait_alive(observer, timeout=20.0)
             assert planner.wait_alive(["actuator"], 10.0)
-            rig = Rig(cfg, StepClock(t0, DT), group, observer, planner, commands)
+            rig = Rig(cfg, StepClock(t0, DT), group, observer, planner, commands, batches)
             yield rig
             if group.poll("actuator") is None:
                 # A test that left it running ends with the SIGINT stop: neutral, exit 0.
@@ -121,6 +129,31 @@ def test_controls_leave_at_their_step_times_then_neutral_on_underrun(rig: Rig) -
     assert all(x >= -1e-4 for x in late), late  # never early
     assert statistics.median(late) <= LATE_MEDIAN_S, late
     assert max(late) <= LATE_BOUND_S, late
+
+
+def test_commands_leave_five_steps_a_message_and_a_neutral_one_at_once(rig: Rig) -> None:
+    wait_for_neutral_stream(rig)
+    k_start = rig.clock.step_now() + 3
+    controls = [[0.05, 0.0, 0.0]] * 12
+    rig.planner.publish(keys.plan_key(rig.cfg.bus.vehicle_id), make_plan(k_start, controls))
+    last_k = k_start + len(controls) + 1
+    drain_until(rig.commands, lambda c: c.k >= last_k, 6.0)
+    batch = rig.cfg.actuator.command_batch
+    assert batch == 5  # the default
+    mine = [(t, m) for t, m in rig.batches if m.commands[-1].k >= k_start]
+    sent = [c for _, m in mine for c in m.commands if c.k >= k_start]
+    # every step's command is there, once, in order: 12 of the plan, then the underrun
+    assert [c.k for c in sent[:13]] == list(range(k_start, k_start + 13))
+    assert [c.reason for c in sent[:13]] == ["plan"] * 12 + ["underrun"]
+    for t, m in mine:
+        assert 1 <= len(m.commands) <= batch and m.k == m.commands[-1].k
+        # a message leaves full, or at once with its neutral last command
+        assert len(m.commands) == batch or m.commands[-1].neutral, m
+        assert not any(c.neutral for c in m.commands[:-1]), m
+        # each command waited at most batch - 1 steps (plus the transport) to leave
+        assert t - m.commands[0].stamp <= (batch - 1) * DT + LATE_BOUND_S, m
+        if m.commands[-1].neutral:
+            assert t - m.commands[-1].stamp <= LATE_BOUND_S, m
 
 
 def test_neutral_within_100ms_of_the_planners_loss(rig: Rig) -> None:

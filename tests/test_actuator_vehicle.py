@@ -18,7 +18,7 @@ from _mavlink_support import Poller, pilot_command, wait_until
 from common import keys
 from common.bus import Inbox, open_session
 from common.config import Config, build_config
-from common.messages import Command, Health, VehicleStatus
+from common.messages import Command, Commands, Health, VehicleStatus
 from seaservo.demo import PILOTLESS, free_udp_port
 from seaservo.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
 from services.simplant.vehicle import ArduSubVehicle, SubMode
@@ -66,7 +66,9 @@ def test_actuator_reports_vehicle_status_and_goes_neutral_when_the_vehicle_is_lo
         vid = cfg.bus.vehicle_id
         observer.subscribe(keys.status_key(vid), VehicleStatus, status.put)
         observer.subscribe(keys.health_key(vid, "actuator"), Health, health.put)
-        observer.subscribe(keys.command_key(vid), Command, commands.put)
+        observer.subscribe(
+            keys.command_key(vid), Commands, lambda m: [commands.put(c) for c in m.commands]
+        )
         try:
             with ProcessGroup(
                 [ServiceSpec("actuator")], config=cfg_file, log_dir=tmp_path
@@ -118,7 +120,9 @@ def test_actuator_leaves_a_vehicle_a_pilot_disarmed_and_takes_it_back_when_hande
         commands: Inbox[Command] = Inbox(maxsize=10_000)
         vid = cfg.bus.vehicle_id
         observer.subscribe(keys.health_key(vid, "actuator"), Health, health.put)
-        observer.subscribe(keys.command_key(vid), Command, commands.put)
+        observer.subscribe(
+            keys.command_key(vid), Commands, lambda m: [commands.put(c) for c in m.commands]
+        )
 
         def taken(h: Health) -> bool:
             return any(a.startswith("vehicle taken over") for a in h.alarms)

@@ -98,3 +98,12 @@ def test_promise_scales_that_do_not_decrease_within_0_1_are_refused(scales: list
 
 def test_no_promise_scales_is_a_valid_config() -> None:
     assert default_config(trigger__promise_scales=[]).trigger.promise_scales == []
+
+
+def test_a_command_batch_as_long_as_the_planner_s_join_wait_is_refused() -> None:
+    # 7 steps of 0.15 s = 1.05 s >= join_wait_s = 1 s: a restarting planner could hear none
+    with pytest.raises(ConfigError, match=r"actuator\.command_batch.*planner\.join_wait_s"):
+        default_config(actuator__command_batch=7)
+    assert default_config(actuator__command_batch=6).actuator.command_batch == 6
+    with pytest.raises(ConfigError, match=r"command_batch"):
+        default_config(actuator__command_batch=0)

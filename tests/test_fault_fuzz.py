@@ -37,6 +37,7 @@ from common.config import build_config
 from common.keys import SERVICES
 from common.messages import (
     Command,
+    Commands,
     DecodeError,
     Estimate,
     Frame,
@@ -83,6 +84,8 @@ def _valid(cls: type[Message]) -> Message:
     if cls is Command:
         return Command(stamp=0.0, k=-1, u=0.0, w=0.0, r=0.0, mode="guided", neutral=True,
                        reason="start")  # fmt: skip
+    if cls is Commands:
+        return Commands(stamp=0.0, k=-1, commands=[_valid(Command)])  # type: ignore[list-item]
     raise AssertionError(cls)
 
 
@@ -198,7 +201,7 @@ def test_every_service_survives_10000_bad_payloads_per_key(tmp_path: Path) -> No
     rec = DistributedRun()
     observer = open_session(cfg, "launcher", alive=False)
     observer.subscribe(keys.health_pattern(vid), Health, rec.on_health)
-    observer.subscribe(keys.command_key(vid), Command, rec.on_command)
+    observer.subscribe(keys.command_key(vid), Commands, rec.on_commands)
     observer.subscribe(keys.plan_key(vid), Plan, rec.on_plan)
     observer.subscribe(keys.estimate_key(vid), Estimate, rec.on_estimate)
     observer.watch_liveliness(None, rec.on_peer)

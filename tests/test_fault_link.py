@@ -24,7 +24,7 @@ from common import keys
 from common.bus import open_session
 from common.clock import now
 from common.config import build_config
-from common.messages import Command, Health, Plan
+from common.messages import Command, Commands, Health, Plan
 from seaservo.demo import DistributedRun, free_udp_port
 from seaservo.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
 from services.simplant.vehicle import ArduSubVehicle
@@ -63,7 +63,7 @@ def test_link_dropped_for_5_s_then_restored(tmp_path: Path) -> None:
     )
     rec = DistributedRun()
     planner = open_session(cfg, "planner")  # the fake planner (its liveliness token too)
-    planner.subscribe(keys.command_key(vid), Command, rec.on_command)
+    planner.subscribe(keys.command_key(vid), Commands, rec.on_commands)
     planner.subscribe(keys.health_key(vid, "actuator"), Health, rec.on_health)
     plan_ids = iter(range(1, 1000))
 

@@ -27,7 +27,7 @@ from common.bus import Inbox, open_session
 from common.clock import now
 from common.config import build_config
 from common.mavlink_io import dialect
-from common.messages import Command, Plan, VehicleStatus
+from common.messages import Command, Commands, Plan, VehicleStatus
 from seaservo.demo import free_udp_port
 from seaservo.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
 from services.simplant.vehicle import ArduSubVehicle, SubMode
@@ -55,7 +55,9 @@ def test_pilot_and_seaservo_share_the_vehicle_and_the_pilot_keeps_it_when_seaser
     statuses: Inbox[VehicleStatus] = Inbox(maxsize=10_000)
     commands: Inbox[Command] = Inbox(maxsize=10_000)
     observer.subscribe(keys.status_key(vid), VehicleStatus, statuses.put)
-    observer.subscribe(keys.command_key(vid), Command, commands.put)
+    observer.subscribe(
+        keys.command_key(vid), Commands, lambda m: [commands.put(c) for c in m.commands]
+    )
     stop_plans = threading.Event()
     seen: list[VehicleStatus] = []
     sent: list[Command] = []

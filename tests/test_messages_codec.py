@@ -15,6 +15,7 @@ from common.messages import (
     DECODE_ERROR_KINDS,
     MESSAGE_TYPES,
     Command,
+    Commands,
     DecodeError,
     Estimate,
     Frame,
@@ -87,6 +88,14 @@ def samples() -> list[Message]:
             stamp=1.6, k=9, u=0.0, w=0.0, r=0.0, mode="guided", neutral=True, reason="underrun"
         ),
         Truth(stamp=1.7, k=4, state=[-1.19, 0.45, 0.1, 0.4], sway=0.002, current=[-0.03, 0, 0]),
+        Commands(
+            stamp=1.8,
+            k=9,
+            commands=[
+                Command(stamp=1.6, k=k, u=0.1, w=0.0, r=0.0, mode="guided", neutral=False)
+                for k in (5, 6, 7, 8, 9)
+            ],
+        ),
     ]
 
 
@@ -120,7 +129,7 @@ def test_every_message_type_has_a_sample_and_a_key() -> None:
         carried.add(keys.message_type_of(fn("rov1")))
     for fn in (keys.plan_key, keys.power_key, keys.command_key, keys.status_key):
         carried.add(keys.message_type_of(fn("rov1")))
-    assert carried == set(MESSAGE_TYPES)
+    assert carried == set(MESSAGE_TYPES) - {Command}  # a Command travels inside Commands
 
 
 def test_truncated_payload_is_rejected_as_truncated() -> None:
@@ -309,6 +318,24 @@ def test_random_msgpack_never_raises_anything_but_decode_error(data: bytes) -> N
 def test_deeply_nested_payload_is_rejected_not_crashing() -> None:
     deep = b"\x91" * 100_000 + b"\x00"
     assert kind_of(deep, Plan) in {"message", "malformed", "type", "size"}
+
+
+def test_a_commands_message_holds_1_to_64_commands_in_step_order_ending_at_k() -> None:
+    batch = samples()[-1]
+    assert isinstance(batch, Commands)
+    table = msgspec.to_builtins(batch)
+    cmds = table["commands"]
+    assert kind_of(payload(batch, commands=cmds[::-1]), Commands) == "range"  # steps decrease
+    assert kind_of(payload(batch, k=8), Commands) == "range"  # not the last command's step
+    assert kind_of(payload(batch, commands=[]), Commands) == "shape"
+    assert kind_of(payload(batch, commands=[cmds[0]] * 65, k=5), Commands) == "shape"
+    assert decode(payload(batch, commands=[cmds[0]] * 64, k=5), Commands).k == 5
+    bad = [dict(c) for c in cmds]
+    bad[2]["u"] = math.nan  # a command inside is checked as a Command is
+    assert kind_of(payload(batch, commands=bad), Commands) == "nonfinite"
+    bad[2]["u"], bad[2]["neutral"] = 0.1, True
+    assert kind_of(payload(batch, commands=bad), Commands) == "range"
+    assert kind_of(msgspec.msgpack.encode(cmds[0]), Commands) == "message"  # one bare Command
 
 
 @st.composite

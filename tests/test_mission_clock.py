@@ -26,7 +26,7 @@ from common import keys
 from common.bus import Bus, Inbox, PeerChange, open_session
 from common.clock import PeerClock, now, sleep_until
 from common.config import Config, build_config
-from common.messages import Command, Estimate, Health, Plan, PowerCommand
+from common.messages import Command, Commands, Estimate, Health, Plan, PowerCommand
 from seaservo.procs import ProcessGroup, ServiceSpec, nested, peer_port_overrides, write_toml
 from services.actuator.link import LoggingLink
 from services.actuator.service import ActuatorService
@@ -347,9 +347,10 @@ def test_a_planner_started_while_the_actuator_flies_joins_the_missions_step_cloc
         k = math.floor((now() - t0) / dt) + 1
         while not stop.is_set():
             if sleep_until(t0 + k * dt, stop):
-                actuator.publish(keys.command_key(vid), Command(
-                    stamp=now(), k=k, u=0.0, w=0.0, r=0.0, mode="guided", neutral=True,
-                    reason="planner_lost"))  # fmt: skip
+                cmd = Command(stamp=now(), k=k, u=0.0, w=0.0, r=0.0, mode="guided",
+                              neutral=True, reason="planner_lost")  # fmt: skip
+                actuator.publish(keys.command_key(vid), Commands(stamp=cmd.stamp, k=k,
+                                                                 commands=[cmd]))  # fmt: skip
             k += 1
 
     flying = threading.Thread(target=fly, daemon=True)

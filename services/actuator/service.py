@@ -5,7 +5,9 @@ Owns the actuator's one loop (:class:`ActuatorService`): plans and the planner's
 liveliness arrive from Zenoh's thread through one :class:`common.bus.Inbox`; the loop
 sleeps on it until the next step starts (no spinning), then sends that step's buffered
 control, or neutral (zero velocity) when the buffer ran out or the planner vanished, and
-publishes a :class:`common.messages.Command` for every command it sent. The planner's
+publishes a :class:`common.messages.Command` for every command it sent, ``actuator.
+command_batch`` of them in one :class:`common.messages.Commands` message (a neutral one at
+once, the rest on stop). The planner's
 loss wakes the loop at once: neutral leaves within milliseconds, and every following step
 is neutral until a new plan comes from a planner that is alive again. A vehicle lost
 (no HEARTBEAT for ``mavlink.vehicle_timeout_s``) means neutral and an alarm; when its
@@ -51,7 +53,7 @@ from common import keys
 from common.bus import Bus, BusError, Inbox, PeerChange
 from common.clock import PeerClock, StepClock, now, process_cpu_ms
 from common.config import Config
-from common.messages import Health, Plan, VehicleStatus
+from common.messages import Command, Commands, Health, Plan, VehicleStatus
 from services.actuator.buffer import PlanBuffer, command_message
 from services.actuator.link import SEVERITY_INFO, SEVERITY_WARNING, LinkStatus, VehicleLink
 
@@ -140,6 +142,8 @@ class ActuatorService:
         )
         self.counters: Counter[str] = Counter()
         self._command_key = keys.command_key(cfg.bus.vehicle_id)
+        #: the commands sent and not yet published (at most ``actuator.command_batch``)
+        self._batch: list[Command] = []
         self._k_next = 0  # the next step whose command is due
         self._sent_k = -1  # the last step a command was sent for
         self._planner_lost = False
@@ -458,16 +462,36 @@ class ActuatorService:
     def _publish(
         self, k: int, sent: tuple[float, float, float], *, neutral: bool, plan_id: int, reason: str
     ) -> None:
-        """Publish what was sent during step ``k`` (a bus failure is logged, not raised)."""
+        """Note what was sent during step ``k`` for the next Commands message, and publish
+        that when it is full or this command is neutral (:meth:`_flush_commands`)."""
         try:
             cmd = command_message(
                 k, sent, neutral=neutral, plan_id=plan_id, reason=reason, mode=self.link.mode,
                 stamp=now(),
             )  # fmt: skip
-            self.bus.publish(self._command_key, cmd)
-        except (BusError, ValueError) as exc:
+        except ValueError as exc:  # not a Command a peer would accept (never sent as one)
             self.counters["publish_errors"] += 1
             self._log_once("publish", f"actuator: cannot publish a Command: {exc}")
+            return
+        if self._batch and k < self._batch[-1].k:  # a step clock started afresh
+            self._flush_commands()
+        self._batch.append(cmd)
+        if neutral or len(self._batch) >= self.cfg.actuator.command_batch:
+            self._flush_commands()
+
+    def _flush_commands(self) -> None:
+        """Publish the commands noted so far in one Commands message (none: nothing); a
+        bus failure is counted and logged once, not raised."""
+        batch, self._batch = self._batch, []
+        if not batch:
+            return
+        try:
+            self.bus.publish(
+                self._command_key, Commands(stamp=now(), k=batch[-1].k, commands=batch)
+            )
+        except (BusError, ValueError) as exc:
+            self.counters["publish_errors"] += 1
+            self._log_once("publish", f"actuator: cannot publish the Commands: {exc}")
 
     def _on_plan(self, plan: Plan, arrived: float) -> None:
         """Take ``plan``, which arrived at ``arrived`` (monotonic s), into the buffer (or
@@ -617,6 +641,7 @@ class ActuatorService:
             self._send_neutral(self._current_step(), "stop")
         except Exception:
             log.exception("actuator: neutral at stop failed")
+        self._flush_commands()  # what "stop" did not publish (it failed)
         try:
             self.link.close()
         except Exception:

@@ -59,7 +59,7 @@ from common.clock import PeerClock, StepClock, now, process_cpu_ms, sleep_until
 from common.config import Config
 from common.messages import (
     CAMERA_UNAVAILABLE,
-    Command,
+    Commands,
     Estimate,
     Health,
     PowerCommand,
@@ -124,12 +124,12 @@ class PlannerService:
         bus.subscribe(keys.status_key(self.vid), VehicleStatus, self._on_status)
         #: the actuator's clock and its latest commands (stamp, k): its step clock to join.
         #: Heard only until :meth:`run` has decided whether to join a mission in flight:
-        #: after that nothing reads them, and each of the actuator's per-step Commands
+        #: after that nothing reads them, and each of the actuator's Commands messages
         #: would cost this process a decode (docs/performance.md, "vehicle side").
         self.actuator_clock = PeerClock()
         self._commands: deque[tuple[float, int]] = deque(maxlen=32)
         self._command_sub: Subscription | None = bus.subscribe(
-            keys.command_key(self.vid), Command, self._on_command
+            keys.command_key(self.vid), Commands, self._on_commands
         )
 
     def _on_estimate(self, est: Estimate) -> None:
@@ -137,12 +137,12 @@ class PlannerService:
         self.vision_clock.observe(est.stamp, now())
         self.estimates.put(est)
 
-    def _on_command(self, cmd: Command) -> None:
-        """Note a command of the actuator and when it came (Zenoh's thread)."""
-        self.actuator_clock.observe(cmd.stamp, now())
-        if cmd.k >= 0:
-            with self._lock:
-                self._commands.append((cmd.stamp, cmd.k))
+    def _on_commands(self, msg: Commands) -> None:
+        """Note the actuator's commands (each one's stamp and step) and when the message
+        came, stamped as it left (Zenoh's thread)."""
+        self.actuator_clock.observe(msg.stamp, now())
+        with self._lock:
+            self._commands.extend((c.stamp, c.k) for c in msg.commands if c.k >= 0)
 
     def mission_in_flight(self, wait_s: float) -> StepClock | None:
         """Return the step clock of an actuator already flying a mission (on our clock),

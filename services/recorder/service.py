@@ -41,7 +41,7 @@ from common.bus import Bus, Inbox, open_session
 from common.clock import StepClock, now, process_cpu_ms
 from common.config import Config, ConfigError, load_config
 from common.messages import (
-    Command,
+    Commands,
     Estimate,
     Frame,
     Health,
@@ -86,7 +86,7 @@ class RecorderService:
             (keys.camera_key(vid), PowerCommand),
             (keys.plan_key(vid), Plan),
             (keys.power_key(vid), PowerCommand),
-            (keys.command_key(vid), Command),
+            (keys.command_key(vid), Commands),
             (keys.status_key(vid), VehicleStatus),
             (keys.health_pattern(vid), Health),
         ]
@@ -135,7 +135,10 @@ class RecorderService:
 
     def _on_message(self, msg: Message) -> None:
         with self._lock:
-            self.received[type(msg).__name__] += 1
+            if isinstance(msg, Commands):  # counted as its commands, as they are logged
+                self.received["Command"] += len(msg.commands)
+            else:
+                self.received[type(msg).__name__] += 1
         self.inbox.put(msg)
 
     def _on_frame(self, msg: Frame) -> None:

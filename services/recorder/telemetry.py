@@ -100,6 +100,7 @@ from common.config import Config
 from common.constraints import CONSTRAINT_NAMES, FovGeometry, state_constraints
 from common.messages import (
     Command,
+    Commands,
     Estimate,
     Frame,
     Health,
@@ -630,7 +631,8 @@ class Telemetry:
     # -- messages ------------------------------------------------------------------
 
     def log(self, msg: Message, *, corners_px: Any = None) -> None:
-        """Log one message (any seaservo type); count it in ``logged`` by type name.
+        """Log one message (any seaservo type); count it in ``logged`` by type name (a
+        :class:`Commands` as its commands, each a "Command").
 
         ``corners_px`` (4 x (u, v), px): the detected corners of an Estimate, when known.
         """
@@ -643,6 +645,10 @@ class Telemetry:
                 self.plan(msg)
             case Command():
                 self.command(msg)
+            case Commands():  # the actuator's few steps a message: each one as it was sent
+                for cmd in msg.commands:
+                    self.log(cmd)
+                return
             case PowerCommand():
                 self.power(msg)
             case Frame():
