@@ -61,20 +61,23 @@ __all__ = ["ActuatorService"]
 
 log = logging.getLogger("seaservo.actuator")
 
-#: Longest sleep between two looks at the link (heartbeat, telemetry), s. The loop wakes at
-#: every step start anyway (0.15 s): a shorter period only added wake-ups between steps,
-#: each ~0.3 ms of CPU on a VM (docs/performance.md, "Idle cost"). It bounds how late the
-#: link's housekeeping runs: the heartbeat (1 Hz), the set-point refresh (0.5 s), the
-#: pilot keep-alive (2 Hz) and noticing a takeover.
+#: Period of the looks at the link (telemetry, the heartbeat, noticing a loss or a takeover)
+#: and of the reports that follow them, s: at the first wake this long after the last look
+#: (a step start; a plan or a liveliness change looks at once), and the longest sleep
+#: between two wakes. The loop wakes at every step start anyway (0.15 s): a shorter
+#: period only added wake-ups between steps, each ~0.3 ms of CPU on a VM, and a look at
+#: every step cost another ~0.2 ms (docs/performance.md, "Idle cost", "Vehicle side").
+#: It bounds how late the link's housekeeping runs: the heartbeat (1 Hz), the set-point
+#: refresh (0.5 s), the pilot keep-alive (2 Hz) and noticing a takeover (the vehicle's
+#: HEARTBEAT says it, at 1 Hz).
 POLL_PERIOD_S: Final = 0.25
 #: The same while the vehicle is not ours (s): no set-point to refresh and no pilot
 #: keep-alive to send, only the heartbeat (1 Hz) and noticing that it is handed over
 #: (within this long).
 IDLE_POLL_PERIOD_S: Final = 0.5
-#: Period of the VehicleStatus message, s; while the vehicle is not ours, the longer one
-#: (a change of engagement is published at once either way).
-STATUS_PERIOD_S: Final = 0.5
-IDLE_STATUS_PERIOD_S: Final = 1.0
+#: Period of the VehicleStatus message, s (a change of engagement is published at once):
+#: the vehicle's own HEARTBEAT and attitude come about this often to a GCS.
+STATUS_PERIOD_S: Final = 1.0
 #: While the vehicle is not ours (a pilot's, or taken over) nothing goes to it; the neutral
 #: Command saying so is published at each change of reason and then once per this period
 #: (s), not every step, and the loop wakes only every POLL_PERIOD_S: an idle actuator is
@@ -150,6 +153,7 @@ class ActuatorService:
         self._had_plan = False
         self._logged: set[str] = set()
         self._next_status = 0.0
+        self._next_look = 0.0  # the next look at the link (monotonic s)
         self._next_health = 0.0
         self._vehicle_lost = False
         self._taken_over = ""  # why the vehicle left our control ("" while it is ours)
@@ -217,8 +221,11 @@ class ActuatorService:
                 elif isinstance(item, PeerChange):
                     self._on_planner(item)
                 self._send_due()
-                self.link.poll()
-                self._report()
+                t = now()
+                if item is not None or t >= self._next_look:
+                    self._next_look = t + POLL_PERIOD_S
+                    self.link.poll()
+                    self._report()
         finally:
             self._shutdown()
         return 0
@@ -258,7 +265,7 @@ class ActuatorService:
                 self.counters["engagements" if st.engaged else "disengagements"] += 1
                 self._next_status = t  # the planner learns it at once
             if t >= self._next_status:
-                self._next_status = t + (STATUS_PERIOD_S if st.engaged else IDLE_STATUS_PERIOD_S)
+                self._next_status = t + STATUS_PERIOD_S
                 self._publish_status(t, st)
             if self._named_period is not None and t >= self._next_named:
                 self._next_named = t + self._named_period
