@@ -223,7 +223,7 @@ TOPICS: Final[tuple[Topic, ...]] = (
           what="the vehicle as the actuator sees it (armed, mode, engaged, link)"),
     Topic("*", "health", Health, (("recorder", _RECORDER),),
           readers="launcher, seaservo status", priority="data_low",
-          what="each process's state, counters and alarms, about once a second"),
+          what="each process's state, counters and alarms, every services.health_period_s (2 s)"),
 )  # fmt: skip
 
 _BY_KEY: Final[dict[tuple[str, str], Topic]] = {(t.publisher, t.name): t for t in TOPICS}

@@ -144,7 +144,9 @@ def test_actuator_killed(tmp_path: Path) -> None:
     stopped = [h for h in during if fired(h)]
     assert stopped, "no vehicle failsafe fired without the actuator"
     assert fired(stopped[0]) == ["guided_timeout"]
-    assert stopped[0].stamp - hook.killed_at <= v.guided_timeout_s + 1.5
+    # seen in simplant's next Health after the timeout (every services.health_period_s)
+    period = default_config().services.health_period_s
+    assert stopped[0].stamp - hook.killed_at <= v.guided_timeout_s + period + 0.5
     assert all(set(fired(h)) <= {"guided_timeout"} for h in during), [fired(h) for h in during]
     assert all(h.counters.get("vehicle.armed", 0) == 1 for h in during)  # stopped, armed
     print(f"actuator: vehicle failsafe {fired(stopped[0])} within "
