@@ -1,8 +1,9 @@
 """Benchmark: the actuator service's per-step work without the wait for the step.
 
 One step = look up the step's control in the :class:`PlanBuffer` (and forget the past),
-send it through the :class:`LoggingLink`, build the :class:`Command` and publish it on a
-real Zenoh session (loopback, with one subscriber in this process so the put is not
+send it through the :class:`LoggingLink`, build the :class:`Command` and, every
+``actuator.command_batch`` steps, publish them in a :class:`Commands` message on a real
+Zenoh session (loopback, with one subscriber in this process so the put is not
 short-cut). MAVLink's own ``send_velocity`` cost is in ``bench.bench_actuator``.
 Run ``python -m bench.bench_actuator_step``; ``run()`` returns the figures (µs).
 """
@@ -17,7 +18,7 @@ from typing import Any
 from common import keys
 from common.bus import open_session
 from common.config import build_config
-from common.messages import Command, Plan
+from common.messages import Commands, Plan
 from seaservo.procs import peer_port_overrides
 from services.actuator.link import LoggingLink
 from services.actuator.service import ActuatorService
@@ -30,8 +31,8 @@ def run(n: int = 3000) -> dict[str, Any]:
     got = [0]
     bus.subscribe(
         keys.command_key(cfg.bus.vehicle_id),
-        Command,
-        lambda c: got.__setitem__(0, got[0] + 1),
+        Commands,
+        lambda m: got.__setitem__(0, got[0] + len(m.commands)),
     )
     try:
         service = ActuatorService(cfg, bus, LoggingLink(cfg.limits))

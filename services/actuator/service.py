@@ -66,15 +66,13 @@ log = logging.getLogger("seaservo.actuator")
 #: (a step start; a plan or a liveliness change looks at once), and the longest sleep
 #: between two wakes. The loop wakes at every step start anyway (0.15 s): a shorter
 #: period only added wake-ups between steps, each ~0.3 ms of CPU on a VM, and a look at
-#: every step cost another ~0.2 ms (docs/performance.md, "Idle cost", "Vehicle side").
+#: every step cost another ~0.3 ms (docs/performance.md, "Idle cost", "Vehicle side").
 #: It bounds how late the link's housekeeping runs: the heartbeat (1 Hz), the set-point
-#: refresh (0.5 s), the pilot keep-alive (2 Hz) and noticing a takeover (the vehicle's
-#: HEARTBEAT says it, at 1 Hz).
-POLL_PERIOD_S: Final = 0.25
-#: The same while the vehicle is not ours (s): no set-point to refresh and no pilot
-#: keep-alive to send, only the heartbeat (1 Hz) and noticing that it is handed over
-#: (within this long).
-IDLE_POLL_PERIOD_S: Final = 0.5
+#: refresh (0.5 s, only while no step is commanded), the pilot keep-alive (2 Hz, as a GCS
+#: in GUIDED) and noticing a loss or a takeover (the vehicle's HEARTBEAT says it, at 1 Hz:
+#: within 1.5 s of the change; ArduSub ignores our set-points once it is disarmed or in
+#: another mode, and the planner's loss is heard at once).
+POLL_PERIOD_S: Final = 0.5
 #: Period of the VehicleStatus message, s (a change of engagement is published at once):
 #: the vehicle's own HEARTBEAT and attitude come about this often to a GCS.
 STATUS_PERIOD_S: Final = 1.0
@@ -402,8 +400,8 @@ class ActuatorService:
     def _wait_s(self) -> float:
         """Return how long (s) the loop may sleep: until the next step, at most the poll
         period."""
-        if self._taken_over:
-            return IDLE_POLL_PERIOD_S
+        if self._taken_over:  # not ours: no step start is awaited
+            return POLL_PERIOD_S
         if self.clock is None:
             return POLL_PERIOD_S
         return max(0.0, min(self.clock.until(self._k_next), POLL_PERIOD_S))
