@@ -60,9 +60,11 @@ log = logging.getLogger("seaservo.vision")
 
 SERVICE = "vision"
 _SLICE_S = 0.1
-#: Longest wait while asleep (s): the next Health comes first, and a stop wakes the wait
-#: at once when the stop event is a StopEvent; this bounds it for a plain Event.
-_ASLEEP_WAIT_MAX_S = 1.0
+#: Longest wait while asleep (s): the next Health (``services.health_period_s``, 2 s) comes
+#: first, and a stop wakes the wait at once when the stop event is a StopEvent (the
+#: service's); this bounds it for a plain Event. At 1 s it woke the sleeping service twice
+#: between two Health messages.
+_ASLEEP_WAIT_MAX_S = 2.0
 
 
 def frame_image(frame: Frame) -> npt.NDArray[np.uint8] | None:
