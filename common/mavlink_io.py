@@ -27,6 +27,8 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+from common.sockets import grow_receive_buffer
+
 __all__ = [
     "MavlinkEndpoint",
     "SigningKeyError",
@@ -38,6 +40,11 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+#: Kernel receive buffer asked for on a UDP link, bytes (1 MiB: ~0.5 s of a 10,000-datagram
+#: flood, seconds of any vehicle's telemetry; capped by net.core.rmem_max without
+#: CAP_NET_ADMIN)
+UDP_RCVBUF = 1 << 20
 
 _SIGNING_EPOCH = 1420070400.0  # 2015-01-01 00:00:00 UTC, the MAVLink signing epoch
 
@@ -134,8 +141,11 @@ class Transport:
 
     @staticmethod
     def _udp() -> socket.socket:
+        """A non-blocking UDP socket whose kernel buffer holds :data:`UDP_RCVBUF` bytes: a
+        reader that looks every 0.5 s (the actuator) loses nothing of a burst."""
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.setblocking(False)
+        grow_receive_buffer(s, UDP_RCVBUF)
         return s
 
     def _connect(self) -> None:

@@ -57,6 +57,7 @@ import numpy as np
 import numpy.typing as npt
 
 from common.rtp import NAL_IDR, NAL_SPS, RTP_CLOCK_HZ, H264Depacketizer, keyframe_start
+from common.sockets import grow_receive_buffer
 
 __all__ = ["DecodedFrame", "StreamSettings", "StreamSource", "is_stream_spec", "rtp_sdp"]
 
@@ -85,9 +86,8 @@ _RTP_DRAIN_MIN_S, _RTP_DRAIN_MAX_S = 0.05, 1.0
 _RTP_FILL = 0.2
 #: Most raw datagrams kept while asleep (a stream without keyframes: dropped, counted).
 _MAX_RAW_DATAGRAMS = 8 * 1200
-#: SO_TIMESTAMPNS, SO_RCVBUFFORCE (asm-generic/socket.h; Python's socket module names
-#: neither).
-_SO_TIMESTAMPNS, _SO_RCVBUFFORCE = 35, 33
+#: SO_TIMESTAMPNS (asm-generic/socket.h; Python's socket module does not name it).
+_SO_TIMESTAMPNS = 35
 
 
 def is_stream_spec(spec: str) -> bool:
@@ -752,10 +752,7 @@ def _bind_udp(host: str, port: int) -> socket.socket:
     interface), with a receive buffer of :data:`_RTP_RCVBUF`; raise OSError."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        try:  # beyond net.core.rmem_max where the process may (CAP_NET_ADMIN)
-            sock.setsockopt(socket.SOL_SOCKET, _SO_RCVBUFFORCE, _RTP_RCVBUF)
-        except OSError:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RTP_RCVBUF)
+        grow_receive_buffer(sock, _RTP_RCVBUF)
         try:
             multicast = ipaddress.ip_address(host).is_multicast
         except ValueError:  # a host name

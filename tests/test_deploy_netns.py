@@ -813,7 +813,9 @@ def test_a_tether_down_for_10_s_goes_neutral_then_the_mission_resumes_and_conver
     # planner's liveliness lapsed, whichever came first; never a plan without the tether
     assert neutral[2] in ("underrun", "planner_lost"), neutral
     assert neutral[0] - t_down <= (cfg.mpc.N - 1) * cfg.scenario.dt + 0.5, neutral
-    blind = [c for c in commands if neutral[0] <= c[0] <= t_up and not c[4]]
+    # (a step after the first neutral one, heard before the tether was back; the commands
+    # come a few steps a message, so one that left before the neutral may arrive with it)
+    blind = [c for c in commands if c[1] > neutral[1] and c[0] <= t_up and not c[4]]
     assert not blind, blind[:3]
     # the topside reconnected: fresh plans arrived and were flown; the mission converged
     assert fresh is not None and flown is not None
@@ -873,7 +875,8 @@ def test_valid_but_unlisted_certificate_cannot_move_the_actuator(
     with ProcessGroup([spec], log_dir=out / "logs") as group:
         results = {}
         for label, cert, extra in rounds:
-            watcher = _watcher(h.vehicle, 5.0)
+            # the actuator's counters come in its Health: watch one period past the round
+            watcher = _watcher(h.vehicle, 5.0 + default_config().services.health_period_s)
             try:
                 while now() < start:
                     time.sleep(0.1)
