@@ -79,8 +79,10 @@ STATUS_PERIOD_S: Final = 1.0
 #: While the vehicle is not ours (a pilot's, or taken over) nothing goes to it; the neutral
 #: Command saying so is published at each change of reason and then once per this period
 #: (s), not every step, and the loop wakes only every POLL_PERIOD_S: an idle actuator is
-#: the planner's and the recorder's idle too (docs/performance.md, "Idle cost").
-IDLE_COMMAND_PERIOD_S: Final = 1.0
+#: the planner's and the recorder's idle too (docs/performance.md, "Idle cost"). The
+#: VehicleStatus (``engaged`` false, every STATUS_PERIOD_S) says it too; the repeat only
+#: keeps the Commands' timeline going, as often as Health.
+IDLE_COMMAND_PERIOD_S: Final = 2.0
 #: Exit code when the vehicle link failed to start (2 and 1 are a refused config and an
 #: unusable bus, common.service_main).
 EXIT_LINK_FAILED: Final = 3
