@@ -15,14 +15,13 @@ __all__ = ["grow_receive_buffer"]
 SO_RCVBUFFORCE: Final = 33
 
 
-def grow_receive_buffer(sock: socket.socket, size: int) -> int:
+def grow_receive_buffer(sock: socket.socket, size: int) -> None:
     """Ask for a kernel receive buffer of ``size`` bytes on ``sock``: beyond
     ``net.core.rmem_max`` where the process may (CAP_NET_ADMIN, SO_RCVBUFFORCE), else up
-    to it. Never raises; returns the buffer the kernel then reports (bytes, twice what it
-    keeps for data: its bookkeeping)."""
+    to it (what it got: ``getsockopt(SOL_SOCKET, SO_RCVBUF)``, twice the data it keeps).
+    Never raises."""
     try:
         sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, size)
     except OSError:
         with contextlib.suppress(OSError):
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
-    return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))

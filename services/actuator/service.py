@@ -402,10 +402,8 @@ class ActuatorService:
     def _wait_s(self) -> float:
         """Return how long (s) the loop may sleep: until the next step, at most the poll
         period."""
-        if self._taken_over:  # not ours: no step start is awaited
-            return POLL_PERIOD_S
-        if self.clock is None:
-            return POLL_PERIOD_S
+        if self._taken_over or self.clock is None:  # not ours, or no step clock: no step
+            return POLL_PERIOD_S  # start is awaited
         return max(0.0, min(self.clock.until(self._k_next), POLL_PERIOD_S))
 
     def _current_step(self) -> int:
