@@ -285,6 +285,7 @@ class ScriptedGcs:
         self.sticks = (0, 0, 500, 0)
         self.texts: list[tuple[float, int, int, str]] = []  # (time, system, component, text)
         self.named: dict[str, float] = {}
+        self.named_times: list[tuple[float, str]] = []  # (time, name) of each one heard
         self.acks_ours: list[tuple[int, int]] = []  # (command, result)
         self.acks_others: list[tuple[int, int, int]] = []  # (command, target sys, target comp)
         self.heartbeats: dict[tuple[int, int], int] = {}  # (system, component) -> count
@@ -332,6 +333,7 @@ class ScriptedGcs:
             elif mtype == "NAMED_VALUE_FLOAT":
                 name = msg.name if isinstance(msg.name, str) else bytes(msg.name).decode()
                 self.named[name.rstrip("\x00")] = float(msg.value)
+                self.named_times.append((t, name.rstrip("\x00")))
             elif mtype == "COMMAND_ACK":
                 target = (msg.target_system, msg.target_component)
                 if target == (self.sysid, self.compid):

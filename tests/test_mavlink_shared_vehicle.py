@@ -100,6 +100,12 @@ def test_pilot_and_seaservo_share_the_vehicle_and_the_pilot_keeps_it_when_seaser
                     ), group.log_tail("actuator")
                     assert engaged(False), seen[-3:]
                     assert not vehicle.armed and vehicle.mode == SubMode.MANUAL
+                    # not engaged, the pilot's figures hold still: at most one a 5 s period
+                    assert wait_until(lambda: gcs.named.get("SS_Engaged") == 0.0, 6.0)
+                    quiet_from = time.monotonic()
+                    time.sleep(2.5)
+                    idle_named = [n for t, n in gcs.named_times if t > quiet_from]
+                    assert idle_named.count("SS_Engaged") <= 1, idle_named
                     publisher.start()
                     # the pilot arms in GUIDED: seaservo engages and drives
                     assert gcs.set_mode(SubMode.GUIDED) == M.MAV_RESULT_ACCEPTED

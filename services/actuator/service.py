@@ -83,6 +83,11 @@ STATUS_PERIOD_S: Final = 1.0
 #: VehicleStatus (``engaged`` false, every STATUS_PERIOD_S) says it too; the repeat only
 #: keeps the Commands' timeline going, as often as Health.
 IDLE_COMMAND_PERIOD_S: Final = 2.0
+#: While the vehicle is not ours the pilot's figures (``mavlink.named_value_hz``) hold
+#: still (``SS_Engaged`` 0, nothing planned runs): they go at most once per this period
+#: (s), and at once when the engagement changes. Three NAMED_VALUE_FLOATs a second were
+#: ~0.01 s of an idle actuator's CPU a minute (docs/performance.md, "Idle cost").
+IDLE_NAMED_PERIOD_S: Final = 5.0
 #: Exit code when the vehicle link failed to start (2 and 1 are a refused config and an
 #: unusable bus, common.service_main).
 EXIT_LINK_FAILED: Final = 3
@@ -263,12 +268,13 @@ class ActuatorService:
             if st.engaged != self._engaged:
                 self._engaged = st.engaged
                 self.counters["engagements" if st.engaged else "disengagements"] += 1
-                self._next_status = t  # the planner learns it at once
+                self._next_status = self._next_named = t  # the planner and the pilot at once
             if t >= self._next_status:
                 self._next_status = t + STATUS_PERIOD_S
                 self._publish_status(t, st)
             if self._named_period is not None and t >= self._next_named:
-                self._next_named = t + self._named_period
+                period = self._named_period if self._engaged else IDLE_NAMED_PERIOD_S
+                self._next_named = t + max(period, self._named_period)
                 self.link.send_named_values(self.named_values())
         if t >= self._next_health:
             self._next_health = t + self.cfg.services.health_period_s
@@ -451,17 +457,17 @@ class ActuatorService:
 
     def _send_neutral(self, k: int, reason: str) -> None:
         """Send neutral now for step ``k`` and publish it with ``reason`` (while the vehicle
-        is not ours, at a change of reason and then every IDLE_COMMAND_PERIOD_S)."""
+        is not ours, at a change of reason and then every IDLE_COMMAND_PERIOD_S: between
+        those nothing is done, as the link sends the vehicle nothing then but its
+        HEARTBEAT)."""
+        t = now()
+        idle = reason == self._idle_reason()
+        if idle and reason == self._idle_published[0] and t < self._idle_published[1]:
+            return
         self.link.send_neutral()
         self._sent_k = max(self._sent_k, k)
         self.counters["neutral"] += 1
-        t = now()
-        if reason == self._idle_reason():
-            if reason == self._idle_published[0] and t < self._idle_published[1]:
-                return
-            self._idle_published = (reason, t + IDLE_COMMAND_PERIOD_S)
-        else:
-            self._idle_published = ("", 0.0)
+        self._idle_published = (reason, t + IDLE_COMMAND_PERIOD_S) if idle else ("", 0.0)
         self._publish(k, (0.0, 0.0, 0.0), neutral=True, plan_id=-1, reason=reason)
 
     def _publish(
