@@ -29,8 +29,10 @@ Nothing here does I/O at import time.
 from __future__ import annotations
 
 import collections
+import contextlib
 import json
 import logging
+import queue
 import threading
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -132,6 +134,13 @@ class Inbox(Generic[T]):
 
     :meth:`put` never blocks: when full, the oldest item is dropped and counted in
     ``dropped``. :meth:`get` blocks the consumer up to ``timeout`` s.
+
+    One consumer (the service's loop) takes from it; any thread may put. The consumer
+    waits in C, on a ``queue.SimpleQueue`` holding one token per queued item (and one per
+    :meth:`wake`), and takes its items without a lock (``deque`` appends and pops are
+    atomic). A ``threading.Condition``'s wait is Python code: a get that wakes after a
+    sleep cost ~180 us of CPU against ~120 us on the 2-core machine of
+    docs/performance.md ("Vehicle side"), and the actuator's loop wakes at every step.
     """
 
     def __init__(self, maxsize: int = 64) -> None:
@@ -139,46 +148,63 @@ class Inbox(Generic[T]):
             raise ValueError("Inbox maxsize must be >= 1")
         self._items: collections.deque[T] = collections.deque()
         self._maxsize = maxsize
-        self._cond = threading.Condition()
+        self._put_lock = threading.Lock()  # the producers' check-and-drop
+        #: one token per item in ``_items`` and per wake not yet taken
+        self._tokens: queue.SimpleQueue[None] = queue.SimpleQueue()
         self._woken = False
         self.dropped = 0
 
     def put(self, item: T) -> None:
         """Append ``item``, dropping the oldest one if the inbox is full; never blocks."""
-        with self._cond:
-            if len(self._items) >= self._maxsize:
-                self._items.popleft()
-                self.dropped += 1
-            self._items.append(item)
-            self._cond.notify()
+        with self._put_lock:
+            items = self._items
+            if len(items) >= self._maxsize:
+                with contextlib.suppress(IndexError):  # the consumer took it meanwhile
+                    items.popleft()
+                    self.dropped += 1
+                    items.append(item)  # in the dropped one's place: its token stands
+                    return
+            items.append(item)
+        self._tokens.put(None)  # after the item: a woken consumer finds it
 
     def get(self, timeout: float | None = None) -> T | None:
         """Return the oldest item, waiting up to ``timeout`` s (None: forever); None if none
-        came, or at once after :meth:`wake`."""
-        with self._cond:
-            if not self._items and not self._woken:
-                self._cond.wait(timeout)
+        came, or at once after :meth:`wake`. Seldom, None also comes early: after a put
+        that raced the end of the last wait or a :meth:`drain`."""
+        items = self._items
+        try:
+            self._tokens.get(True, None if timeout is None else max(0.0, timeout))
+        except queue.Empty:
+            return items.popleft() if items else None  # a put racing the timeout
+        if self._woken:
             self._woken = False
-            return self._items.popleft() if self._items else None
+            if items:  # the item's token stays behind the wake's: take it too
+                with contextlib.suppress(queue.Empty):
+                    self._tokens.get_nowait()
+        return items.popleft() if items else None
 
     def wake(self) -> None:
         """Make the :meth:`get` waiting now, or the next one, return at once (None when
         nothing is queued): how a stop request ends a long wait. Safe in a signal handler
-        of the waiting thread (the lock is reentrant)."""
-        with self._cond:
-            self._woken = True
-            self._cond.notify_all()
+        of the waiting thread (``SimpleQueue.put`` is reentrant)."""
+        self._woken = True
+        self._tokens.put(None)
 
     def drain(self) -> list[T]:
         """Return and remove every queued item, oldest first, without waiting."""
-        with self._cond:
-            items = list(self._items)
-            self._items.clear()
-            return items
+        out: list[T] = []
+        items = self._items
+        while items:
+            try:
+                out.append(items.popleft())
+            except IndexError:
+                break
+            with contextlib.suppress(queue.Empty):  # its put may not have added it yet
+                self._tokens.get_nowait()
+        return out
 
     def __len__(self) -> int:
-        with self._cond:
-            return len(self._items)
+        return len(self._items)
 
 
 @dataclass(frozen=True, slots=True)

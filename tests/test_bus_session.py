@@ -300,6 +300,58 @@ def test_inbox_wake_ends_a_long_wait_and_stop_event_runs_its_callbacks() -> None
     assert late == [1]
 
 
+def test_inbox_keeps_order_drops_the_oldest_and_never_wakes_early_or_late() -> None:
+    """The inbox's FIFO and its wait: the oldest dropped (counted) when full; a drained or
+    emptied inbox waits its whole timeout (no stale wake-up); a put from another thread
+    ends a wait at once; three producers' items all arrive, each producer's in order."""
+    import threading
+    import time
+
+    inbox: Inbox[int] = Inbox(maxsize=3)
+    for i in range(5):
+        inbox.put(i)
+    assert inbox.dropped == 2 and len(inbox) == 3
+    assert [inbox.get(timeout=0.0) for _ in range(3)] == [2, 3, 4]
+    assert inbox.get(timeout=-1.0) is None  # empty: None at once, also for a past deadline
+    inbox.put(9)
+    assert inbox.drain() == [9]
+    for wait_s in (0.0, 0.2):  # after a drain, and after the last item was taken
+        t0 = time.monotonic()
+        assert inbox.get(timeout=wait_s) is None
+        assert wait_s - 0.01 <= time.monotonic() - t0 < wait_s + 1.0
+        inbox.put(1)
+        assert inbox.get() == 1
+
+    timer = threading.Timer(0.2, inbox.put, args=(5,))
+    t0 = time.monotonic()
+    timer.start()
+    assert inbox.get(timeout=10.0) == 5
+    assert time.monotonic() - t0 < 5.0
+    timer.join()
+
+    many: Inbox[tuple[int, int]] = Inbox(maxsize=100_000)
+    n = 3000
+
+    def produce(p: int) -> None:
+        for i in range(n):
+            many.put((p, i))
+
+    producers = [threading.Thread(target=produce, args=(p,)) for p in range(3)]
+    for t in producers:
+        t.start()
+    got: list[tuple[int, int]] = []
+    deadline = time.monotonic() + 30.0
+    while len(got) < 3 * n and time.monotonic() < deadline:
+        item = many.get(timeout=1.0)
+        if item is not None:
+            got.append(item)
+    for t in producers:
+        t.join()
+    assert len(got) == 3 * n and many.dropped == 0 and many.get(timeout=0.0) is None
+    for p in range(3):
+        assert [i for q, i in got if q == p] == list(range(n))
+
+
 def test_frame_encoding_is_checked() -> None:
     from common.config import ConfigError, default_config
 
