@@ -330,9 +330,18 @@ def current_step(seeds: tuple[int, ...], duration_s: float) -> dict[str, Any]:
     }
 
 
-def distributed(seed: int, duration_s: float, current: tuple[float, float]) -> dict[str, Any]:
-    """Return, per policy, the distributed mission's figures (process CPU seconds)."""
-    out: dict[str, Any] = {}
+def distributed(
+    seed: int, duration_s: float, current: tuple[float, float], pairs: int = 1
+) -> dict[str, Any]:
+    """Return, per policy, the distributed mission's figures (process CPU seconds).
+
+    ``pairs`` > 1 runs that many missions per policy, the two policies alternated and the
+    order swapped every pair (a drift of the machine's load hits both alike): the CPU
+    figures are then the means over the runs (the ratio the pooled one, mean over mean),
+    every other figure is the first run's, and ``pairs`` lists each pair's vehicle side
+    and ratio. A single mission's vehicle side moves +-0.05 s from run to run here and
+    periodic's +-0.4 s (docs/performance.md, "Vehicle side").
+    """
     mean, bar = current
     table = {
         "scenario": {"seed": seed},
@@ -340,35 +349,63 @@ def distributed(seed: int, duration_s: float, current: tuple[float, float]) -> d
     }
     from seaservo.demo import run_distributed  # heavy imports only when used
 
-    for policy in POLICIES:
-        with tempfile.TemporaryDirectory() as tmp:
-            load = load1()
-            s = run_distributed(table, Path(tmp), policy, duration_s=duration_s, recording=False)
-        cpu = {k: round(v, 3) for k, v in s["cpu_s"].items()}
-        out[policy] = {
-            "seed": seed,
-            "duration_s": duration_s,
-            "load1_before": load,
-            "solves": s["solves"],
-            "frames": s["vision_frames"],
-            "frames_rendered": s.get("frames_rendered"),
-            "final_error_m": round(s["final_error"], 5),
-            "settled_position_error_m": round(s["settled_position_error"], 5),
-            "certified": s["certificates"]["certified"],
-            "uncertified": s["certificates"]["uncertified"],
-            "fallbacks": s["fallbacks"],
-            "max_state_violation": s["max_state_violation"],
-            "time_to_5cm_s": s["time_to_5cm_s"],
-            "cpu_s": cpu,
-            "cpu_vision_planner_s": round(cpu.get("vision", 0.0) + cpu.get("planner", 0.0), 3),
-            # the vehicle side: what runs on the companion computer (docs/deploy.md)
-            "cpu_vehicle_s": round(sum(cpu.get(n, 0.0) for n in VEHICLE_PROCESSES), 3),
-        }
+    runs: dict[str, list[dict[str, Any]]] = {policy: [] for policy in POLICIES}
+    for i in range(max(1, pairs)):
+        for policy in POLICIES if i % 2 == 0 else POLICIES[::-1]:
+            with tempfile.TemporaryDirectory() as tmp:
+                load = load1()
+                s = run_distributed(
+                    table, Path(tmp), policy, duration_s=duration_s, recording=False
+                )
+            cpu = {k: round(v, 3) for k, v in s["cpu_s"].items()}
+            runs[policy].append({
+                "seed": seed,
+                "duration_s": duration_s,
+                "load1_before": load,
+                "solves": s["solves"],
+                "frames": s["vision_frames"],
+                "frames_rendered": s.get("frames_rendered"),
+                "final_error_m": round(s["final_error"], 5),
+                "settled_position_error_m": round(s["settled_position_error"], 5),
+                "certified": s["certificates"]["certified"],
+                "uncertified": s["certificates"]["uncertified"],
+                "fallbacks": s["fallbacks"],
+                "max_state_violation": s["max_state_violation"],
+                "time_to_5cm_s": s["time_to_5cm_s"],
+                "cpu_s": cpu,
+                "cpu_vision_planner_s": round(cpu.get("vision", 0.0) + cpu.get("planner", 0.0), 3),
+                # the vehicle side: what runs on the companion computer (docs/deploy.md)
+                "cpu_vehicle_s": round(sum(cpu.get(n, 0.0) for n in VEHICLE_PROCESSES), 3),
+            })  # fmt: skip
+            print(
+                f"distributed pair {i + 1} {policy:13s} vehicle side "
+                f"{runs[policy][-1]['cpu_vehicle_s']:.3f} s (load {load})",
+                file=sys.stderr,
+                flush=True,
+            )
+    out: dict[str, Any] = {}
+    for policy, rs in runs.items():
+        first = dict(rs[0])
+        names = sorted({n for r in rs for n in r["cpu_s"]})
+        first["cpu_s"] = {n: round(_mean([r["cpu_s"].get(n, 0.0) for r in rs]), 3) for n in names}
+        for key in ("cpu_vision_planner_s", "cpu_vehicle_s"):
+            first[key] = round(_mean([r[key] for r in rs]), 3)
+        first["runs"] = len(rs)
+        out[policy] = first
     p, st = out["periodic"], out["selftriggered"]
     out["ratio"] = {
         key: round(st[key] / p[key], 4) if p[key] else float("nan")
         for key in ("solves", "frames", "cpu_vision_planner_s", "cpu_vehicle_s")
     }
+    out["pairs"] = [
+        {
+            "selftriggered_s": a["cpu_vehicle_s"],
+            "periodic_s": b["cpu_vehicle_s"],
+            "ratio": round(a["cpu_vehicle_s"] / b["cpu_vehicle_s"], 4),
+            "load1_before": [a["load1_before"], b["load1_before"]],
+        }
+        for a, b in zip(runs["selftriggered"], runs["periodic"], strict=True)
+    ]
     return out
 
 
@@ -408,6 +445,7 @@ def run(
     distributed_s: float = 60.0,
     overrides: dict[str, Any] | None = None,
     with_checks: bool = True,
+    pairs: int = 1,
 ) -> dict[str, Any]:
     """Return the per-mission comparison (see the module docstring); ``overrides``
     (``section__key`` -> value) change the config of the one-process missions."""
@@ -447,7 +485,7 @@ def run(
         out["horizons"] = horizons(seeds[:HORIZON_SEEDS], duration_s, currents[0])
         out["current_step"] = current_step(seeds[:STEP_SEEDS], duration_s)
     if with_distributed:
-        out["distributed"] = distributed(seeds[0], distributed_s, currents[0])
+        out["distributed"] = distributed(seeds[0], distributed_s, currents[0], pairs)
         with contextlib.suppress(ImportError):  # matplotlib: the topside's (dev installs it)
             draw_vehicle_cpu(out["distributed"], VEHICLE_PLOT)
             out["distributed"]["plot"] = f"docs/{VEHICLE_PLOT.name}"
@@ -482,7 +520,7 @@ def _only_distributed(args: argparse.Namespace, argv: list[str] | None) -> int:
     saved ``bench_missions`` result (its other parts stay)."""
     from bench.util import RESULTS, merge_results
 
-    d = distributed(1, args.duration, CURRENTS[0])
+    d = distributed(1, args.duration, CURRENTS[0], args.pairs)
     d["command"] = " ".join(["python -m bench.bench_missions", *(argv or sys.argv[1:])])
     d["machine"] = machine_info()
     draw_vehicle_cpu(d, VEHICLE_PLOT)
@@ -490,6 +528,11 @@ def _only_distributed(args: argparse.Namespace, argv: list[str] | None) -> int:
     for policy in POLICIES:
         print(f"distributed {policy}: {d[policy]}")
     print(f"distributed ratio {d['ratio']}; figure {d['plot']}")
+    if len(d["pairs"]) > 1:
+        print("pairs (vehicle side self / periodic): " + ", ".join(
+            f"{q['selftriggered_s']:.2f} / {q['periodic_s']:.2f} = {q['ratio']:.3f}"
+            for q in d["pairs"]
+        ))  # fmt: skip
     if not args.no_save:
         saved = (
             json.loads(RESULTS.read_text()).get("bench_missions", {}) if RESULTS.exists() else {}
@@ -509,6 +552,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], help="section__key=value override")
     ap.add_argument("--key", default="", help="save as bench_missions_<KEY>")
     ap.add_argument(
+        "--pairs",
+        type=int,
+        default=1,
+        help="distributed missions per policy, alternated (CPU: their mean; ratio pooled)",
+    )
+    ap.add_argument(
         "--only-distributed",
         action="store_true",
         help="only the distributed runs (and the vehicle-CPU figure): replaces the saved "
@@ -523,6 +572,7 @@ def main(argv: list[str] | None = None) -> int:
         with_distributed=not args.no_distributed,
         overrides=parse_overrides(args.set),
         with_checks=not args.no_checks,
+        pairs=args.pairs,
     )
     command = " ".join(["python -m bench.bench_missions", *(argv or sys.argv[1:])])
     key = f"bench_missions_{args.key}" if args.key else "bench_missions"

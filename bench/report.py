@@ -552,9 +552,15 @@ def missions_section(res: dict[str, Any]) -> str:
             "",
             f"Distributed system (`seaservo.demo.run_distributed`, no recorder), seed "
             f"{p0['seed']}, current {res['cases'][0]['current_mean']} m/s, "
-            f"{p0['duration_s']:.0f} s, one run per policy: **process** CPU seconds over the "
-            "mission window (psutil), which include each service's idle loop, Zenoh and "
-            "the message handling.",
+            f"{p0['duration_s']:.0f} s, "
+            + (
+                f"{p0['runs']} runs per policy, alternated (CPU: their mean; the ratio "
+                "pooled, mean over mean)"
+                if p0.get("runs", 1) > 1
+                else "one run per policy"
+            )
+            + ": **process** CPU seconds over the mission window (psutil), which include "
+            "each service's idle loop, Zenoh and the message handling.",
             "",
             "| policy | load at start | solves | frames | CPU vision s | CPU planner s "
             "| CPU simplant s | CPU actuator s | vision + planner s "
@@ -578,6 +584,16 @@ def missions_section(res: dict[str, Any]) -> str:
             f"| **{_f(r['cpu_vision_planner_s'], 3)}** | **{_f(r.get('cpu_vehicle_s'), 3)}** "
             "| | |"
         )
+        if len(d.get("pairs", [])) > 1:
+            rows += [
+                "",
+                "Each pair's vehicle side, self-triggered / periodic (s): "
+                + ", ".join(
+                    f"{q['selftriggered_s']:.2f} / {q['periodic_s']:.2f} = {q['ratio']:.3f}"
+                    for q in d["pairs"]
+                )
+                + ".",
+            ]
         if d.get("plot"):
             name = Path(d["plot"]).name
             rows += ["", f"![vehicle-side CPU, periodic against self-triggered]({name})"]
