@@ -63,6 +63,7 @@ __all__ = [
     "run_config",
     "run_distributed",
     "trigger_latency_ms",
+    "warm_solver_cache",
 ]
 
 log = logging.getLogger("seaservo.demo")
@@ -457,6 +458,21 @@ def _wait_ready(group: ProcessGroup, ready: Path, deadline: float) -> None:
         time.sleep(0.05)
 
 
+def warm_solver_cache(cfg: Config) -> None:
+    """Build the planner's solver generated to C (``mpc.codegen``) into its cache, or find
+    it there, in this process before a mission clock is set. The cache key holds the
+    compiler's flags, which name this environment's CasADi: a fresh install compiles on
+    its first mission (5-10 s on the 2-core machine of docs/performance.md), longer than
+    the startup window of a distributed run, and the planner, compiling, came up too late
+    for ``scenario.t0``. Found in the cache it costs ~0.2 s. A build that fails only warns
+    here: the planner then falls back as it would alone (services/planner/codegen.py)."""
+    if not cfg.mpc.codegen:
+        return
+    from services.planner.ocp import OcpSolver  # heavy: CasADi; only where a mission runs
+
+    OcpSolver(cfg)
+
+
 def run_distributed(
     cfg_table: dict[str, Any],
     out: Path,
@@ -486,6 +502,7 @@ def run_distributed(
     Raises RuntimeError when a service fails to start or dies during the mission.
     """
     out.mkdir(parents=True, exist_ok=True)
+    warm_solver_cache(run_config(cfg_table, policy, startup_s)[0])  # before the clock is set
     cfg, overrides = run_config(cfg_table, policy, startup_s)
     duration = duration_s or cfg.scenario.duration_s
     steps = round(duration / cfg.scenario.dt)

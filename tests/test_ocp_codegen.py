@@ -134,6 +134,25 @@ def test_generated_solver_is_cached_by_hash_and_rebuilt_when_ocp_or_options_chan
     assert sorted(p.suffix for p in own_cache.iterdir()) == [".so"] * 3  # no leftovers
 
 
+@needs_cc
+def test_a_distributed_run_builds_the_planners_solver_before_its_clock_starts(
+    cfg: Config, own_cache: Path
+) -> None:
+    """``seaservo.demo.warm_solver_cache`` (run_distributed, before scenario.t0 is set):
+    the planner's generated solver is in the cache before the planner starts, which then
+    loads it instead of compiling in the startup window; without codegen nothing is built."""
+    from seaservo.demo import warm_solver_cache
+
+    small = with_mpc(cfg, N=5)
+    warm_solver_cache(with_mpc(small, codegen=False))
+    assert not own_cache.exists() or not list(own_cache.glob("*.so"))
+    warm_solver_cache(small)
+    libs = sorted(own_cache.glob("*.so"))
+    assert len(libs) == 1
+    assert OcpSolver(small).codegen is True  # what the planner builds: found, not compiled
+    assert sorted(own_cache.glob("*.so")) == libs
+
+
 def test_generated_solver_falls_back_with_a_warning_without_a_compiler(
     cfg: Config,
     own_cache: Path,
