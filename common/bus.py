@@ -139,8 +139,9 @@ class Inbox(Generic[T]):
     waits in C, on a ``queue.SimpleQueue`` holding one token per queued item (and one per
     :meth:`wake`), and takes its items without a lock (``deque`` appends and pops are
     atomic). A ``threading.Condition``'s wait is Python code: a get that wakes after a
-    sleep cost ~180 us of CPU against ~120 us on the 2-core machine of
-    docs/performance.md ("Vehicle side"), and the actuator's loop wakes at every step.
+    sleep cost ~186 us of CPU with one against ~147 us with this (``SimpleQueue`` alone
+    ~118) on the 2-core machine of docs/performance.md ("Vehicle side"), and the
+    actuator's loop wakes at every step.
     """
 
     def __init__(self, maxsize: int = 64) -> None:

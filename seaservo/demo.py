@@ -470,7 +470,10 @@ def warm_solver_cache(cfg: Config) -> None:
         return
     from services.planner.ocp import OcpSolver  # heavy: CasADi; only where a mission runs
 
-    OcpSolver(cfg)
+    try:
+        OcpSolver(cfg)
+    except Exception as exc:  # the planner meets it too, and says so in its own log
+        log.warning("the planner's solver could not be built ahead: %s", exc)
 
 
 def run_distributed(
