@@ -52,7 +52,7 @@ import numpy as np
 import numpy.typing as npt
 
 import seaservo.loop.mission
-from bench.util import finish, load1, machine_info
+from bench.util import finish, load1, machine_info, pairs_text
 from common.config import Config, default_config
 from seaservo.loop.vision import VisionMeasurement, VisionMeasurer
 from seaservo.report import build_summary
@@ -529,10 +529,7 @@ def _only_distributed(args: argparse.Namespace, argv: list[str] | None) -> int:
         print(f"distributed {policy}: {d[policy]}")
     print(f"distributed ratio {d['ratio']}; figure {d['plot']}")
     if len(d["pairs"]) > 1:
-        print("pairs (vehicle side self / periodic): " + ", ".join(
-            f"{q['selftriggered_s']:.2f} / {q['periodic_s']:.2f} = {q['ratio']:.3f}"
-            for q in d["pairs"]
-        ))  # fmt: skip
+        print(f"pairs (vehicle side self / periodic): {pairs_text(d['pairs'])}")
     if not args.no_save:
         saved = (
             json.loads(RESULTS.read_text()).get("bench_missions", {}) if RESULTS.exists() else {}

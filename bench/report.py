@@ -16,7 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from bench.util import RESULTS
+from bench.util import RESULTS, pairs_text
 from common.config import default_config
 
 REPO = Path(__file__).resolve().parents[1]
@@ -587,12 +587,8 @@ def missions_section(res: dict[str, Any]) -> str:
         if len(d.get("pairs", [])) > 1:
             rows += [
                 "",
-                "Each pair's vehicle side, self-triggered / periodic (s): "
-                + ", ".join(
-                    f"{q['selftriggered_s']:.2f} / {q['periodic_s']:.2f} = {q['ratio']:.3f}"
-                    for q in d["pairs"]
-                )
-                + ".",
+                f"Each pair's vehicle side, self-triggered / periodic (s): "
+                f"{pairs_text(d['pairs'])}.",
             ]
         if d.get("plot"):
             name = Path(d["plot"]).name

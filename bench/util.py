@@ -112,6 +112,14 @@ def stats(values: Sequence[float], digits: int = 3) -> dict[str, float]:
     }
 
 
+def pairs_text(pairs: Sequence[dict[str, Any]]) -> str:
+    """Return the alternated pairs of ``bench_missions.distributed`` as text: each pair's
+    vehicle side, self-triggered / periodic (s) = their ratio, comma-separated."""
+    return ", ".join(
+        f"{q['selftriggered_s']:.2f} / {q['periodic_s']:.2f} = {q['ratio']:.3f}" for q in pairs
+    )
+
+
 @contextlib.contextmanager
 def _locked(path: Path) -> Iterator[None]:
     """Hold an exclusive lock tied to ``path`` (other bench runs wait for it).
