@@ -76,13 +76,7 @@ def run(args: argparse.Namespace) -> int:
     """Run the mission(s); return 0 only when every run converged without a violation,
     1 when one did not or a service failed, 2 for a refused config."""
     from common.config_layers import Layer, build_layered
-    from seaservo.demo import (
-        PILOTLESS,
-        DistributedRun,
-        run_config,
-        run_distributed,
-        warm_solver_cache,
-    )
+    from seaservo.demo import PILOTLESS, DistributedRun, run_config, run_distributed
     from seaservo.report import _jsonable, print_table
 
     layers = config_layers(args)
@@ -106,9 +100,9 @@ def run(args: argparse.Namespace) -> int:
 
     url = viewer_url(args.viewer)
     duration = args.duration or cfg.scenario.duration_s
-    if cfg.mpc.codegen:
-        say(args, "seaservo demo: the planner's solver (compiled once per install, ~10 s) ...")
-        warm_solver_cache(run_config(table, policies[0], args.startup)[0])
+    if cfg.mpc.codegen:  # run_distributed builds it before each mission's clock is set
+        say(args, "seaservo demo: the planner's solver is built before the first mission "
+                  "(compiled once per install, ~10 s)")  # fmt: skip
     summaries = []
     for policy in policies:
         say(args, f"seaservo demo: {policy} (four processes, startup {args.startup:.0f} s) ...")
