@@ -273,8 +273,8 @@ class ActuatorService:
                 self._next_status = t + STATUS_PERIOD_S
                 self._publish_status(t, st)
             if self._named_period is not None and t >= self._next_named:
-                period = self._named_period if self._engaged else IDLE_NAMED_PERIOD_S
-                self._next_named = t + max(period, self._named_period)
+                idle = max(IDLE_NAMED_PERIOD_S, self._named_period)  # never more often
+                self._next_named = t + (self._named_period if self._engaged else idle)
                 self.link.send_named_values(self.named_values())
         if t >= self._next_health:
             self._next_health = t + self.cfg.services.health_period_s
